@@ -1,0 +1,90 @@
+"""``mocomp``: the command line.  It parses, validates and calls library functions.
+
+Exit codes: 0 success, 2 bad input (config, trace file, option out of range), 1 anything else.
+"""
+from __future__ import annotations
+
+import os
+
+# Must be set before JAX initialises (measured: large CPU speed-ups for scans, see README).
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+def _cmd_run(args) -> int:
+    from .config import load_config
+    from .plots import plot_sweep
+    from .sweep import run_study
+
+    cfg = load_config(args.config)
+    table = run_study(cfg, out_dir=args.out, resume=args.resume)
+    png = plot_sweep(table, Path(args.out) / f"{cfg.name}.png", title=cfg.title)
+    cols = ["predictor", "value", "rmse_mean_mm", "rmse_std_mm", "n", "n_diverged"]
+    print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(f"wrote {Path(args.out) / (cfg.name + '.csv')} and {png}")
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    from .plots import plot_result_csv
+
+    print(f"wrote {plot_result_csv(args.result, args.out)}")
+    return 0
+
+
+def _cmd_predict(args) -> int:
+    from .predict_csv import predict_trace
+
+    predict_trace(args.trace, args.predictor, args.horizon, args.out, init_s=args.init_s,
+                  overrides=args.set, dtype=args.dtype)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from models.predictors import PREDICTORS
+
+    ap = argparse.ArgumentParser(prog="mocomp", description=(
+        "Monte Carlo studies of motion-compensation predictors (Yuen et al. 2009; "
+        "Schweikard et al. 2000)."))
+    sub = ap.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run the sweep of a TOML config; writes results/<name>.csv/.png")
+    r.add_argument("config")
+    r.add_argument("--out", default="results", help="output folder (default: results)")
+    r.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    r.set_defaults(func=_cmd_run)
+    p = sub.add_parser("plot", help="plot a sweep result CSV (Fig. 9 style)")
+    p.add_argument("result")
+    p.add_argument("--out", default=None, help="PNG path (default: beside the CSV)")
+    p.set_defaults(func=_cmd_plot)
+    q = sub.add_parser("predict", help="run one predictor over a recorded trace CSV (columns t, z)")
+    q.add_argument("trace")
+    q.add_argument("--predictor", required=True, choices=sorted(PREDICTORS))
+    q.add_argument("--horizon", type=int, default=1, help="samples ahead (default 1)")
+    q.add_argument("--out", required=True)
+    q.add_argument("--init-s", type=float, default=30.0, help="seconds used to initialise (default 30)")
+    q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a predictor parameter, e.g. --set sigma_r=1.3")
+    q.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    q.set_defaults(func=_cmd_predict)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mocap.io import TraceFileError
+
+    from .config import ConfigError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, TraceFileError) as e:
+        print(f"mocomp: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""Plots in the style of Yuen et al. (2009) Fig. 9: RMSE against the swept condition."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+LABELS = {"last_cycle": "Last cycle", "wflc": "WFLC", "ar": "AR filter",
+          "fading_ar": "Fading AR filter", "ekf": "EKF"}
+AXIS = {"sensor.sigma_mm": r"Measurement noise $\sigma_R$ (mm)",
+        "motion.delta_bpm": r"Heart rate change $\Delta$HR (bpm)",
+        "motion.sigma_hr_bpm": r"Beat-to-beat heart-rate std $\sigma_{HR}$ (bpm)",
+        "sensor.delay_ms": "Measurement delay (ms)"}
+STYLE = {"last_cycle": ("tab:gray", "s"), "wflc": ("tab:green", "^"), "ar": ("tab:blue", "o"),
+         "fading_ar": ("tab:orange", "v"), "ekf": ("tab:red", "D")}
+
+
+def plot_sweep(table: pd.DataFrame, out: str | Path, title: str = "") -> Path:
+    """RMSE (mean, band = +-1 std over trials) per predictor against the swept value.
+
+    The dashed line is the measurement noise sigma_R: a predictor below it predicts better than
+    the raw measurement itself.
+    """
+    out = Path(out)
+    param = str(table["param"].iloc[0])
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for name, g in table.groupby("predictor", sort=False):
+        g = g.sort_values("value")
+        color, marker = STYLE.get(name, (None, "o"))
+        x, m, s = g["value"].to_numpy(), g["rmse_mean_mm"].to_numpy(), g["rmse_std_mm"].to_numpy()
+        ax.plot(x, m, marker=marker, color=color, label=LABELS.get(name, name), ms=4)
+        ax.fill_between(x, m - s, m + s, color=color, alpha=0.15, lw=0)
+    g0 = table.drop_duplicates("value").sort_values("value")
+    ax.plot(g0["value"], g0["sigma_mm"], "k--", lw=1, label=r"$\sigma_R$")
+    ax.set_xlabel(AXIS.get(param, param))
+    horizon = int(table["horizon"].iloc[0])
+    ax.set_ylabel(f"RMSE of {horizon}-sample-ahead prediction (mm)")
+    n = int(table["n"].max())
+    ax.set_title(f"{title or table['study'].iloc[0]}\n{n} trials per point; band: ±1 s.d. over trials", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(out)
+    return out
+
+
+def plot_result_csv(csv_path: str | Path, out: str | Path | None = None) -> Path:
+    csv_path = Path(csv_path)
+    table = pd.read_csv(csv_path)
+    missing = {"predictor", "param", "value", "rmse_mean_mm", "rmse_std_mm", "sigma_mm"} - set(table)
+    if missing:
+        raise ValueError(f"{csv_path}: not a mocomp sweep result (missing columns {sorted(missing)})")
+    if not np.isfinite(table["rmse_mean_mm"]).any():
+        raise ValueError(f"{csv_path}: no finite RMSE to plot")
+    return plot_sweep(table, out or csv_path.with_suffix(".png"))

@@ -1,0 +1,77 @@
+"""Run one predictor over a user's recorded trace (``mocomp predict``)."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from mocap.io import read_columns
+from models.predictors import PARAM_RANGES, STATIC_RANGES, make_predictor, rollout
+
+from .config import ConfigError, check_value
+from .sweep import atomic_write, precision
+
+
+def parse_overrides(name: str, items: list[str]) -> tuple[dict, dict]:
+    """``key=value`` strings -> (static options, params), validated like a config."""
+    static, params = {}, {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: use key=value")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        try:
+            value = float(text)
+        except ValueError:
+            raise ConfigError(f"--set {key}={text!r}: not a number") from None
+        if key in STATIC_RANGES.get(name, {}):
+            if value != int(value):
+                raise ConfigError(f"--set {key}={text}: must be an integer")
+            check_value(key, int(value), {"range": (*STATIC_RANGES[name][key], True, True)})
+            static[key] = int(value)
+        elif key in PARAM_RANGES.get(name, {}):
+            check_value(key, value, {"range": PARAM_RANGES[name][key]})
+            params[key] = value
+        else:
+            allowed = sorted(set(STATIC_RANGES.get(name, {})) | set(PARAM_RANGES.get(name, {})))
+            raise ConfigError(f"--set {key}: {name} has no option {key!r}; allowed {allowed}")
+    return static, params
+
+
+def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Path,
+                  init_s: float = 30.0, overrides: list[str] | None = None,
+                  dtype: str = "float32") -> pd.DataFrame:
+    """Write ``out``: the rows of ``trace`` plus ``prediction``.
+
+    Row s holds the position predicted for t_s from the measurements up to t_(s-horizon) only;
+    it is empty for the rows used to initialise the predictor (the first ``init_s`` seconds).
+    """
+    cols = read_columns(trace, ("t", "z"), min_rows=8, uniform=True)
+    t, z = cols["t"], cols["z"]
+    rate = 1.0 / float(np.median(np.diff(t)))
+    static, params = parse_overrides(predictor, overrides or [])
+    pred = make_predictor(predictor, rate, **static)
+    n_init = int(math.floor(init_s * rate + 1e-9))
+    if horizon < 1:
+        raise ConfigError(f"--horizon = {horizon}: allowed >= 1 sample")
+    need = pred.min_history() + horizon - 1
+    if n_init < need or n_init >= len(z):
+        raise ConfigError(f"--init-s = {init_s}: {predictor} needs at least {need} samples "
+                          f"({need / rate:.2f} s at {rate:.3g} Hz) and the trace has {len(z)}")
+    with precision(dtype):
+        dt = jnp.float64 if dtype == "float64" else jnp.float32
+        p = pred.default_params()
+        if predictor == "ekf" and "sigma_r" not in params:
+            raise ConfigError("--set sigma_r=...: the EKF needs the measurement noise std (mm) of this trace")
+        p = jax.tree.map(lambda v: jnp.asarray(v, dt), p._replace(**params))
+        preds = np.asarray(jax.jit(lambda zz: rollout(pred, p, zz, n_init, horizon))(jnp.asarray(z, dt)))
+    df = pd.read_csv(trace)
+    col = np.full(len(z), np.nan)
+    col[n_init:] = preds
+    df["prediction"] = col
+    atomic_write(Path(out), lambda path: df.to_csv(path, index=False, float_format="%.6g"))
+    return df

@@ -1,0 +1,78 @@
+"""The one protocol every predictor follows, and the rollout shared by all of them.
+
+A predictor is a frozen dataclass holding its *static* hyper-parameters (model order, number of
+harmonics, sample rate) and three pure functions over pytrees:
+
+    init(params, history)  -> state     history: (N,) measurements used to start the filter
+    step(params, state, z) -> state     absorb one new measurement
+    predict(params, state, k) -> y_hat  position k samples after the last absorbed measurement
+
+``params`` is a NamedTuple of array leaves (the continuous, tunable parameters), so a sweep can
+``jax.vmap`` any predictor over traces and over parameter grids alike, and ``jax.grad`` flows
+through ``params``.  ``k`` is a static Python int.
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+
+
+class Predictor(Protocol):
+    name: str
+    rate_hz: float
+
+    def default_params(self) -> NamedTuple: ...
+
+    def min_history(self) -> int: ...
+
+    def init(self, params: Any, history: jax.Array) -> Any: ...
+
+    def step(self, params: Any, state: Any, z: jax.Array) -> Any: ...
+
+    def predict(self, params: Any, state: Any, k: int) -> jax.Array: ...
+
+
+def scan_steps(predictor: Predictor, params, state, zs: jax.Array):
+    """Absorb the measurements ``zs`` one after the other; returns the final state."""
+
+    def body(s, z):
+        return predictor.step(params, s, z), None
+
+    state, _ = jax.lax.scan(body, state, zs)
+    return state
+
+
+def rollout(predictor: Predictor, params, z: jax.Array, n_init: int, horizon: int) -> jax.Array:
+    """Horizon-``horizon`` predictions of samples ``n_init .. len(z) - 1`` of one trace.
+
+    The predictor is initialised on ``z[:n_init - horizon + 1]``; then, for every later sample
+    ``s``, the prediction of ``s`` uses only ``z[:s - horizon + 1]`` (measurements up to
+    ``s - horizon``).  Returns an array of length ``len(z) - n_init``.
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1 sample, got {horizon}")
+    start = n_init - horizon + 1
+    if start < predictor.min_history():
+        raise ValueError(
+            f"{predictor.name}: initialisation needs at least {predictor.min_history()} samples, "
+            f"got {start} (n_init={n_init}, horizon={horizon})")
+    state = predictor.init(params, z[:start])
+    n_out = z.shape[0] - n_init
+
+    def body(s, z_new):
+        y_hat = predictor.predict(params, s, horizon)
+        return predictor.step(params, s, z_new), y_hat
+
+    # The prediction emitted before absorbing z[j] targets sample j - 1 + horizon.
+    _, preds = jax.lax.scan(body, state, z[start:start + n_out])
+    return preds
+
+
+def rmse(predictor: Predictor, params, z: jax.Array, y: jax.Array, n_init: int,
+         horizon: int) -> jax.Array:
+    """Root-mean-square error of the predictions of samples ``n_init ..`` against truth ``y``."""
+    preds = rollout(predictor, params, z, n_init, horizon)
+    err = preds - y[n_init:]
+    return jnp.sqrt(jnp.mean(err * err))

@@ -1,0 +1,145 @@
+"""EKF on the time-varying Fourier series (Yuen et al. 2009, Section 4.1.3; Parker & Anderson 1990).
+
+Model, eq. (5):  y(t) = c(t) + sum_{i=1..m} r_i(t) sin(theta_i(t)),  theta_i = i * int(omega) + phi_i.
+State x = [c, r_1..r_m, omega, theta_1..theta_m] (2m + 2 entries); random walk in c, r_i, omega,
+phi_i, so x(t + dt) = F x(t) + mu with F = I except F[theta_i, omega] = i dt.
+
+Recursion (Section 4.1.3):
+    P- = F P F^T + Q,  S = sigma_R^2 + H P- H^T,  K = P- H^T / S,
+    x  = F x + K (z - h(F x)),  P = (I - K H) P-,
+    H  = [1, sin theta_i, 0, r_i cos theta_i] evaluated at F x.
+
+Initialisation: FFT peak (Hamming window, 0.5-2.5 Hz) of the first N measurements, least squares
+of eq. (6), then P(T|T) = diag[sigma_R^2/N, sigma_1^2, sigma_1^2/2^2, .., sigma_1^2/m^2, sigma_w^2,
+0.02 rad^2, ..]; Q diagonal, 1e-4 everywhere except q_omega.  Any history after the first N
+samples is filtered by ``step``.
+
+Numerics: P is symmetrised after every update and theta is wrapped to [-pi, pi) (h and H are
+2*pi-periodic in theta, so wrapping changes nothing but float32 resolution over long runs).  The
+update ``P = P- - u u^T / S`` (u = P- H^T) is (I - K H) P- written without the asymmetric product.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .spectral import harmonic_init
+
+
+class EKFParams(NamedTuple):
+    sigma_r: jax.Array         # measurement noise std sigma_R (mm)
+    sigma1_sq: jax.Array       # sigma_1^2, initial amplitude variance of the 1st harmonic (mm^2)
+    sigma_omega_sq: jax.Array  # sigma_w^2, initial heart-rate variance ((rad/s)^2)
+    q_omega: jax.Array         # process noise of omega ((rad/s)^2)
+    q_c: jax.Array             # process noise of the offset c (mm^2)
+    q_r: jax.Array             # process noise of each amplitude r_i (mm^2)
+    q_theta: jax.Array         # process noise of each phase theta_i (rad^2)
+    p_theta: jax.Array         # initial phase variance (rad^2), 0.02 in the paper
+
+
+class EKFState(NamedTuple):
+    x: jax.Array  # (2m+2,)
+    cov: jax.Array  # (2m+2, 2m+2)
+
+
+def wrap_angle(theta: jax.Array) -> jax.Array:
+    return jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+
+
+@dataclass(frozen=True)
+class FourierEKF:
+    """Extended Kalman filter on an m-harmonic time-varying Fourier series."""
+
+    harmonics: int = 8
+    n_init: int = 280
+    rate_hz: float = 28.0
+    name: str = "ekf"
+
+    def default_params(self) -> EKFParams:
+        f = jnp.asarray
+        return EKFParams(sigma_r=f(1.3), sigma1_sq=f(2.0), sigma_omega_sq=f(0.11),
+                         q_omega=f(1e-3), q_c=f(1e-4), q_r=f(1e-4), q_theta=f(1e-4),
+                         p_theta=f(0.02))
+
+    def min_history(self) -> int:
+        return self.n_init
+
+    @property
+    def dim(self) -> int:
+        return 2 * self.harmonics + 2
+
+    def _harm(self, dtype):
+        return jnp.arange(1, self.harmonics + 1, dtype=dtype)
+
+    def init_from_samples(self, params: EKFParams, z: jax.Array) -> EKFState:
+        """x(T|T) and P(T|T) from exactly N samples (the FFT + least-squares start)."""
+        m, dtype = self.harmonics, z.dtype
+        omega, c0, a, b = harmonic_init(z, m, self.rate_hz)
+        x = jnp.concatenate([c0[None], jnp.sqrt(a * a + b * b), omega[None], jnp.arctan2(b, a)])
+        i = self._harm(dtype)
+        p_diag = jnp.concatenate([
+            (params.sigma_r ** 2 / z.shape[0])[None].astype(dtype),
+            (params.sigma1_sq / i ** 2).astype(dtype),
+            jnp.asarray(params.sigma_omega_sq, dtype)[None],
+            jnp.full((m,), params.p_theta, dtype),
+        ])
+        return EKFState(x=x.astype(dtype), cov=jnp.diag(p_diag))
+
+    def init(self, params: EKFParams, history: jax.Array) -> EKFState:
+        state = self.init_from_samples(params, history[:self.n_init])
+        rest = history[self.n_init:]
+        if rest.shape[0] == 0:
+            return state
+
+        def body(s, z):
+            return self.step(params, s, z), None
+
+        state, _ = jax.lax.scan(body, state, rest)
+        return state
+
+    def transition(self, dtype) -> jax.Array:
+        """F(dt): identity with F[theta_i, omega] = i dt."""
+        m, n = self.harmonics, self.dim
+        f_mat = jnp.eye(n, dtype=dtype)
+        rows = m + 2 + jnp.arange(m)
+        return f_mat.at[rows, m + 1].set(self._harm(dtype) / self.rate_hz)
+
+    def process_noise(self, params: EKFParams, dtype) -> jax.Array:
+        m = self.harmonics
+        return jnp.concatenate([
+            jnp.asarray(params.q_c, dtype)[None], jnp.full((m,), params.q_r, dtype),
+            jnp.asarray(params.q_omega, dtype)[None], jnp.full((m,), params.q_theta, dtype)])
+
+    def measurement(self, x: jax.Array):
+        """h(x) from eq. (5) and its Jacobian H."""
+        m = self.harmonics
+        r, theta = x[1:m + 1], x[m + 2:]
+        s, c = jnp.sin(theta), jnp.cos(theta)
+        h = x[0] + jnp.sum(r * s)
+        jac = jnp.concatenate([jnp.ones((1,), x.dtype), s, jnp.zeros((1,), x.dtype), r * c])
+        return h, jac
+
+    def step(self, params: EKFParams, state: EKFState, z: jax.Array) -> EKFState:
+        dtype = state.x.dtype
+        f_mat = self.transition(dtype)
+        x_pred = f_mat @ state.x
+        p_pred = f_mat @ state.cov @ f_mat.T + jnp.diag(self.process_noise(params, dtype))
+        h, jac = self.measurement(x_pred)
+        u = p_pred @ jac
+        s = params.sigma_r ** 2 + jac @ u
+        x = x_pred + u * ((z - h) / s)
+        cov = p_pred - jnp.outer(u, u) / s
+        cov = 0.5 * (cov + cov.T)
+        m = self.harmonics
+        x = x.at[m + 2:].set(wrap_angle(x[m + 2:]))
+        return EKFState(x=x, cov=cov)
+
+    def predict(self, params: EKFParams, state: EKFState, k: int) -> jax.Array:
+        """y(t + k dt) = h(F^k x): every theta_i advances by i * omega * k * dt."""
+        m = self.harmonics
+        x = state.x
+        theta = x[m + 2:] + self._harm(x.dtype) * x[m + 1] * (k / self.rate_hz)
+        return x[0] + jnp.sum(x[1:m + 1] * jnp.sin(theta))

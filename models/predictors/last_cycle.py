@@ -1,0 +1,97 @@
+"""Last-cycle predictor: the previous heart cycle as the prediction of the next (Yuen et al. 4.2).
+
+y_hat[n + k] = z[n + k - j P],  j = ceil(k / P),
+
+with the cycle length P (samples, fractional; linear interpolation between samples).  The
+"more sophisticated version" of Bebek & Cavusoglu (2007) synchronises cycles with the ECG; with
+no ECG here we re-estimate P after every measurement, as the lag minimising the mean squared
+difference between the last ``window`` samples and the same samples one lag earlier (an
+average-magnitude-difference search over whole lags, refined by a parabola through the minimum).
+The lag is searched within [0.6, 1.5] times the cycle length found at initialisation by the FFT
+peak (so it cannot jump to a multiple or a fraction of the period).  No smoothing is attempted,
+so at a fixed rate the error equals the measurement noise sigma_R.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .spectral import dominant_frequency
+
+
+class LastCycleParams(NamedTuple):
+    pass
+
+
+class LastCycleState(NamedTuple):
+    buffer: jax.Array  # (L,) recent measurements, newest last
+    period0: jax.Array  # () cycle length at initialisation (samples)
+    period: jax.Array   # () current cycle length (samples)
+
+
+@dataclass(frozen=True)
+class LastCycle:
+    rate_hz: float = 28.0
+    n_fft: int = 280
+    adaptive: bool = True
+    min_period_s: float = 0.4
+    max_period_s: float = 2.0
+    window_s: float = 1.0
+    name: str = "last_cycle"
+
+    def default_params(self) -> LastCycleParams:
+        return LastCycleParams()
+
+    @property
+    def _lags(self) -> tuple[int, int, int]:
+        lo = max(2, int(math.floor(self.min_period_s * self.rate_hz)))
+        hi = int(math.ceil(self.max_period_s * self.rate_hz))
+        win = max(2, int(round(self.window_s * self.rate_hz)))
+        return lo, hi, win
+
+    def min_history(self) -> int:
+        lo, hi, win = self._lags
+        return max(self.n_fft, hi + win + 2)
+
+    def _estimate_period(self, buffer: jax.Array, period0: jax.Array) -> jax.Array:
+        lo, hi, win = self._lags
+        n = buffer.shape[0]
+        recent = buffer[n - win:]
+        lags = jnp.arange(lo - 1, hi + 2)
+        idx = (n - win) - lags[:, None] + jnp.arange(win)[None, :]
+        diff = buffer[idx] - recent[None, :]
+        cost = jnp.mean(diff * diff, axis=1)
+        lag_f = lags.astype(buffer.dtype)
+        allowed = (lag_f >= 0.6 * period0) & (lag_f <= 1.5 * period0)
+        allowed = allowed.at[0].set(False).at[-1].set(False)
+        j = jnp.argmin(jnp.where(allowed, cost, jnp.inf))
+        c_m, c_0, c_p = cost[j - 1], cost[j], cost[j + 1]
+        curv = c_m - 2.0 * c_0 + c_p
+        delta = jnp.where(curv > 0, 0.5 * (c_m - c_p) / jnp.where(curv > 0, curv, 1.0), 0.0)
+        return lag_f[j] + jnp.clip(delta, -0.5, 0.5)
+
+    def init(self, params: LastCycleParams, history: jax.Array) -> LastCycleState:
+        lo, hi, win = self._lags
+        omega = dominant_frequency(history[-self.n_fft:], self.rate_hz)
+        period0 = (2.0 * jnp.pi * self.rate_hz / omega).astype(history.dtype)
+        buffer = history[-(hi + win + 2):]
+        period = self._estimate_period(buffer, period0) if self.adaptive else period0
+        return LastCycleState(buffer=buffer, period0=period0, period=period)
+
+    def step(self, params: LastCycleParams, state: LastCycleState, z: jax.Array) -> LastCycleState:
+        buffer = jnp.concatenate([state.buffer[1:], jnp.reshape(z, (1,)).astype(state.buffer.dtype)])
+        period = self._estimate_period(buffer, state.period0) if self.adaptive else state.period
+        return LastCycleState(buffer=buffer, period0=state.period0, period=period)
+
+    def predict(self, params: LastCycleParams, state: LastCycleState, k: int) -> jax.Array:
+        p = state.period
+        back = jnp.ceil(k / p) * p - k          # samples before the newest measurement
+        pos = (state.buffer.shape[0] - 1) - back
+        i0 = jnp.floor(pos).astype(jnp.int32)
+        frac = pos - i0
+        i1 = jnp.minimum(i0 + 1, state.buffer.shape[0] - 1)
+        return (1.0 - frac) * state.buffer[i0] + frac * state.buffer[i1]

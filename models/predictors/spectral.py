@@ -1,0 +1,52 @@
+"""Initialisation shared by the Fourier-series predictors (Yuen et al. 2009, Section 4.1.3).
+
+1. The heart rate: the highest peak of the Hamming-windowed FFT power spectrum of the first N
+   measurements inside a human heart-rate band (0.5-2.5 Hz).
+2. Assuming that rate, the harmonic coefficients by least squares on eq. (6),
+   y(t) = c0 + sum_i a_i sin(i w0 t) + b_i cos(i w0 t),
+   with the time axis chosen so that t = 0 at the *last* of the N samples; then
+   r_i = sqrt(a_i^2 + b_i^2) and theta_i = atan2(b_i, a_i) are amplitude and phase at that
+   sample (the paper prints (a^2+b^2)^(-1/2), a typo: a sin x + b cos x = r sin(x + phi)).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def dominant_frequency(z: jax.Array, rate_hz: float, f_lo: float = 0.5, f_hi: float = 2.5) -> jax.Array:
+    """Angular frequency (rad/s) of the largest Hamming-windowed FFT peak in [f_lo, f_hi] Hz.
+
+    The mean is removed first so that the DC term cannot leak into the band.  The result lies on
+    the FFT grid, resolution rate_hz / N.
+    """
+    n = z.shape[0]
+    window = jnp.hamming(n).astype(z.dtype)
+    spec = jnp.abs(jnp.fft.rfft((z - jnp.mean(z)) * window)) ** 2
+    freqs = jnp.fft.rfftfreq(n, 1.0 / rate_hz).astype(z.dtype)
+    in_band = (freqs >= f_lo) & (freqs <= f_hi)
+    idx = jnp.argmax(jnp.where(in_band, spec, -jnp.inf))
+    return 2.0 * jnp.pi * freqs[idx]
+
+
+def fourier_design(omega: jax.Array, n: int, m: int, dt: float, dtype) -> jax.Array:
+    """Matrix A of eq. (6): columns [1, sin(i w t), cos(i w t)], t = (j - n + 1) dt."""
+    t = (jnp.arange(n, dtype=dtype) - (n - 1)) * dt
+    arg = jnp.outer(t, omega * jnp.arange(1, m + 1, dtype=dtype))
+    return jnp.concatenate([jnp.ones((n, 1), dtype), jnp.sin(arg), jnp.cos(arg)], axis=1)
+
+
+def fourier_lstsq(z: jax.Array, omega: jax.Array, m: int, dt: float):
+    """Least-squares (c0, a, b) of eq. (6) for the samples ``z`` at angular frequency ``omega``."""
+    a_mat = fourier_design(omega, z.shape[0], m, dt, z.dtype)
+    # A tiny ridge keeps the normal equations solvable when a harmonic reaches the Nyquist rate.
+    gram = a_mat.T @ a_mat + 1e-6 * z.shape[0] * jnp.eye(a_mat.shape[1], dtype=z.dtype)
+    coef = jnp.linalg.solve(gram, a_mat.T @ z)
+    return coef[0], coef[1:m + 1], coef[m + 1:]
+
+
+def harmonic_init(z: jax.Array, m: int, rate_hz: float):
+    """(w0, c0, a, b) from the FFT peak and the least-squares fit; t = 0 at the last sample."""
+    omega = dominant_frequency(z, rate_hz)
+    c0, a, b = fourier_lstsq(z, omega, m, 1.0 / rate_hz)
+    return omega, c0, a, b
