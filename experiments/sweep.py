@@ -60,7 +60,7 @@ def predictor_setup(pcfg, cond: StudyConfig, dtype):
 
 
 @functools.lru_cache(maxsize=None)
-def _batch_rmse_fn(pred, n_init: int, horizon: int):
+def batch_rmse_fn(pred, n_init: int, horizon: int):
     def f(params, z, y):
         return jax.vmap(lambda zz, yy: rmse(pred, params, zz, yy, n_init, horizon))(z, y)
 
@@ -214,7 +214,7 @@ def run_study(cfg: StudyConfig, out_dir: str | Path = "results", resume: bool = 
                     y, z = source(keys[lo:hi], cond, t)
                     chunk = {}
                     for (pred, params), pc in zip(setups, cfg.predictors):
-                        fn = _batch_rmse_fn(pred, n_init, cond.total_horizon)
+                        fn = batch_rmse_fn(pred, n_init, cond.total_horizon)
                         chunk[pc.name] = np.asarray(fn(params, z, y))
                     atomic_write(path, lambda p: _savez(p, chunk))
                     log(f"[{cfg.name}] condition {ci + 1}/{len(conds)} {cfg.sweep.param}={value:g} "

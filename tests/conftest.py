@@ -1,0 +1,23 @@
+"""Shared test set-up.
+
+XLA_FLAGS must be set before JAX is imported (measured large CPU speed-ups for scans, README).
+Real data lives in ../shared/data beside the checkout; tests that need it use the
+``shared_data`` fixture and are skipped, with the reason, when it is absent.
+"""
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+SHARED_DATA = Path(os.environ.get("MOCOMP_SHARED_DATA",
+                                  Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real data folder {SHARED_DATA} is absent (set MOCOMP_SHARED_DATA to point at it)")
+    return SHARED_DATA
