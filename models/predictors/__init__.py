@@ -6,7 +6,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import fields
 
 from .ar import ARParams, ARPredictor, ARState
 from .base import Predictor, rmse, rollout, scan_steps
@@ -41,9 +41,9 @@ PARAM_RANGES = {
 STATIC_RANGES = {
     "ar": {"order": (1, 200)},
     "fading_ar": {"order": (1, 200)},
-    "ekf": {"harmonics": (1, 30), "n_init": (16, 100000)},
-    "wflc": {"harmonics": (1, 30), "n_init": (16, 100000)},
-    "last_cycle": {"n_fft": (16, 100000)},
+    "ekf": {"harmonics": (1, 30), "n_init": (16, 100000), "nfft": (0, 1 << 20)},
+    "wflc": {"harmonics": (1, 30), "n_init": (16, 100000), "nfft": (0, 1 << 20)},
+    "last_cycle": {"n_fft": (16, 100000), "nfft": (0, 1 << 20)},
 }
 
 
@@ -69,6 +69,6 @@ def with_params(params, **values):
 __all__ = [
     "ARParams", "ARPredictor", "ARState", "EKFParams", "EKFState", "FourierEKF", "LastCycle",
     "LastCycleParams", "LastCycleState", "PARAM_RANGES", "PREDICTORS", "Predictor",
-    "STATIC_RANGES", "WFLC", "WFLCParams", "WFLCState", "make_predictor", "replace", "rmse",
+    "STATIC_RANGES", "WFLC", "WFLCParams", "WFLCState", "make_predictor", "rmse",
     "rollout", "scan_steps", "with_params",
 ]

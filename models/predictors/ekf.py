@@ -56,6 +56,7 @@ class FourierEKF:
     harmonics: int = 8
     n_init: int = 280
     rate_hz: float = 28.0
+    nfft: int = 4096  # zero-padded FFT length of the rate search (0: bare N-point FFT)
     name: str = "ekf"
 
     def default_params(self) -> EKFParams:
@@ -77,7 +78,7 @@ class FourierEKF:
     def init_from_samples(self, params: EKFParams, z: jax.Array) -> EKFState:
         """x(T|T) and P(T|T) from exactly N samples (the FFT + least-squares start)."""
         m, dtype = self.harmonics, z.dtype
-        omega, c0, a, b = harmonic_init(z, m, self.rate_hz)
+        omega, c0, a, b = harmonic_init(z, m, self.rate_hz, self.nfft)
         x = jnp.concatenate([c0[None], jnp.sqrt(a * a + b * b), omega[None], jnp.arctan2(b, a)])
         i = self._harm(dtype)
         p_diag = jnp.concatenate([

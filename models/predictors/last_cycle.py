@@ -37,6 +37,7 @@ class LastCycleState(NamedTuple):
 class LastCycle:
     rate_hz: float = 28.0
     n_fft: int = 280
+    nfft: int = 4096  # zero-padded FFT length (see spectral.dominant_frequency)
     adaptive: bool = True
     min_period_s: float = 0.4
     max_period_s: float = 2.0
@@ -76,7 +77,7 @@ class LastCycle:
 
     def init(self, params: LastCycleParams, history: jax.Array) -> LastCycleState:
         lo, hi, win = self._lags
-        omega = dominant_frequency(history[-self.n_fft:], self.rate_hz)
+        omega = dominant_frequency(history[-self.n_fft:], self.rate_hz, nfft=self.nfft)
         period0 = (2.0 * jnp.pi * self.rate_hz / omega).astype(history.dtype)
         buffer = history[-(hi + win + 2):]
         period = self._estimate_period(buffer, period0) if self.adaptive else period0

@@ -14,16 +14,22 @@ import jax
 import jax.numpy as jnp
 
 
-def dominant_frequency(z: jax.Array, rate_hz: float, f_lo: float = 0.5, f_hi: float = 2.5) -> jax.Array:
+def dominant_frequency(z: jax.Array, rate_hz: float, f_lo: float = 0.5, f_hi: float = 2.5,
+                       nfft: int = 0) -> jax.Array:
     """Angular frequency (rad/s) of the largest Hamming-windowed FFT peak in [f_lo, f_hi] Hz.
 
     The mean is removed first so that the DC term cannot leak into the band.  The result lies on
-    the FFT grid, resolution rate_hz / N.
+    the FFT grid of ``max(nfft, N)`` points (zero padding): resolution rate_hz / max(nfft, N).
+    The bare grid (nfft = 0) of N = 280 samples at 28 Hz is 0.1 Hz; a heart rate between grid
+    points then leaves the least-squares phases up to ~1 rad wrong at the end of the window,
+    from which the EKF does not recover (tests/test_predictors.py shows it), so the predictors
+    zero-pad to 4096 points (0.007 Hz) by default.
     """
     n = z.shape[0]
+    n_fft = max(int(nfft), n)
     window = jnp.hamming(n).astype(z.dtype)
-    spec = jnp.abs(jnp.fft.rfft((z - jnp.mean(z)) * window)) ** 2
-    freqs = jnp.fft.rfftfreq(n, 1.0 / rate_hz).astype(z.dtype)
+    spec = jnp.abs(jnp.fft.rfft((z - jnp.mean(z)) * window, n=n_fft)) ** 2
+    freqs = jnp.fft.rfftfreq(n_fft, 1.0 / rate_hz).astype(z.dtype)
     in_band = (freqs >= f_lo) & (freqs <= f_hi)
     idx = jnp.argmax(jnp.where(in_band, spec, -jnp.inf))
     return 2.0 * jnp.pi * freqs[idx]
@@ -45,8 +51,8 @@ def fourier_lstsq(z: jax.Array, omega: jax.Array, m: int, dt: float):
     return coef[0], coef[1:m + 1], coef[m + 1:]
 
 
-def harmonic_init(z: jax.Array, m: int, rate_hz: float):
+def harmonic_init(z: jax.Array, m: int, rate_hz: float, nfft: int = 0):
     """(w0, c0, a, b) from the FFT peak and the least-squares fit; t = 0 at the last sample."""
-    omega = dominant_frequency(z, rate_hz)
+    omega = dominant_frequency(z, rate_hz, nfft=nfft)
     c0, a, b = fourier_lstsq(z, omega, m, 1.0 / rate_hz)
     return omega, c0, a, b

@@ -43,6 +43,7 @@ class WFLC:
     harmonics: int = 8
     n_init: int = 280
     rate_hz: float = 28.0
+    nfft: int = 4096  # zero-padded FFT length of the rate search (0: bare N-point FFT)
     name: str = "wflc"
 
     def default_params(self) -> WFLCParams:
@@ -57,7 +58,7 @@ class WFLC:
 
     def init(self, params: WFLCParams, history: jax.Array) -> WFLCState:
         z0 = history[:self.n_init]
-        omega, c0, a, b = harmonic_init(z0, self.harmonics, self.rate_hz)
+        omega, c0, a, b = harmonic_init(z0, self.harmonics, self.rate_hz, self.nfft)
         dtype = history.dtype
         state = WFLCState(w=jnp.concatenate([a, b]).astype(dtype), bias=c0.astype(dtype),
                           omega=(omega / self.rate_hz).astype(dtype), phase=jnp.zeros((), dtype))

@@ -1,0 +1,197 @@
+"""Each predictor against a plain NumPy loop of the same equations (tests/reference.py).
+
+Tolerances: in float64 the JAX and NumPy computations differ only by rounding and by
+algebraically equivalent rearrangements (Sherman-Morrison vs a fresh solve, symmetrised
+covariance), so predictions agree to 1e-6 mm (AR, EKF) and 1e-9 mm (WFLC, last cycle) over a
+several-hundred-step rollout of a 20 mm signal.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mocap.sensor import sample_times
+from mocap.template import default_template
+from mocap.traces import cardiac_batch, make_condition
+from models.predictors import make_predictor, rollout, scan_steps
+
+import reference as ref
+
+RATE = 28.0
+
+
+def _trace(seconds=22.0, sigma=1.3, delta_bpm=0.0, seed=0, dtype=jnp.float64):
+    with jax.enable_x64(True):
+        t = sample_times(seconds, RATE, dtype)
+        tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
+        cond = make_condition(sigma_mm=sigma, delta_bpm=delta_bpm, step_time_s=seconds / 2, dtype=dtype)
+        y, z = cardiac_batch(jax.random.split(jax.random.PRNGKey(seed), 1), t, tpl, cond, seconds, 80.0)
+        return np.asarray(y[0]), np.asarray(z[0])
+
+
+def _jax_rollout(name, z, n_init, h, **params):
+    with jax.enable_x64(True):
+        pred = make_predictor(name, RATE)
+        p = pred.default_params()._replace(**{k: jnp.asarray(v) for k, v in params.items()})
+        p = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), p)
+        return np.asarray(jax.jit(lambda zz: rollout(pred, p, zz, n_init, h))(jnp.asarray(z)))
+
+
+@pytest.mark.parametrize("name,f", [("ar", 1.0), ("fading_ar", 0.985)])
+@pytest.mark.parametrize("h", [1, 3])
+def test_ar_matches_numpy_least_squares(name, f, h):
+    _, z = _trace(14.0)
+    n_init = 280
+    got = _jax_rollout(name, z, n_init, h)
+    want = ref.ar_reference(z, n_init, h, order=30, f=f)
+    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("h", [1, 3])
+def test_ekf_matches_numpy_loop(h):
+    _, z = _trace(22.0, delta_bpm=6.0)
+    n_init = 420
+    params = dict(sigma_r=1.3, sigma1_sq=2.0, sigma_omega_sq=0.11, q_omega=1e-3)
+    got = _jax_rollout("ekf", z, n_init, h, **params)
+    want, _ = ref.ekf_reference(z, n_init, h, m=8, n0=280, rate=RATE, sigma_r=1.3, sigma1_sq=2.0,
+                                sigma_w_sq=0.11, q_omega=1e-3)
+    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("h", [1, 3])
+def test_wflc_matches_numpy_loop(h):
+    _, z = _trace(22.0, delta_bpm=-4.0)
+    n_init = 420
+    got = _jax_rollout("wflc", z, n_init, h)
+    want = ref.wflc_reference(z, n_init, h, m=8, n0=280, rate=RATE, mu0=7e-6, mu1=0.03, mu_b=0.03)
+    np.testing.assert_allclose(got, want, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("h", [1, 5, 40])
+def test_last_cycle_matches_numpy_loop(h):
+    _, z = _trace(22.0, delta_bpm=5.0)
+    n_init = 420
+    got = _jax_rollout("last_cycle", z, n_init, h)
+    want = ref.last_cycle_reference(z, n_init, h, RATE)
+    np.testing.assert_allclose(got, want, atol=1e-9, rtol=0)
+
+
+def test_ar_recovers_known_ar_process():
+    """AR(4) driven by white noise: the estimated coefficients converge to the true ones.
+
+    With N = 20000 samples the standard error of each coefficient is about 1/sqrt(N) ~ 0.007,
+    so 0.04 is more than five standard errors.
+    """
+    true = np.array([0.5, -0.3, 0.2, 0.1])  # a_1..a_4 (stable: all roots inside the unit circle)
+    assert np.all(np.abs(np.roots(np.r_[1, -true])) < 1)
+    rng = np.random.default_rng(3)
+    y = np.zeros(20000)
+    e = rng.normal(size=y.size)
+    for k in range(4, y.size):
+        y[k] = true @ y[k - 4:k][::-1] + e[k]
+    with jax.enable_x64(True):
+        pred = make_predictor("ar", RATE, order=4)
+        p = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), pred.default_params())
+        state = pred.init(p, jnp.asarray(y[:500]))
+        state = jax.jit(lambda s, zz: scan_steps(pred, p, s, zz))(state, jnp.asarray(y[500:]))
+        est = np.asarray(state.coef)[::-1]  # stored oldest-first: coef[n - i] = a_i
+    np.testing.assert_allclose(est, true, atol=0.04)
+
+
+def _ekf_run(z, sigma_r=0.05, nfft=4096, **kw):
+    with jax.enable_x64(True):
+        pred = make_predictor("ekf", RATE, nfft=nfft)
+        p = pred.default_params()._replace(sigma_r=jnp.asarray(sigma_r),
+                                           **{k: jnp.asarray(v) for k, v in kw.items()})
+        p = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), p)
+        state = pred.init(p, jnp.asarray(z[:280]))
+
+        def body(s, zk):
+            return pred.step(p, s, zk), (pred.predict(p, s, 1), s.x[pred.harmonics + 1])
+
+        _, (preds, omegas) = jax.jit(lambda s, zz: jax.lax.scan(body, s, zz))(state, jnp.asarray(z[280:]))
+        return np.asarray(preds), np.asarray(omegas)
+
+
+def test_ekf_locks_on_noiseless_multiharmonic_signal():
+    """Three harmonics at 1.13 Hz (off the 0.1 Hz FFT grid): the EKF converges to the rate and
+    predicts one step ahead to within 0.02 mm RMS over the last 10 s of a 40 s run."""
+    t = np.arange(int(40 * RATE)) / RATE
+    w = 2 * np.pi * 1.13
+    y = 2.0 + 8 * np.sin(w * t + 0.3) + 3 * np.sin(2 * w * t - 1.0) + 1.5 * np.sin(4 * w * t + 2.0)
+    preds, omegas = _ekf_run(y)
+    err = preds - y[280:]
+    tail = slice(-int(10 * RATE), None)
+    assert np.sqrt(np.mean(err[tail] ** 2)) < 0.02
+    assert abs(omegas[-1] - w) < 2e-3
+
+
+def test_ekf_bare_fft_grid_loses_lock_off_grid():
+    """Why the rate search zero-pads: with the bare 280-point grid (0.1 Hz) the same 1.13 Hz
+    signal starts 0.03 Hz off, the least-squares phases are wrong by ~1 rad at the end of the
+    window and the filter does not lock (error stays above 1 mm)."""
+    t = np.arange(int(40 * RATE)) / RATE
+    w = 2 * np.pi * 1.13
+    y = 2.0 + 8 * np.sin(w * t + 0.3) + 3 * np.sin(2 * w * t - 1.0) + 1.5 * np.sin(4 * w * t + 2.0)
+    preds, _ = _ekf_run(y, nfft=0)
+    assert np.sqrt(np.mean((preds - y[280:])[-int(10 * RATE):] ** 2)) > 1.0
+
+
+def test_ekf_tracks_a_slow_frequency_ramp():
+    """Heart rate ramping linearly from 60 to 75 bpm over 40 s (omega changes by 1.57 rad/s): over
+    the last 20 s the EKF's omega stays within 10 % of that change of the true instantaneous
+    rate, and within 0.05 rad/s (0.5 bpm) on average; a frozen omega would be 0.8 rad/s off."""
+    t = np.arange(int(40 * RATE)) / RATE
+    f_inst = 1.0 + 0.25 * t / 40.0
+    phase = 2 * np.pi * np.cumsum(f_inst) / RATE
+    y = 8 * np.sin(phase) + 3 * np.sin(2 * phase - 1.0) + 1.5 * np.sin(4 * phase + 2.0)
+    z = y + np.random.default_rng(0).normal(0, 0.3, y.size)
+    _, omegas = _ekf_run(z, sigma_r=0.3, q_omega=1e-3)
+    true_w = 2 * np.pi * f_inst[280:]
+    tail = slice(-int(20 * RATE), None)
+    dev = np.abs(omegas[tail] - true_w[tail])
+    assert dev.max() < 0.1 * (2 * np.pi * 0.25)
+    assert dev.mean() < 0.05
+
+
+def test_ekf_float32_stays_sound_over_10k_traces():
+    """10^4 float32 traces at the highest noise of Fig. 9A: covariance symmetric and positive
+    definite (smallest eigenvalue > 0) and no NaN after the 40 s run."""
+    n = 10_000
+    t = sample_times(40.0, RATE)
+    cond = make_condition(sigma_mm=3.0, delta_bpm=8.0)
+    _, z = cardiac_batch(jax.random.split(jax.random.PRNGKey(1), n), t, default_template(), cond, 40.0, 80.0)
+    pred = make_predictor("ekf", RATE)
+    p = pred.default_params()._replace(sigma_r=jnp.asarray(3.0))
+
+    def final(zz):
+        return scan_steps(pred, p, pred.init(p, zz[:280]), zz[280:])
+
+    state = jax.jit(jax.vmap(final))(z)
+    cov = np.asarray(state.cov, np.float64)
+    assert np.isfinite(np.asarray(state.x)).all() and np.isfinite(cov).all()
+    assert np.max(np.abs(cov - cov.transpose(0, 2, 1))) == 0.0
+    assert np.linalg.eigvalsh(cov).min() > 0
+
+
+def test_predictors_are_differentiable():
+    """jax.grad of the RMSE w.r.t. each predictor's continuous parameters is finite and matches a
+    central finite difference (float64, relative tolerance 1e-4)."""
+    _, z = _trace(14.0)
+    y, _ = _trace(14.0)
+    with jax.enable_x64(True):
+        for name, key in [("fading_ar", "fading"), ("ekf", "q_omega"), ("wflc", "mu1")]:
+            pred = make_predictor(name, RATE)
+            p0 = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), pred.default_params())
+
+            def loss(v):
+                p = p0._replace(**{key: v})
+                preds = rollout(pred, p, jnp.asarray(z), 300, 1)
+                return jnp.sqrt(jnp.mean((preds - jnp.asarray(y[300:])) ** 2))
+
+            v0 = getattr(p0, key)
+            g = float(jax.grad(loss)(v0))
+            eps = 1e-4 * float(v0)
+            fd = (float(loss(v0 + eps)) - float(loss(v0 - eps))) / (2 * eps)
+            assert np.isfinite(g)
+            assert g == pytest.approx(fd, rel=1e-4, abs=1e-9), name
