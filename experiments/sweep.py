@@ -200,7 +200,7 @@ def run_study(cfg: StudyConfig, out_dir: str | Path = "results", resume: bool = 
             fs = cond.sensor.rate_hz
             t = sample_times(cond.eval.init_s + cond.eval.eval_s, fs, dtype)
             n_init = int(math.floor(cond.eval.init_s * fs + 1e-9))
-            setups = [predictor_setup(p, cond, dtype) for p in cfg.predictors]
+            setups = [predictor_setup(p, cond, dtype) for p in cond.predictors]
             per_pred = {p.name: [] for p in cfg.predictors}
             for k in range(n_chunks):
                 lo, hi = k * ev.chunk, min(ev.trials, (k + 1) * ev.chunk)

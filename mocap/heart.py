@@ -71,5 +71,6 @@ def rr_gaussian(key: jax.Array, n_beats: int, bpm, sigma_bpm,
     The variable-rate condition of Yuen et al. Section 5.4 (sigma_HR).  The drawn rate is clipped
     to [min_bpm, max_bpm] so that an extreme draw cannot produce a non-physical interval.
     """
-    hr = bpm + sigma_bpm * jax.random.normal(key, (n_beats,), dtype)
+    # drawn in float32 whatever ``dtype``, so float32 and float64 runs see the same rates
+    hr = bpm + sigma_bpm * jax.random.normal(key, (n_beats,), jnp.float32).astype(dtype)
     return 60.0 / jnp.clip(hr, min_bpm, max_bpm)

@@ -20,8 +20,12 @@ def sample_times(duration_s: float, rate_hz: float, dtype=jnp.float32) -> jax.Ar
 
 
 def add_noise(key: jax.Array, y: jax.Array, sigma_mm: jax.Array | float) -> jax.Array:
-    """Measurements z_k = y_k + v_k with v_k ~ N(0, sigma_mm^2) i.i.d."""
-    return y + sigma_mm * jax.random.normal(key, y.shape, y.dtype)
+    """Measurements z_k = y_k + v_k with v_k ~ N(0, sigma_mm^2) i.i.d.
+
+    The normals are always drawn in float32 and then cast, so a float64 run sees the same noise
+    as a float32 run of the same key (JAX draws different numbers for different dtypes).
+    """
+    return y + sigma_mm * jax.random.normal(key, y.shape, jnp.float32).astype(y.dtype)
 
 
 def delay_samples(delay_ms: float, rate_hz: float) -> int:

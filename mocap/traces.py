@@ -47,7 +47,8 @@ def beat_phase(key: jax.Array, t: jax.Array, cond: HeartCondition, n_beats: int,
     force at each beat's nominal start, and the phase is warped through the beat times.
     """
     k_phase, k_rr = jax.random.split(key)
-    u = jax.random.uniform(k_phase, (), t.dtype) if random_phase else jnp.zeros((), t.dtype)
+    u = (jax.random.uniform(k_phase, (), jnp.float32).astype(t.dtype) if random_phase
+         else jnp.zeros((), t.dtype))
     smooth = phase_step(t, cond.bpm, cond.delta_bpm, cond.step_time_s, phase0=TWO_PI * u)
     # Variable rate: per-beat draws around the nominal rate at the beat's nominal start time.
     nominal_t = jnp.arange(n_beats, dtype=t.dtype) * 60.0 / cond.bpm
@@ -88,7 +89,7 @@ def recorded_batch(keys: jax.Array, t: jax.Array, t_src: jax.Array, y_src: jax.A
 
     def one(key):
         k_off, k_noise = jax.random.split(key)
-        off = jax.random.uniform(k_off, (), t.dtype) * room if random_offset else 0.0
+        off = jax.random.uniform(k_off, (), jnp.float32).astype(t.dtype) * room if random_offset else 0.0
         y = jnp.interp(t + t_src[0] + off, t_src, y_src)
         return y, add_noise(k_noise, y, sigma_mm)
 

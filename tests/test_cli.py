@@ -1,0 +1,134 @@
+"""The command line: bad input is refused with exit code 2 and nothing written; predict is causal."""
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from experiments.cli import main
+from experiments.config import ConfigError, load_config, parse_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+GOOD = """
+name = "tiny"
+seed = 1
+[eval]
+init_s = 12.0
+eval_s = 2.0
+trials = 4
+[sweep]
+param = "sensor.sigma_mm"
+values = [1.0]
+[predictors.ar]
+order = 10
+"""
+
+
+@pytest.mark.parametrize("text,needle", [
+    ('[sensor]\nsigma_mm = -1.0', "sensor.sigma_mm = -1.0 is out of range; allowed [0.0, 50.0]"),
+    ('[sensor]\nsigmaR = 1.0', "sensor: unknown key(s) ['sigmaR']"),
+    ('[eval]\ntrials = 1.5', "eval.trials = 1.5 must be an integer"),
+    ('[predictors.fading_ar]\nfading = 1.2', "predictors.fading_ar.fading = 1.2 is out of range; allowed (0.0, 1.0]"),
+    ('[predictors.kalman]', "unknown predictor 'kalman'"),
+    ('[sweep]\nparam = "sensor.sigma_mm"\nvalues = []', "sweep.values is empty"),
+    ('[sweep]\nparam = "sensor.colour"\nvalues = [1.0]', "sensor has no numeric key 'colour'"),
+    ('[eval]\ninit_s = 5.0', "eval.init_s = 5.0: ekf needs 280 samples"),
+    ('[motion]\nbpm = 150.0', "predictors.ekf.harmonics = 8"),
+    ('frobnicate = 3', "unknown top-level key(s) ['frobnicate']"),
+    ('dtype = "float16"', "dtype = 'float16' is not allowed"),
+])
+def test_bad_config_is_refused_with_key_value_and_range(text, needle):
+    with pytest.raises(ConfigError) as e:
+        parse_config(__import__("tomllib").loads(text))
+    assert needle in str(e.value)
+
+
+def test_cli_bad_config_exits_2_and_writes_nothing(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(GOOD.replace("values = [1.0]", "values = [1.0, -2.0]"))
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "sensor.sigma_mm = -2.0 is out of range; allowed [0.0, 50.0]" in err
+    assert not out.exists()
+
+
+def test_cli_run_and_plot(tmp_path):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(GOOD)
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out)]) == 0
+    for suffix in (".csv", ".png", ".json", "_trials.npz"):
+        assert (out / f"tiny{suffix}").exists()
+    (out / "tiny.png").unlink()
+    assert main(["plot", str(out / "tiny.csv")]) == 0
+    assert (out / "tiny.png").stat().st_size > 1000
+
+
+def test_shipped_configs_are_valid():
+    for path in sorted((ROOT / "configs").glob("fig9*.toml")):
+        cfg = load_config(path)
+        assert cfg.eval.trials >= 100 and len(cfg.predictors) == 5
+
+
+def _write_trace(path, n=1200, rate=28.0, seed=0):
+    t = np.arange(n) / rate
+    y = 8 * np.sin(2 * np.pi * t) + 3 * np.sin(4 * np.pi * t - 1)
+    z = y + np.random.default_rng(seed).normal(0, 0.5, n)
+    pd.DataFrame({"t": t, "z": z}).to_csv(path, index=False)
+    return t, z
+
+
+@pytest.mark.parametrize("name", ["ar", "ekf", "last_cycle"])
+def test_predict_is_causal_and_aligned(tmp_path, name):
+    """Row s holds the prediction of t_s from measurements up to t_(s-K): changing z after row
+    s - K leaves it unchanged; rows of the initialisation stay empty."""
+    k = 3
+    trace = tmp_path / "trace.csv"
+    t, z = _write_trace(trace)
+    args = ["predict", str(trace), "--predictor", name, "--horizon", str(k), "--init-s", "30",
+            "--out", str(tmp_path / "p.csv"), "--set", "sigma_r=0.5"] if name == "ekf" else \
+           ["predict", str(trace), "--predictor", name, "--horizon", str(k), "--init-s", "30",
+            "--out", str(tmp_path / "p.csv")]
+    assert main(args) == 0
+    a = pd.read_csv(tmp_path / "p.csv")
+    n_init = int(math.floor(30 * 28.0 + 1e-9))
+    assert a["prediction"].iloc[:n_init].isna().all()
+    assert a["prediction"].iloc[n_init:].notna().all()
+    assert list(a.columns) == ["t", "z", "prediction"]
+    s = n_init + 100
+    z2 = z.copy()
+    z2[s - k + 1:] += 50.0  # future of the prediction made at s - k
+    pd.DataFrame({"t": t, "z": z2}).to_csv(trace, index=False)
+    assert main(args) == 0
+    b = pd.read_csv(tmp_path / "p.csv")
+    np.testing.assert_allclose(b["prediction"].iloc[:s + 1], a["prediction"].iloc[:s + 1], rtol=1e-6)
+    assert abs(b["prediction"].iloc[s + 1] - a["prediction"].iloc[s + 1]) > 1e-3
+
+
+@pytest.mark.parametrize("content,needle", [
+    ("t,z\n0,1\n0.1,x\n", "line 3: column 'z' = 'x' is not a number"),
+    ("t,z\n0,1\n0,2\n", "line 3: time 0.0 does not increase"),
+    ("t,q\n0,1\n", "missing column(s) ['z']"),
+    ("t,z\n0,1\n0.1,nan\n", "line 3: column 'z' = 'nan' is not finite"),
+    ("t,z\n0,1\n0.1\n", "line 3: 1 fields, the header has 2"),
+])
+def test_predict_bad_trace_exits_2(tmp_path, capsys, content, needle):
+    trace = tmp_path / "bad.csv"
+    trace.write_text(content)
+    out = tmp_path / "p.csv"
+    assert main(["predict", str(trace), "--predictor", "ar", "--out", str(out)]) == 2
+    assert needle in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_predict_init_too_short_exits_2(tmp_path, capsys):
+    trace = tmp_path / "trace.csv"
+    _write_trace(trace, n=400)
+    out = tmp_path / "p.csv"
+    assert main(["predict", str(trace), "--predictor", "ekf", "--init-s", "5", "--set", "sigma_r=1",
+                 "--out", str(out)]) == 2
+    assert "--init-s = 5.0" in capsys.readouterr().err
+    assert not out.exists()

@@ -1,0 +1,111 @@
+"""Sweep engine: reproducibility, chunk independence, resume, float32 vs float64."""
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from experiments.config import ConfigError, parse_config
+from experiments.sweep import run_study
+
+SMALL = {
+    "name": "small", "seed": 3,
+    "motion": {"bpm": 60.0},
+    "eval": {"init_s": 12.0, "eval_s": 3.0, "trials": 6, "chunk": 6},
+    "sweep": {"param": "sensor.sigma_mm", "values": [0.5, 2.0]},
+    "predictors": {"ekf": {}, "ar": {"order": 10}, "last_cycle": {}, "wflc": {}, "fading_ar": {"order": 10}},
+}
+
+
+def _cfg(**over):
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in SMALL.items()}
+    for k, v in over.items():
+        if isinstance(v, dict):
+            raw[k] = {**raw.get(k, {}), **v}
+        else:
+            raw[k] = v
+    return parse_config(raw)
+
+
+def _quiet(msg):
+    pass
+
+
+def test_same_config_same_csv_bytes(tmp_path):
+    cfg = _cfg()
+    run_study(cfg, tmp_path / "a", log=_quiet)
+    run_study(cfg, tmp_path / "b", log=_quiet)
+    assert (tmp_path / "a" / "small.csv").read_bytes() == (tmp_path / "b" / "small.csv").read_bytes()
+    table = pd.read_csv(tmp_path / "a" / "small.csv")
+    assert len(table) == 2 * 5
+    assert (table["n"] == 6).all() and (table["n_diverged"] == 0).all()
+    assert not (tmp_path / "a" / "_work" / "small").exists()
+
+
+def test_chunking_does_not_change_results(tmp_path):
+    run_study(_cfg(), tmp_path / "a", log=_quiet)
+    run_study(_cfg(eval={"chunk": 4}), tmp_path / "b", log=_quiet)
+    assert (tmp_path / "a" / "small.csv").read_bytes() == (tmp_path / "b" / "small.csv").read_bytes()
+
+
+def test_different_seed_different_numbers(tmp_path):
+    a = run_study(_cfg(), tmp_path / "a", log=_quiet)
+    b = run_study(_cfg(seed=4), tmp_path / "b", log=_quiet)
+    assert not np.allclose(a["rmse_mean_mm"], b["rmse_mean_mm"])
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def test_resume_after_interruption_is_identical(tmp_path):
+    cfg = _cfg(eval={"chunk": 2})
+    run_study(cfg, tmp_path / "ref", log=_quiet)
+    calls = []
+
+    def die_after_three(msg):
+        calls.append(msg)
+        if len(calls) == 3:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        run_study(cfg, tmp_path / "run", log=die_after_three)
+    assert not (tmp_path / "run" / "small.csv").exists()
+    assert len(list((tmp_path / "run" / "_work" / "small").glob("c*.npz"))) == 3
+    logs = []
+    run_study(cfg, tmp_path / "run", resume=True, log=logs.append)
+    assert sum("reused" in m for m in logs) == 3
+    assert (tmp_path / "ref" / "small.csv").read_bytes() == (tmp_path / "run" / "small.csv").read_bytes()
+
+
+def test_resume_refuses_a_changed_config(tmp_path):
+    cfg = _cfg(eval={"chunk": 2})
+
+    def die(msg):
+        raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        run_study(cfg, tmp_path, log=die)
+    changed = dataclasses.replace(cfg, seed=99)
+    with pytest.raises(ConfigError, match="cannot resume"):
+        run_study(changed, tmp_path, resume=True, log=_quiet)
+
+
+def test_float32_and_float64_agree(tmp_path):
+    """Mean RMSEs of float32 and float64 runs agree within 1e-3 mm (0.1 % of the ~1 mm errors);
+    the per-trial RMSEs within 5e-3 mm."""
+    a = run_study(_cfg(), tmp_path / "a", log=_quiet)
+    b = run_study(_cfg(dtype="float64"), tmp_path / "b", log=_quiet)
+    np.testing.assert_allclose(a["rmse_mean_mm"], b["rmse_mean_mm"], atol=1e-3, rtol=0)
+    ta, tb = np.load(tmp_path / "a" / "small_trials.npz"), np.load(tmp_path / "b" / "small_trials.npz")
+    for k in ta.files:
+        np.testing.assert_allclose(ta[k], tb[k], atol=5e-3, rtol=0)
+
+
+def test_sweep_over_a_predictor_parameter(tmp_path):
+    raw = dict(SMALL, predictors={"fading_ar": {"order": 10}},
+               sweep={"param": "predictors.fading_ar.fading", "values": [0.9, 1.0]})
+    cfg = parse_config(raw)
+    table = run_study(cfg, tmp_path, log=_quiet)
+    assert list(table["value"]) == [0.9, 1.0]
+    assert table["rmse_mean_mm"].iloc[0] != table["rmse_mean_mm"].iloc[1]
