@@ -15,11 +15,11 @@ from pathlib import Path  # noqa: E402
 
 
 def _cmd_run(args) -> int:
-    from .config import load_config
+    from .config import apply_overrides, load_config
     from .plots import plot_sweep
     from .sweep import run_study
 
-    cfg = load_config(args.config)
+    cfg = apply_overrides(load_config(args.config), args.set)
     table = run_study(cfg, out_dir=args.out, resume=args.resume)
     png = plot_sweep(table, Path(args.out) / f"{cfg.name}.png", title=cfg.title)
     cols = ["predictor", "value", "rmse_mean_mm", "rmse_std_mm", "n", "n_diverged"]
@@ -55,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("config")
     r.add_argument("--out", default="results", help="output folder (default: results)")
     r.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a numeric config key, e.g. --set eval.trials=10000")
     r.set_defaults(func=_cmd_run)
     p = sub.add_parser("plot", help="plot a sweep result CSV (Fig. 9 style)")
     p.add_argument("result")

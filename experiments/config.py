@@ -252,6 +252,8 @@ def set_path(cfg: StudyConfig, path: str, value) -> StudyConfig:
         names = [p.name for p in cfg.predictors]
         if pname not in names:
             raise ConfigError(f"sweep.param = {path!r}: predictor {pname!r} is not in this study ({names})")
+        if key in STATIC_RANGES.get(pname, {}) and isinstance(value, float) and value.is_integer():
+            value = int(value)
         out = []
         for p in cfg.predictors:
             if p.name == pname:
@@ -276,6 +278,21 @@ def set_path(cfg: StudyConfig, path: str, value) -> StudyConfig:
         value = int(value)
     check_value(path, value, dict(fmap[key].metadata))
     return dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **{key: value})})
+
+
+def apply_overrides(cfg: StudyConfig, items: list[str]) -> StudyConfig:
+    """``key.path=value`` overrides from the command line, validated like the file itself."""
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: use section.key=value")
+        path, text = (s.strip() for s in item.split("=", 1))
+        try:
+            value = float(text)
+        except ValueError:
+            raise ConfigError(f"--set {path}={text!r}: not a number") from None
+        cfg = set_path(cfg, path, value)
+    validate_study(cfg)
+    return cfg
 
 
 def conditions(cfg: StudyConfig) -> list[StudyConfig]:

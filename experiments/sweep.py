@@ -173,6 +173,32 @@ def run_study(cfg: StudyConfig, out_dir: str | Path = "results", resume: bool = 
     """
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out_dir = Path(out_dir)
+    with _exclusive(out_dir / "_work" / f"{cfg.name}.lock", cfg.name):
+        return _run_study_locked(cfg, out_dir, resume, log)
+
+
+@contextlib.contextmanager
+def _exclusive(lock_path: Path, name: str):
+    """Refuse a second concurrent run of the same study into the same folder.
+
+    ``flock`` is released by the kernel when the process dies, so a killed run leaves no stale lock.
+    """
+    import fcntl
+
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with lock_path.open("a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ConfigError(f"another run of study {name!r} is writing into {lock_path.parent.parent}; "
+                              "wait for it or use --out to write elsewhere") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log) -> pd.DataFrame:
     work = out_dir / "_work" / cfg.name
     digest = cfg.digest()
     manifest = work / "manifest.json"

@@ -109,3 +109,15 @@ def test_sweep_over_a_predictor_parameter(tmp_path):
     table = run_study(cfg, tmp_path, log=_quiet)
     assert list(table["value"]) == [0.9, 1.0]
     assert table["rmse_mean_mm"].iloc[0] != table["rmse_mean_mm"].iloc[1]
+
+
+def test_concurrent_run_of_the_same_study_is_refused(tmp_path):
+    import fcntl
+
+    lock = tmp_path / "_work" / "small.lock"
+    lock.parent.mkdir(parents=True)
+    with lock.open("a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        with pytest.raises(ConfigError, match="another run of study 'small'"):
+            run_study(_cfg(), tmp_path, log=_quiet)
+    run_study(_cfg(), tmp_path, log=_quiet)  # released: runs
