@@ -15,16 +15,28 @@ from pathlib import Path  # noqa: E402
 
 
 def _cmd_run(args) -> int:
-    from .config import apply_overrides, load_config
-    from .plots import plot_sweep
-    from .sweep import run_study
+    from .studies import run_config
 
-    cfg = apply_overrides(load_config(args.config), args.set)
-    table = run_study(cfg, out_dir=args.out, resume=args.resume)
-    png = plot_sweep(table, Path(args.out) / f"{cfg.name}.png", title=cfg.title)
-    cols = ["predictor", "value", "rmse_mean_mm", "rmse_std_mm", "n", "n_diverged"]
-    print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
-    print(f"wrote {Path(args.out) / (cfg.name + '.csv')} and {png}")
+    kind, table = run_config(args.config, args.out, resume=args.resume, overrides=args.set)
+    if kind == "sweep":
+        table = table[["predictor", "value", "rmse_mean_mm", "rmse_std_mm", "n", "n_diverged"]]
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(f"wrote results under {args.out}/")
+    return 0
+
+
+def _cmd_validate_rr(args) -> int:
+    from .fig11 import validate_rr
+
+    validate_rr(args.folder, out_dir=args.out, fmt=args.format, name=args.name)
+    return 0
+
+
+def _cmd_mci(args) -> int:
+    from .mci_characterize import characterize
+
+    table = characterize(out_dir=args.out, seed=args.seed)
+    print(table.to_string(index=False))
     return 0
 
 
@@ -51,13 +63,24 @@ def build_parser() -> argparse.ArgumentParser:
         "Monte Carlo studies of motion-compensation predictors (Yuen et al. 2009; "
         "Schweikard et al. 2000)."))
     sub = ap.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run the sweep of a TOML config; writes results/<name>.csv/.png")
+    r = sub.add_parser("run", help="run the study of a TOML config (sweep, fig11, servo or resp); "
+                                   "writes results/<name>.*")
     r.add_argument("config")
     r.add_argument("--out", default="results", help="output folder (default: results)")
     r.add_argument("--resume", action="store_true", help="continue an interrupted run")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a numeric config key, e.g. --set eval.trials=10000")
     r.set_defaults(func=_cmd_run)
+    v = sub.add_parser("validate-rr", help="HRV statistics of RR records beside the synthetic generator")
+    v.add_argument("folder", help="folder (or file) of RR/NN interval records")
+    v.add_argument("--format", default="auto", choices=["auto", "text", "nsrdb_nn", "nsr2db_rr", "wfdb"])
+    v.add_argument("--out", default="results")
+    v.add_argument("--name", default="rr_validation", help="output file stem")
+    v.set_defaults(func=_cmd_validate_rr)
+    c = sub.add_parser("mci-characterize", help="fit the MCI's PID and measure its closed loop in MJX")
+    c.add_argument("--out", default="results")
+    c.add_argument("--seed", type=int, default=0)
+    c.set_defaults(func=_cmd_mci)
     p = sub.add_parser("plot", help="plot a sweep result CSV (Fig. 9 style)")
     p.add_argument("result")
     p.add_argument("--out", default=None, help="PNG path (default: beside the CSV)")

@@ -104,7 +104,7 @@ def split_windows(rr_s: np.ndarray, run_start: np.ndarray | None = None, window_
         k0 = 0
         while k0 < run.size:
             t0 = t_end[k0 - 1] if k0 else 0.0
-            k1 = int(np.searchsorted(t_end, t0 + window_s, side="right"))
+            k1 = int(np.searchsorted(t_end, t0 + window_s + 1e-9, side="right"))
             if t_end[k1 - 1] - t0 >= min_fraction * window_s and k1 - k0 >= 3:
                 out.append(run[k0:k1])
             k0 = k1

@@ -14,12 +14,14 @@ are normalised so that the process variance is exactly sigma_vlf^2 + sigma_lf^2 
 (Parseval; the random phases leave it unchanged), which is ECGSYN's std scaling.
 
 A *subject* is one parameter set (``SubjectParams``); ``draw_subject`` draws it from a
-``Population`` of log-normal mean RR, HF std, LF/HF power ratio and VLF std, with LF and HF
-centre frequencies jittered per subject.  ``DEFAULT_POPULATION`` is *calibrated*, not typed in:
-``experiments/calibrate_rr.py`` fits its eight log-normal parameters so that the quartiles of the
+``Population`` of log-normal mean RR, HF std, LF/HF power ratio and VLF/HF std ratio (each truncated at
++-2 log-s.d., so that no subject is non-physiological), with LF and HF centre frequencies
+jittered per subject.  ``DEFAULT_POPULATION`` is *calibrated*, not typed in:
+``experiments/calibrate_rr.py`` fits seven of its eight log-normal parameters (the VLF/HF ratio's
+log-std, not identified by quartiles, is held at 0.3) so that the quartiles of the
 5-minute window statistics (``mocap.hrv``: mean NN, SDNN, RMSSD, LF/HF) of 256 synthetic subjects
 match those of the 25 real nsrdb segments (results/rr_calibration.json records the fit).
-``ECGSYN_SUBJECT`` holds ECGSYN's own defaults (LF 0.1 Hz, HF 0.25 Hz, widths 0.01 Hz,
+``ecgsyn_subject()`` gives ECGSYN's own defaults (LF 0.1 Hz, HF 0.25 Hz, widths 0.01 Hz,
 LF/HF 0.5, 60 +- 1 bpm), which are about three times too smooth for real records.
 
 Everything is pure JAX: key in, intervals out, vmappable over keys and subjects.  Intervals are
@@ -36,6 +38,7 @@ import jax.numpy as jnp
 RR_MIN_S = 0.3
 RR_MAX_S = 2.0
 GRID_HZ = 2.0          # sampling rate of the continuous RR(t) process (Nyquist 1 Hz > HF band)
+TRUNCATE = 2.0        # population draws are truncated at +-2 log-s.d. (no non-physiological subject)
 MIN_GRID = 2048        # >= 1024 s of process: frequency resolution <= 1 mHz, finer than any peak
 
 
@@ -63,8 +66,8 @@ class Population(NamedTuple):
     sd_hf_lsd: float
     lf_hf_med: float       # sigma_lf^2 / sigma_hf^2 (process power ratio, not the Welch estimate)
     lf_hf_lsd: float
-    sd_vlf_med_s: float
-    sd_vlf_lsd: float
+    vlf_hf_med: float      # sigma_vlf / sigma_hf (couples SDNN to RMSSD, as in the real records)
+    vlf_hf_lsd: float
     f_lf_hz: float = 0.1   # ECGSYN's LF centre; jittered per subject by f_lf_sd
     f_lf_sd: float = 0.01
     f_hf_lo: float = 0.2   # HF centre ~ U(lo, hi): breathing at 12-18 /min
@@ -78,7 +81,7 @@ class Population(NamedTuple):
         """The eight calibrated numbers as log-medians and log-stds (the calibration's unknowns)."""
         return jnp.asarray([math.log(self.mean_rr_med_s), self.mean_rr_lsd, math.log(self.sd_hf_med_s),
                             self.sd_hf_lsd, math.log(self.lf_hf_med), self.lf_hf_lsd,
-                            math.log(self.sd_vlf_med_s), self.sd_vlf_lsd])
+                            math.log(self.vlf_hf_med), self.vlf_hf_lsd])
 
 
 def population_from_log(theta, base: "Population | None" = None) -> Population:
@@ -88,25 +91,27 @@ def population_from_log(theta, base: "Population | None" = None) -> Population:
     return base._replace(mean_rr_med_s=math.exp(t[0]), mean_rr_lsd=abs(t[1]),
                          sd_hf_med_s=math.exp(t[2]), sd_hf_lsd=abs(t[3]),
                          lf_hf_med=math.exp(t[4]), lf_hf_lsd=abs(t[5]),
-                         sd_vlf_med_s=math.exp(t[6]), sd_vlf_lsd=abs(t[7]))
+                         vlf_hf_med=math.exp(t[6]), vlf_hf_lsd=abs(t[7]))
 
 
 # Calibrated by experiments/calibrate_rr.py against /work/shared/data/nsrdb_nn (25 segments, 5
 # records); its output, with the real and synthetic quartiles, is in results/rr_calibration.json.
 DEFAULT_POPULATION = Population(
-    mean_rr_med_s=0.8622, mean_rr_lsd=0.1896, sd_hf_med_s=0.02427, sd_hf_lsd=0.4466,
-    lf_hf_med=2.729, lf_hf_lsd=0.5007, sd_vlf_med_s=0.03559, sd_vlf_lsd=0.8291)
+    mean_rr_med_s=0.8996, mean_rr_lsd=0.2204, sd_hf_med_s=0.02545, sd_hf_lsd=0.4338,
+    lf_hf_med=1.812, lf_hf_lsd=0.2453, vlf_hf_med=1.521, vlf_hf_lsd=0.3)
 
-ECGSYN_SUBJECT = SubjectParams(*(jnp.float32(v) for v in (
-    1.0, 0.0, 0.0167 * math.sqrt(0.5 / 1.5), 0.0167 * math.sqrt(1.0 / 1.5),
-    0.02, 0.1, 0.25, 0.01, 0.01, 0.01)))
-"""ECGSYN defaults: 60 bpm, RR std 60 * 1 bpm / 60^2 = 16.7 ms split LF:HF = 0.5:1."""
+
+def ecgsyn_subject(dtype=jnp.float32) -> SubjectParams:
+    """ECGSYN's defaults: 60 bpm, RR std 60 * 1 bpm / 60^2 = 16.7 ms split LF:HF = 0.5:1, no VLF."""
+    sd = 60.0 * 1.0 / 60.0 ** 2
+    return SubjectParams(*(jnp.asarray(v, dtype) for v in (
+        1.0, 0.0, sd * math.sqrt(0.5 / 1.5), sd * math.sqrt(1.0 / 1.5), 0.02, 0.1, 0.25, 0.01, 0.01, 0.01)))
 
 
 def draw_subject(key: jax.Array, pop: Population = DEFAULT_POPULATION, dtype=jnp.float32) -> SubjectParams:
     """One subject from the population (a key gives a subject)."""
     k = jax.random.split(key, 6)
-    n = lambda kk: jax.random.normal(kk, (), dtype)  # noqa: E731
+    n = lambda kk: jax.random.truncated_normal(kk, -TRUNCATE, TRUNCATE, (), dtype)  # noqa: E731
     sd_hf = pop.sd_hf_med_s * jnp.exp(pop.sd_hf_lsd * n(k[1]))
     lf_hf = pop.lf_hf_med * jnp.exp(pop.lf_hf_lsd * n(k[2]))
     f_lf = jnp.clip(pop.f_lf_hz + pop.f_lf_sd * n(k[4]), 0.05, 0.14)
@@ -114,7 +119,7 @@ def draw_subject(key: jax.Array, pop: Population = DEFAULT_POPULATION, dtype=jnp
     c = lambda v: jnp.asarray(v, dtype)  # noqa: E731
     return SubjectParams(
         mean_rr_s=pop.mean_rr_med_s * jnp.exp(pop.mean_rr_lsd * n(k[0])),
-        sd_vlf_s=pop.sd_vlf_med_s * jnp.exp(pop.sd_vlf_lsd * n(k[3])),
+        sd_vlf_s=sd_hf * pop.vlf_hf_med * jnp.exp(pop.vlf_hf_lsd * n(k[3])),
         sd_lf_s=sd_hf * jnp.sqrt(lf_hf), sd_hf_s=sd_hf,
         f_vlf_hz=c(pop.f_vlf_hz), f_lf_hz=f_lf, f_hf_hz=f_hf,
         w_vlf_hz=c(pop.w_vlf_hz), w_lf_hz=c(pop.w_lf_hz), w_hf_hz=c(pop.w_hf_hz))
@@ -165,8 +170,8 @@ def beats_from_process(rr_t: jax.Array, n_beats: int) -> jax.Array:
 def subject_rr(key: jax.Array, subj: SubjectParams, duration_s: float) -> jax.Array:
     """(n_beats_for(duration_s),) intervals of one fresh draw from subject ``subj``.
 
-    The process starts at a uniformly random point of its (periodic) grid, so draws of the same
-    subject with different keys are independent stretches of its RR process.
+    The random phases make RR(t) stationary, so draws of the same subject with different keys
+    are independent stretches of its RR process.
     """
     n_grid = grid_size(duration_s)
     rr_t = rr_process(key, subj, n_grid)

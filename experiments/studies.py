@@ -1,0 +1,69 @@
+"""Which study a TOML config describes, and how to run it (``mocomp run`` dispatches here).
+
+A config's kind is told by the table only it has: ``[subjects]`` (Fig. 11, RR-modulated traces),
+``[instrument]`` (Section 6 servo through the MJX instrument), ``[treatment]`` (respiratory
+correlation study); anything else is a predictor sweep (Fig. 9).  Each runner returns a table.
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pandas as pd
+
+from .config import ConfigError
+
+KINDS = ("sweep", "fig11", "servo", "resp")
+
+
+def read_toml(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def config_kind(raw: dict) -> str:
+    if "subjects" in raw:
+        return "fig11"
+    if "instrument" in raw:
+        return "servo"
+    if "treatment" in raw:
+        return "resp"
+    return "sweep"
+
+
+def run_config(path: str | Path, out_dir: str | Path = "results", resume: bool = False,
+               overrides: list[str] | None = None) -> tuple[str, pd.DataFrame]:
+    """Validate and run the study in ``path``; returns (kind, result table)."""
+    overrides = overrides or []
+    kind = config_kind(read_toml(path))
+    if kind == "sweep":
+        from .config import apply_overrides, load_config
+        from .plots import plot_sweep
+        from .sweep import run_study
+
+        cfg = apply_overrides(load_config(path), overrides)
+        table = run_study(cfg, out_dir=out_dir, resume=resume)
+        plot_sweep(table, Path(out_dir) / f"{cfg.name}.png", title=cfg.title)
+        return kind, table
+    if resume:
+        raise ConfigError(f"--resume: {kind} studies run in one piece and cannot be resumed")
+    if kind == "fig11":
+        from .fig11 import apply_fig11_overrides, load_fig11_config, run_fig11_config
+
+        cfg = apply_fig11_overrides(load_fig11_config(path), overrides)
+        table, _ = run_fig11_config(cfg, out_dir)
+        return kind, table
+    if overrides:
+        raise ConfigError(f"--set is not supported for {kind} studies; edit the config file")
+    if kind == "servo":
+        from .servo import run_servo
+
+        return kind, run_servo(path, out_dir)
+    from .resp_study import run_resp
+
+    return kind, run_resp(path, out_dir)

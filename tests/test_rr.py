@@ -1,0 +1,239 @@
+"""RR loaders (mocap.rr), the synthetic RR generator (mocap.rr_synth) and RR-modulated traces."""
+import math
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mocap.hrv import hrv_stats, split_windows
+from mocap.io import TraceFileError
+from mocap.rr import (RRFileError, RRSeries, list_records, read_nsr2db_rr, read_rr, read_rr_text,
+                      read_wfdb_nn, wfdb_nn_intervals, window_starts)
+from mocap.rr_synth import (DEFAULT_POPULATION, draw_subject, ecgsyn_subject, rr_process,
+                            subject_rr, synthetic_rr)
+from mocap.rr_traces import prepare_record, record_batch, synthetic_batch
+from mocap.sensor import sample_times
+from mocap.template import default_template
+
+# ---- loaders on the real files -----------------------------------------------------------------
+
+
+def test_nsrdb_nn_segment_matches_its_header(shared_data):
+    path = shared_data / "nsrdb_nn" / "series_1.txt"
+    text = path.read_text()
+    n_header = int(re.search(r"Number of NNI:\s*(\d+)", text).group(1))
+    dur_header = float(re.search(r"Duration of segment:\s*([\d.]+)", text).group(1))
+    s = read_rr(path)
+    assert s.rr_s.size == n_header
+    assert s.duration_s == pytest.approx(dur_header, abs=1e-3)
+    assert s.run_start.sum() == 1
+    # written in seconds with 3 decimals: read as seconds, not milliseconds
+    np.testing.assert_allclose(s.rr_s * 1e3, np.round(s.rr_s * 1e3), atol=1e-6)
+    assert 0.5 < s.rr_s.mean() < 1.2
+
+
+def test_every_nsrdb_segment_loads(shared_data):
+    paths = list_records(shared_data / "nsrdb_nn")
+    assert len(paths) == 25 and paths[1].name == "series_2.txt"
+    for p in paths:
+        s = read_rr(p)
+        assert 250 < s.rr_s.size < 600 and 0.25 <= s.rr_s.min() and s.rr_s.max() <= 1.2 + 1e-9
+
+
+def test_nsr2db_rr_skips_offset_and_reports_gaps(shared_data):
+    path = shared_data / "nsr2db_rr" / "nsr001_rr_secs.txt"
+    raw = np.loadtxt(path)  # independent read
+    rr = raw[1:]
+    bad = np.flatnonzero((rr < 0.25) | (rr > 3.0))
+    with pytest.raises(RRFileError, match=rf"nsr001_rr_secs.txt, line {bad[0] + 2}: interval"):
+        read_nsr2db_rr(path)
+    s = read_nsr2db_rr(path, out_of_range="split")
+    assert s.rr_s.size == rr.size - bad.size
+    np.testing.assert_allclose(s.rr_s, np.delete(rr, bad))
+    assert s.run_start.sum() == 1 + bad.size  # each isolated gap starts a new run
+    # read as plain text, the time to the first beat is refused with a hint
+    with pytest.raises(RRFileError, match="line 1: .*nsr2db_rr format"):
+        read_rr_text(path)
+
+
+def test_wfdb_nn_matches_an_annotation_loop(shared_data):
+    wfdb = pytest.importorskip("wfdb", reason="the optional wfdb package is not installed")
+    rec = shared_data / "nsr2db_wfdb" / "nsr001"
+    ann = wfdb.rdann(str(rec), "ecg")
+    expected = [(ann.sample[i + 1] - ann.sample[i]) / ann.fs for i in range(len(ann.sample) - 1)
+                if ann.symbol[i] == "N" and ann.symbol[i + 1] == "N"]
+    expected = [x for x in expected if 0.25 <= x <= 3.0]
+    s = read_rr(rec, out_of_range="split")
+    np.testing.assert_allclose(s.rr_s, expected)
+    assert s.run_start.sum() > 100  # the '~' and ectopic annotations split the record
+    # the same subject as the nsr2db text export: mean RR within 2 ms
+    text = read_nsr2db_rr(shared_data / "nsr2db_rr" / "nsr001_rr_secs.txt", out_of_range="split")
+    assert abs(s.rr_s.mean() - text.rr_s.mean()) < 2e-3
+
+
+# ---- WFDB policy and bad files (no data folder needed) -------------------------------------------
+
+
+def test_wfdb_policy_keeps_only_n_to_n_intervals():
+    samples = np.array([0, 100, 200, 300, 400, 500, 550, 600, 700, 800])
+    symbols = ["N", "N", "V", "N", "N", "N", "~", "N", "N", "N"]
+    nn, start = wfdb_nn_intervals(samples, symbols, fs=100.0)
+    # kept: 0-100, 300-400, 400-500, 600-700, 700-800; runs start at 0-100, 300-400, 600-700
+    np.testing.assert_allclose(nn, [1.0, 1.0, 1.0, 1.0, 1.0])
+    assert start.tolist() == [True, True, False, True, False]
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_header_comments_and_units(tmp_path):
+    p = _write(tmp_path, "a.txt", "# comment\nNNI export\n\n800\n# mid comment\n810\n790\n")
+    s = read_rr_text(p)  # auto: milliseconds
+    np.testing.assert_allclose(s.rr_s, [0.8, 0.81, 0.79])
+    np.testing.assert_allclose(read_rr_text(p, units="ms").rr_s, [0.8, 0.81, 0.79])
+    q = _write(tmp_path, "b.txt", "0.8\n0.81\n")
+    np.testing.assert_allclose(read_rr_text(q).rr_s, [0.8, 0.81])
+    with pytest.raises(RRFileError, match=r"b.txt, line 1: interval 0.0008 s is outside"):
+        read_rr_text(q, units="ms")
+
+
+@pytest.mark.parametrize("body, line, what", [
+    ("0.8\n0.9\nabc\n0.8\n", 3, "is not a number"),
+    ("# h\n0.8\n-0.9\n", 3, "is not positive"),
+    ("0.8\n0\n", 2, "is not positive"),
+    ("0.8\n0.9\n3.5\n", 3, "is outside"),
+    ("0.8\n0.1\n", 2, "is outside"),
+    ("0.8\nnan\n", 2, "not finite"),
+])
+def test_bad_files_name_file_and_line(tmp_path, body, line, what):
+    p = _write(tmp_path, "bad_rr.txt", body)
+    with pytest.raises(TraceFileError, match=rf"bad_rr.txt, line {line}: .*{what}"):
+        read_rr_text(p)
+
+
+def test_missing_and_empty_files(tmp_path):
+    with pytest.raises(RRFileError, match="no such file"):
+        read_rr_text(tmp_path / "nope.txt")
+    with pytest.raises(RRFileError, match="no numeric interval"):
+        read_rr_text(_write(tmp_path, "e.txt", "# only a header\n"))
+
+
+def test_too_short_record_names_the_shortfall(tmp_path):
+    p = _write(tmp_path, "short.txt", "\n".join(["0.8"] * 30))  # 24 s
+    s = read_rr_text(p)
+    with pytest.raises(RRFileError, match=r"short.txt: .*spans 24.0 s; 40.8 s are needed \(shortfall 16.8 s\)"):
+        window_starts(s, 40.0)
+
+
+def test_windows_never_cross_a_gap():
+    rr = np.full(200, 0.5)
+    start = np.zeros(200, bool)
+    start[[0, 120]] = True  # runs of 60 s and 40 s
+    starts, n = window_starts(RRSeries(rr, start, "x"), 20.0)
+    # a window from i needs 20.5 s = 41 beats inside its run
+    assert set(starts.tolist()) == set(range(0, 120 - 41 + 1)) | set(range(120, 200 - 41 + 1))
+    assert n == 42
+
+
+# ---- synthetic generator ---------------------------------------------------------------------------
+
+# Stated ranges: roughly the inter-quartile range of the 25 real nsrdb 5-minute segments
+# (/work/shared/data/README.md and the brief): mean NN 730-960 ms, SDNN 48-85 ms, RMSSD 29-48 ms,
+# LF/HF 1.8-4.5.  The medians over 96 synthetic subjects must fall inside.
+RANGES = {"mean_nn_ms": (730, 960), "sdnn_ms": (48, 85), "rmssd_ms": (29, 48), "lf_hf": (1.8, 4.5)}
+
+_five_min = jax.jit(jax.vmap(lambda k: synthetic_rr(k, 300.0)))
+
+
+def _window_medians(rr):
+    rows = [hrv_stats(split_windows(np.asarray(r, float))[0]) for r in rr]
+    return {k: float(np.median([r[k] for r in rows])) for k in RANGES}
+
+
+def test_synthetic_statistics_inside_real_ranges():
+    med = _window_medians(_five_min(jax.random.split(jax.random.PRNGKey(0), 96)))
+    for k, (lo, hi) in RANGES.items():
+        assert lo <= med[k] <= hi, (k, med[k])
+
+
+def test_ecgsyn_defaults_are_too_smooth():
+    """The same check fails for ECGSYN's own defaults (so the range test can fail)."""
+    rr = jax.vmap(lambda k: subject_rr(k, ecgsyn_subject(), 300.0))(jax.random.split(jax.random.PRNGKey(0), 8))
+    med = _window_medians(rr)
+    assert med["sdnn_ms"] < RANGES["sdnn_ms"][0] / 2
+
+
+def test_same_key_same_numbers_and_vmap_equals_loop():
+    keys = jax.random.split(jax.random.PRNGKey(7), 4)
+    a = _five_min(keys)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(_five_min(keys)))
+    single = jax.jit(synthetic_rr, static_argnums=1)
+    loop = np.stack([np.asarray(single(k, 300.0)) for k in keys])
+    np.testing.assert_allclose(np.asarray(a), loop, rtol=1e-5)
+    assert not np.allclose(np.asarray(a[0]), np.asarray(a[1]))
+    assert np.all(np.asarray(a) >= 0.3) and np.all(np.asarray(a) <= 2.0)
+
+
+def test_process_variance_and_peaks_follow_the_spectrum():
+    """Parseval: the grid process has exactly the target variance; its periodogram peaks at f_lf, f_hf."""
+    subj = draw_subject(jax.random.PRNGKey(3))
+    x = np.asarray(rr_process(jax.random.PRNGKey(4), subj, 4096), float)
+    target = math.sqrt(float(subj.sd_vlf_s) ** 2 + float(subj.sd_lf_s) ** 2 + float(subj.sd_hf_s) ** 2)
+    assert x.mean() == pytest.approx(float(subj.mean_rr_s), rel=1e-5)
+    assert x.std() == pytest.approx(target, rel=1e-4)
+    f = np.fft.rfftfreq(x.size, 0.5)
+    p = np.abs(np.fft.rfft(x - x.mean())) ** 2
+    lf = (f > 0.04) & (f < 0.15)
+    hf = (f > 0.15) & (f < 0.4)
+    assert abs(f[lf][np.argmax(p[lf])] - float(subj.f_lf_hz)) < 0.02
+    assert abs(f[hf][np.argmax(p[hf])] - float(subj.f_hf_hz)) < 0.04
+
+
+# ---- RR-modulated trace batches --------------------------------------------------------------------
+
+
+def test_record_batch_uses_contiguous_windows_of_the_record():
+    rng = np.random.default_rng(0)
+    rr = 0.8 + 0.05 * rng.standard_normal(300)
+    rec = prepare_record(RRSeries(rr, np.eye(1, 300, 0, bool)[0], "mem"), 10.0)
+    t = sample_times(10.0, 28.0)
+    y, z, used = record_batch(jax.random.split(jax.random.PRNGKey(0), 16), t, default_template(), rec, 1.3)
+    for row in np.asarray(used, float):
+        i = int(np.argmin(np.abs(rr - row[0])))
+        np.testing.assert_allclose(row, rr[i:i + row.size], rtol=1e-6)
+    assert y.shape == (16, t.shape[0]) and float(jnp.std(z - y)) == pytest.approx(1.3, rel=0.1)
+
+
+def test_synthetic_batch_is_rr_modulated():
+    """Beat timing follows the RR draw: the trace repeats after one interval (phase 2 pi)."""
+    t = sample_times(12.0, 28.0)
+    subj = draw_subject(jax.random.PRNGKey(1))
+    tpl = default_template()
+    y, z, rr = synthetic_batch(jax.random.split(jax.random.PRNGKey(2), 3), t, tpl, subj, 0.0, 12.0)
+    np.testing.assert_array_equal(np.asarray(y), np.asarray(z))  # sigma 0
+    assert np.asarray(rr).shape[1] >= 12.0 / 0.3
+    # different traces have different beat timing
+    assert not np.allclose(np.asarray(rr[0, :10]), np.asarray(rr[1, :10]))
+    assert DEFAULT_POPULATION.mean_rr_med_s > 0
+
+
+def test_default_population_is_the_calibration_output(shared_data):
+    """Provenance: rerunning experiments/calibrate_rr.py on nsrdb_nn reproduces the default."""
+    from experiments.calibrate_rr import calibrate, quartiles, real_window_stats
+
+    target = quartiles(real_window_stats(shared_data / "nsrdb_nn"))
+    pop, info = calibrate(target, log=lambda m: None)
+    np.testing.assert_allclose(np.asarray(pop[:8]), np.asarray(DEFAULT_POPULATION[:8]), rtol=5e-4)
+    sim = info["final"]["sim"]
+    for k, (q25, q50, q75) in target.items():  # synthetic median inside the real IQR, within 3 %
+        assert q25 <= sim[k][1] <= q75 and sim[k][1] == pytest.approx(q50, rel=0.03)
+
+
+def test_wfdb_missing_annotation_file_is_named(tmp_path):
+    with pytest.raises(RRFileError, match=r"rec1.ecg: no such annotation file"):
+        read_wfdb_nn(tmp_path / "rec1")
