@@ -32,7 +32,7 @@ from mocap.io import read_columns
 from mocap.sensor import sample_times
 from mocap.template import default_template, fit_cycle
 from mocap.traces import cardiac_batch, make_condition, recorded_batch
-from models.predictors import make_predictor, rmse
+from models.predictors import make_predictor, rmse, rmse_checked
 
 from .config import ConfigError, StudyConfig, conditions
 
@@ -61,8 +61,18 @@ def predictor_setup(pcfg, cond: StudyConfig, dtype):
 
 @functools.lru_cache(maxsize=None)
 def batch_rmse_fn(pred, n_init: int, horizon: int):
+    """Jitted per-trace RMSE over a batch (z, y: (n, T))."""
     def f(params, z, y):
         return jax.vmap(lambda zz, yy: rmse(pred, params, zz, yy, n_init, horizon))(z, y)
+
+    return jax.jit(f)
+
+
+@functools.lru_cache(maxsize=None)
+def batch_checked_fn(pred, n_init: int, horizon: int):
+    """Jitted per-trace (RMSE, sound) over a batch: see ``models.predictors.rmse_checked``."""
+    def f(params, z, y):
+        return jax.vmap(lambda zz, yy: rmse_checked(pred, params, zz, yy, n_init, horizon))(z, y)
 
     return jax.jit(f)
 
@@ -207,6 +217,8 @@ def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log) -> pd.
         if old.get("digest") != digest:
             raise ConfigError(f"cannot resume: {work} holds chunks of a different configuration "
                               f"(digest {old.get('digest')} != {digest}); run without --resume to start over")
+        for stale in work.glob(".*.tmp"):  # a write cut off by a kill; its chunk is recomputed
+            stale.unlink()
     elif work.exists():
         shutil.rmtree(work)
     if not manifest.exists():
@@ -240,8 +252,10 @@ def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log) -> pd.
                     y, z = source(keys[lo:hi], cond, t)
                     chunk = {}
                     for (pred, params), pc in zip(setups, cfg.predictors):
-                        fn = batch_rmse_fn(pred, n_init, cond.total_horizon)
-                        chunk[pc.name] = np.asarray(fn(params, z, y))
+                        fn = batch_checked_fn(pred, n_init, cond.total_horizon)
+                        r, sound = fn(params, z, y)
+                        # a diverged trace is stored as NaN: counted, never averaged in
+                        chunk[pc.name] = np.where(np.asarray(sound), np.asarray(r), np.nan)
                     atomic_write(path, lambda p: _savez(p, chunk))
                     log(f"[{cfg.name}] condition {ci + 1}/{len(conds)} {cfg.sweep.param}={value:g} "
                         f"trials {lo}-{hi - 1}: {time.perf_counter() - t0:.2f} s "

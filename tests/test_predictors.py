@@ -195,3 +195,23 @@ def test_predictors_are_differentiable():
             fd = (float(loss(v0 + eps)) - float(loss(v0 - eps))) / (2 * eps)
             assert np.isfinite(g)
             assert g == pytest.approx(fd, rel=1e-4, abs=1e-9), name
+
+
+def test_divergence_guard_flags_bad_traces():
+    """A NaN measurement, or a covariance that lost positivity or symmetry, marks the trace as
+    not sound; a normal trace is sound."""
+    from models.predictors import EKFState, rmse_checked, state_is_sound
+
+    y, z = _trace(14.0, dtype=jnp.float32)
+    pred = make_predictor("ekf", RATE)
+    p = pred.default_params()
+    zz = jnp.asarray(z, jnp.float32)
+    yy = jnp.asarray(y, jnp.float32)
+    r, ok = rmse_checked(pred, p, zz, yy, 300, 1)
+    assert bool(ok) and np.isfinite(float(r))
+    _, bad = rmse_checked(pred, p, zz.at[350].set(jnp.nan), yy, 300, 1)
+    assert not bool(bad)
+    eye = jnp.eye(4)
+    assert bool(state_is_sound(EKFState(x=jnp.zeros(4), cov=eye)))
+    assert not bool(state_is_sound(EKFState(x=jnp.zeros(4), cov=eye.at[2, 2].set(-1.0))))
+    assert not bool(state_is_sound(EKFState(x=jnp.zeros(4), cov=eye.at[0, 1].set(0.5))))

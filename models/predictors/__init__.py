@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import fields
 
 from .ar import ARParams, ARPredictor, ARState
-from .base import Predictor, rmse, rollout, scan_steps
+from .base import Predictor, rmse, rmse_checked, rollout, rollout_state, scan_steps, state_is_sound
 from .ekf import EKFParams, EKFState, FourierEKF
 from .last_cycle import LastCycle, LastCycleParams, LastCycleState
 from .wflc import WFLC, WFLCParams, WFLCState
@@ -69,6 +69,7 @@ def with_params(params, **values):
 __all__ = [
     "ARParams", "ARPredictor", "ARState", "EKFParams", "EKFState", "FourierEKF", "LastCycle",
     "LastCycleParams", "LastCycleState", "PARAM_RANGES", "PREDICTORS", "Predictor",
-    "STATIC_RANGES", "WFLC", "WFLCParams", "WFLCState", "make_predictor", "rmse",
+    "STATIC_RANGES", "WFLC", "WFLCParams", "WFLCState", "make_predictor", "rmse", "rmse_checked",
+    "rollout_state", "state_is_sound",
     "rollout", "scan_steps", "with_params",
 ]

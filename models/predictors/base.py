@@ -51,6 +51,11 @@ def rollout(predictor: Predictor, params, z: jax.Array, n_init: int, horizon: in
     ``s``, the prediction of ``s`` uses only ``z[:s - horizon + 1]`` (measurements up to
     ``s - horizon``).  Returns an array of length ``len(z) - n_init``.
     """
+    return rollout_state(predictor, params, z, n_init, horizon)[0]
+
+
+def rollout_state(predictor: Predictor, params, z: jax.Array, n_init: int, horizon: int):
+    """``rollout`` that also returns the predictor's final state."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1 sample, got {horizon}")
     start = n_init - horizon + 1
@@ -66,8 +71,8 @@ def rollout(predictor: Predictor, params, z: jax.Array, n_init: int, horizon: in
         return predictor.step(params, s, z_new), y_hat
 
     # The prediction emitted before absorbing z[j] targets sample j - 1 + horizon.
-    _, preds = jax.lax.scan(body, state, z[start:start + n_out])
-    return preds
+    state, preds = jax.lax.scan(body, state, z[start:start + n_out])
+    return preds, state
 
 
 def rmse(predictor: Predictor, params, z: jax.Array, y: jax.Array, n_init: int,
@@ -76,3 +81,29 @@ def rmse(predictor: Predictor, params, z: jax.Array, y: jax.Array, n_init: int,
     preds = rollout(predictor, params, z, n_init, horizon)
     err = preds - y[n_init:]
     return jnp.sqrt(jnp.mean(err * err))
+
+
+def state_is_sound(state, sym_tol: float = 1e-4) -> jax.Array:
+    """True when every leaf of ``state`` is finite and its covariance (a ``cov`` field, if any)
+    is symmetric to ``sym_tol`` relative to its largest entry and positive definite (its
+    Cholesky factor is finite)."""
+    leaves = jax.tree.leaves(state)
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves])) if leaves else jnp.bool_(True)
+    cov = getattr(state, "cov", None)
+    if cov is not None:
+        scale = jnp.max(jnp.abs(cov))
+        sym = jnp.max(jnp.abs(cov - cov.T)) <= sym_tol * scale
+        pd = jnp.all(jnp.isfinite(jnp.linalg.cholesky(cov)))
+        ok = ok & sym & pd
+    return ok
+
+
+def rmse_checked(predictor: Predictor, params, z: jax.Array, y: jax.Array, n_init: int,
+                 horizon: int):
+    """(RMSE, sound): ``sound`` is False when the prediction error or the final state is not
+    finite or the final covariance lost symmetry or positivity -- a diverged trace, which
+    sweeps count and leave out of their averages."""
+    preds, state = rollout_state(predictor, params, z, n_init, horizon)
+    err = preds - y[n_init:]
+    r = jnp.sqrt(jnp.mean(err * err))
+    return r, jnp.isfinite(r) & state_is_sound(state)
