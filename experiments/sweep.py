@@ -157,6 +157,13 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
             tmp.unlink()
 
 
+def key_record(cfg: StudyConfig) -> dict:
+    """How the trial keys were made (the same for every condition and predictor)."""
+    return {"seed": cfg.seed, "trials": cfg.eval.trials, "chunk": cfg.eval.chunk,
+            "derivation": "jax.random.split(jax.random.PRNGKey(seed), trials); trial i uses key i "
+                          "in every condition; draws are float32, cast to the run's dtype"}
+
+
 def _summarise(cfg: StudyConfig, cond: StudyConfig, value, name: str, r: np.ndarray) -> dict:
     ok = np.isfinite(r)
     good = r[ok].astype(np.float64)
@@ -223,7 +230,8 @@ def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log) -> pd.
         shutil.rmtree(work)
     if not manifest.exists():
         atomic_write(manifest, lambda p: p.write_text(json.dumps(
-            {"digest": digest, "config": cfg.to_dict(), "environment": environment()}, indent=2)))
+            {"digest": digest, "keys": key_record(cfg), "config": cfg.to_dict(),
+             "environment": environment()}, indent=2)))
 
     conds = conditions(cfg)
     ev = cfg.eval
@@ -276,8 +284,8 @@ def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log) -> pd.
 def write_results(cfg: StudyConfig, table: pd.DataFrame, trials: dict, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(out_dir / f"{cfg.name}_trials.npz", lambda p: _savez(p, trials))
-    meta = {"config": cfg.to_dict(), "digest": cfg.digest(), "environment": environment(),
-            "columns": RESULT_COLUMNS}
+    meta = {"config": cfg.to_dict(), "digest": cfg.digest(), "keys": key_record(cfg),
+            "environment": environment(), "columns": RESULT_COLUMNS}
     atomic_write(out_dir / f"{cfg.name}.json", lambda p: p.write_text(json.dumps(meta, indent=2)))
     atomic_write(out_dir / f"{cfg.name}.csv",
                  lambda p: table.to_csv(p, index=False, float_format="%.6g", lineterminator="\n"))
