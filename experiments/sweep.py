@@ -190,8 +190,10 @@ def run_study(cfg: StudyConfig, out_dir: str | Path = "results", resume: bool = 
     """
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out_dir = Path(out_dir)
+    with precision(cfg.dtype):  # read and check any motion file before writing anything
+        source = TraceSource(cfg, jnp.float64 if cfg.dtype == "float64" else jnp.float32)
     with _exclusive(out_dir / "_work" / f"{cfg.name}.lock", cfg.name):
-        return _run_study_locked(cfg, out_dir, resume, log)
+        return _run_study_locked(cfg, out_dir, resume, log, source)
 
 
 @contextlib.contextmanager
@@ -215,7 +217,8 @@ def _exclusive(lock_path: Path, name: str):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log) -> pd.DataFrame:
+def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log,
+                      source: "TraceSource") -> pd.DataFrame:
     work = out_dir / "_work" / cfg.name
     digest = cfg.digest()
     manifest = work / "manifest.json"
@@ -237,7 +240,6 @@ def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log) -> pd.
     ev = cfg.eval
     with precision(cfg.dtype):
         dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
-        source = TraceSource(cfg, dtype)
         keys = jax.random.split(jax.random.PRNGKey(cfg.seed), ev.trials)
         rows, trials = [], {}
         t_start = time.perf_counter()

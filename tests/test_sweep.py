@@ -121,3 +121,36 @@ def test_concurrent_run_of_the_same_study_is_refused(tmp_path):
         with pytest.raises(ConfigError, match="another run of study 'small'"):
             run_study(_cfg(), tmp_path, log=_quiet)
     run_study(_cfg(), tmp_path, log=_quiet)  # released: runs
+
+
+def test_user_cycle_and_trace_csv_sources(tmp_path):
+    """A recorded cycle (fitted, then warped like the template) and a whole recorded trace (cut at
+    random offsets) both drive a sweep; a too-short trace is refused naming the file."""
+    import jax.numpy as jnp
+
+    from mocap.template import default_template, position
+
+    ph = np.linspace(0, 2 * np.pi, 100, endpoint=False)
+    y = np.asarray(position(default_template(), jnp.asarray(ph)))
+    pd.DataFrame({"t": ph / (2 * np.pi), "position": y}).to_csv(tmp_path / "cycle.csv", index=False)
+    t = np.arange(0, 30.0, 0.005)
+    yt = np.asarray(position(default_template(), jnp.asarray(2 * np.pi * 1.1 * t)))
+    pd.DataFrame({"t": t, "position": yt}).to_csv(tmp_path / "trace.csv", index=False)
+    small = {"eval": {"init_s": 12.0, "eval_s": 3.0, "trials": 4}, "predictors": {"ekf": {}},
+             "sweep": {"param": "sensor.sigma_mm", "values": [1.0]}}
+    tpl = run_study(parse_config({**small, "name": "tpl"}), tmp_path, log=_quiet)
+    cyc = run_study(parse_config({**small, "name": "cyc", "motion": {"source": "cycle_csv",
+                                                                     "csv": str(tmp_path / "cycle.csv")}}),
+                    tmp_path, log=_quiet)
+    # the fitted cycle is the template itself: identical traces up to float32 rounding of the fit
+    np.testing.assert_allclose(cyc["rmse_mean_mm"], tpl["rmse_mean_mm"], atol=2e-3)
+    rec = run_study(parse_config({**small, "name": "rec", "motion": {"source": "trace_csv",
+                                                                     "csv": str(tmp_path / "trace.csv")}}),
+                    tmp_path, log=_quiet)
+    assert rec["n"].iloc[0] == 4 and 0 < rec["rmse_mean_mm"].iloc[0] < 1.0
+    pd.DataFrame({"t": t[:1000], "position": yt[:1000]}).to_csv(tmp_path / "short.csv", index=False)
+    with pytest.raises(ConfigError, match="short.csv.*spans"):
+        run_study(parse_config({**small, "name": "short", "motion": {"source": "trace_csv",
+                                                                     "csv": str(tmp_path / "short.csv")}}),
+                  tmp_path / "short_out", log=_quiet)
+    assert not (tmp_path / "short_out").exists()  # refused before anything was written
