@@ -229,15 +229,21 @@ def parse_config(raw: dict) -> StudyConfig:
     return cfg
 
 
-def load_config(path: str | Path) -> StudyConfig:
+def read_toml(path: str | Path) -> dict:
+    """The TOML table in ``path``; a missing or malformed file is a ConfigError."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
+        return tomllib.loads(path.read_text())
+    except (FileNotFoundError, IsADirectoryError):
         raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    return parse_config(raw)
+
+
+def load_config(path: str | Path) -> StudyConfig:
+    return parse_config(read_toml(path))
 
 
 # ---- the sweep axis: a dotted key path into the config -------------------------------------

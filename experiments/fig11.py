@@ -26,7 +26,6 @@ import dataclasses
 import json
 import math
 import sys
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -45,7 +44,7 @@ from mocap.sensor import sample_times
 from mocap.template import default_template
 from models.predictors import rollout
 
-from .config import (ConfigError, EvalConfig, SensorConfig, StudyConfig, parse_predictor, parse_section,
+from .config import (ConfigError, EvalConfig, SensorConfig, StudyConfig, parse_predictor, parse_section, read_toml,
                      validate_study)
 from .sweep import atomic_write, environment, precision, predictor_setup
 
@@ -176,14 +175,7 @@ def apply_fig11_overrides(cfg: Fig11Config, items: list[str]) -> Fig11Config:
 
 
 def load_fig11_config(path: str | Path) -> Fig11Config:
-    path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    return parse_fig11_config(raw)
+    return parse_fig11_config(read_toml(path))
 
 
 def _record_paths(s: SubjectsConfig) -> list[Path]:

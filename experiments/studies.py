@@ -6,24 +6,13 @@ correlation study); anything else is a predictor sweep (Fig. 9).  Each runner re
 """
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import pandas as pd
 
-from .config import ConfigError
+from .config import ConfigError, read_toml
 
 KINDS = ("sweep", "fig11", "servo", "resp")
-
-
-def read_toml(path: str | Path) -> dict:
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
 
 
 def config_kind(raw: dict) -> str:
