@@ -120,7 +120,10 @@ class Patient(NamedTuple):
 
 
 def lujan(u: jax.Array, n: jax.Array) -> jax.Array:
-    """cos^(2n)(u): the normalised Lujan et al. (1999) breathing shape (1 at end-exhale)."""
+    """cos^(2n)(u): the normalised Lujan et al. (1999) breathing shape.
+
+    0 at the exhale rest position z0 (where the shape dwells longest for n > 1), 1 at
+    end-inhale (z0 - b)."""
     return jnp.abs(jnp.cos(u)) ** (2.0 * n)
 
 
@@ -232,8 +235,8 @@ def marker_motion(p: Patient, t: jax.Array) -> jax.Array:
     theta = breathing_phase(p, t)
     a = breath_depth(p, theta)
     shape = lujan(theta[:, None] / 2.0 - p.marker_phase[None, :], p.n)   # (N, 6)
-    # Inhalation lifts the surface anteriorly: +amp at end-inhale (shape 0), 0 at end-exhale.
-    disp = (p.marker_amp[None, :] * a[:, None] * (1.0 - shape))[..., None] * p.marker_dir[None]
+    # Inhalation lifts the surface anteriorly: +amp at end-inhale (shape 1), 0 at exhale rest.
+    disp = (p.marker_amp[None, :] * a[:, None] * shape)[..., None] * p.marker_dir[None]
     return p.marker_base[None] + disp + patient_offset(p, t)[:, None, :]
 
 
