@@ -237,3 +237,44 @@ def test_default_population_is_the_calibration_output(shared_data):
 def test_wfdb_missing_annotation_file_is_named(tmp_path):
     with pytest.raises(RRFileError, match=r"rec1.ecg: no such annotation file"):
         read_wfdb_nn(tmp_path / "rec1")
+
+
+def test_text_and_wfdb_agree_on_nsr001(shared_data):
+    """nsr001 is given both as an RR text file (all beats) and as WFDB annotations: every N-to-N
+    interval of the WFDB loader appears, in order and exactly (both are multiples of 1/128 s), in
+    the text file's intervals, and they cover more than 99 % of them (the rest are intervals
+    next to ectopic beats or annotated noise, which the N-to-N policy drops)."""
+    pytest.importorskip("wfdb")
+    from mocap.rr import read_nsr2db_rr, read_wfdb_nn
+
+    nn = read_wfdb_nn(shared_data / "nsr2db_wfdb" / "nsr001").rr_s
+    text = read_nsr2db_rr(shared_data / "nsr2db_rr" / "nsr001_rr_secs.txt", out_of_range="split").rr_s
+    j = 0
+    for v in nn:  # greedy in-order subsequence match
+        while j < len(text) and text[j] != v:
+            j += 1
+        assert j < len(text), "a WFDB N-N interval is missing from the text record"
+        j += 1
+    assert len(nn) > 0.99 * len(text)
+
+
+def test_fixed_rr_series_reproduces_the_fixed_rate_trace():
+    """Constant RR = 60/bpm through the RR phase warp gives the fixed-rate trajectory: the same
+    positions to rounding -- 1e-9 mm in float64; 1e-2 mm in float32, where the beat times are a
+    float32 cumulative sum of ~50 intervals and a phase of ~250 rad carries ~1e-4 rad of rounding
+    on a trace that moves up to ~35 mm/rad."""
+    import jax.numpy as jnp
+
+    from mocap.heart import phase_from_rr, phase_step
+    from mocap.sensor import sample_times
+    from mocap.template import default_template, position
+
+    for dtype, tol in [(jnp.float64, 1e-9), (jnp.float32, 1e-2)]:
+        with jax.enable_x64(dtype == jnp.float64):
+            t = sample_times(40.0, 28.0, dtype)
+            tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
+            for bpm, u in [(60.0, 0.0), (72.0, 0.37)]:
+                rr = jnp.full((60,), 60.0 / bpm, dtype)
+                y_rr = position(tpl, phase_from_rr(t, rr, u))
+                y_fix = position(tpl, phase_step(t, bpm, 0.0, 30.0, phase0=2 * jnp.pi * u))
+                np.testing.assert_allclose(np.asarray(y_rr), np.asarray(y_fix), atol=tol, rtol=0)
