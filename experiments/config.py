@@ -170,6 +170,7 @@ class StudyConfig:
 
 
 _TOP = {"name": str, "title": str, "seed": int, "dtype": str}
+BOOL_OPTIONS = {"last_cycle": ("adaptive",), "ekf": ("structured",)}
 _SECTIONS = {"motion": MotionConfig, "sensor": SensorConfig, "eval": EvalConfig, "sweep": SweepConfig}
 
 
@@ -191,10 +192,10 @@ def parse_predictor(name: str, data: Any) -> PredictorConfig:
             value = _coerce(kp, value, float)
             check_value(kp, value, {"range": param_r[key]})
             params[key] = value
-        elif name == "last_cycle" and key == "adaptive":
+        elif key in BOOL_OPTIONS.get(name, ()):
             static[key] = _coerce(kp, value, bool)
         else:
-            allowed = sorted(set(static_r) | set(param_r) | ({"adaptive"} if name == "last_cycle" else set()))
+            allowed = sorted(set(static_r) | set(param_r) | set(BOOL_OPTIONS.get(name, ())))
             raise ConfigError(f"{path}: unknown key {key!r}; allowed keys {allowed}")
     return PredictorConfig(name=name, static=tuple(sorted(static.items())),
                            params=tuple(sorted(params.items())))
@@ -318,6 +319,10 @@ def validate_study(cfg: StudyConfig) -> None:
         n_init = int(math.floor(c.eval.init_s * fs + 1e-9))
         if n_total - n_init < 1:
             raise ConfigError(f"eval.eval_s = {c.eval.eval_s} holds no sample at {fs} Hz")
+        if c.sensor.delay_ms * 1e-3 >= c.eval.init_s:
+            raise ConfigError(f"sensor.delay_ms = {c.sensor.delay_ms} is longer than the initialisation "
+                              f"span eval.init_s = {c.eval.init_s} s; allowed delay_ms < "
+                              f"{c.eval.init_s * 1e3:g}")
         start = n_init - c.total_horizon + 1
         fastest = c.motion.bpm + max(0.0, c.motion.delta_bpm) + 4 * c.motion.sigma_hr_bpm
         for p in c.predictors:

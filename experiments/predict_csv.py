@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from mocap.io import read_columns
+from mocap.io import TraceFileError, read_columns
 from models.predictors import PARAM_RANGES, STATIC_RANGES, make_predictor, rollout
 
 from .config import ConfigError, check_value
@@ -53,6 +53,9 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
     cols = read_columns(trace, ("t", "z"), min_rows=8, uniform=True)
     t, z = cols["t"], cols["z"]
     rate = 1.0 / float(np.median(np.diff(t)))
+    if not 1.0 <= rate <= 10000.0:
+        raise TraceFileError(f"{trace}: column 't' gives a sample rate of {rate:.6g} Hz; allowed "
+                             "1 to 10000 Hz -- is 't' in seconds?")
     static, params = parse_overrides(predictor, overrides or [])
     pred = make_predictor(predictor, rate, **static)
     n_init = int(math.floor(init_s * rate + 1e-9))

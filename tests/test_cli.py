@@ -38,6 +38,7 @@ order = 10
     ('[motion]\nbpm = 150.0', "predictors.ekf.harmonics = 8"),
     ('frobnicate = 3', "unknown top-level key(s) ['frobnicate']"),
     ('dtype = "float16"', "dtype = 'float16' is not allowed"),
+    ('[sensor]\ndelay_ms = 4000.0\n[eval]\ninit_s = 3.0', "sensor.delay_ms = 4000.0 is longer than the initialisation span"),
 ])
 def test_bad_config_is_refused_with_key_value_and_range(text, needle):
     with pytest.raises(ConfigError) as e:
@@ -114,6 +115,7 @@ def test_predict_is_causal_and_aligned(tmp_path, name):
     ("t,q\n0,1\n", "missing column(s) ['z']"),
     ("t,z\n0,1\n0.1,nan\n", "line 3: column 'z' = 'nan' is not finite"),
     ("t,z\n0,1\n0.1\n", "line 3: 1 fields, the header has 2"),
+    ("t,z\n" + "".join(f"{i * 35.7},{i % 3}\n" for i in range(20)), "is 't' in seconds?"),
 ])
 def test_predict_bad_trace_exits_2(tmp_path, capsys, content, needle):
     trace = tmp_path / "bad.csv"

@@ -215,3 +215,18 @@ def test_divergence_guard_flags_bad_traces():
     assert bool(state_is_sound(EKFState(x=jnp.zeros(4), cov=eye)))
     assert not bool(state_is_sound(EKFState(x=jnp.zeros(4), cov=eye.at[2, 2].set(-1.0))))
     assert not bool(state_is_sound(EKFState(x=jnp.zeros(4), cov=eye.at[0, 1].set(0.5))))
+
+
+@pytest.mark.parametrize("x64,tol", [(True, 1e-9), (False, 2e-3)])
+def test_structured_ekf_equals_dense_ekf(x64, tol):
+    """The O(n^2) structured predict equals the dense F P F^T + Q to rounding: 1e-9 mm in
+    float64, 2e-3 mm in float32 over a 20 s rollout after a rate step."""
+    _, z = _trace(22.0, delta_bpm=6.0)
+    with jax.enable_x64(x64):
+        dt = jnp.float64 if x64 else jnp.float32
+        out = []
+        for structured in (True, False):
+            pred = make_predictor("ekf", RATE, structured=structured)
+            p = jax.tree.map(lambda v: jnp.asarray(v, dt), pred.default_params())
+            out.append(np.asarray(jax.jit(lambda zz: rollout(pred, p, zz, 420, 1))(jnp.asarray(z, dt))))
+    np.testing.assert_allclose(out[0], out[1], atol=tol, rtol=0)

@@ -160,3 +160,21 @@ def test_variable_hr_config_runs(tmp_path):
     assert (df.loc[df["predictor"] == "ekf", "mci_rmse_mm"] < df.loc[df["predictor"] == "none", "mci_rmse_mm"].values).all()
     assert "force_p_n" not in df  # contact disabled
     assert (tmp_path / "servo_vhr_tiny.png").exists()
+
+
+def test_zero_delay_zero_noise_follows_target_to_the_instrument_error(tmp_path):
+    """No imaging delay and no noise: the EKF's predictions of the noiseless periodic target are
+    near-exact, so the instrument's error against the target is its own command-following error
+    (within 0.05 mm), and far below the uncompensated 75 ms servo."""
+    cfg = tmp_path / "zero.toml"
+    cfg.write_text(
+        'name = "servo_zero"\n[sensor]\nsigma_mm = [0.0]\nimaging_delay_ms = 0.0\n'
+        '[eval]\ninit_s = 12.0\nlead_s = 0.5\neval_s = 2.0\ntrials = 2\n'
+        '[baseline]\nuncompensated_delay_ms = [75.0]\n[contact]\nenabled = false\n'
+        '[predictors.ekf]\nharmonics = 12\n')
+    df = run_servo(cfg, out_dir=tmp_path, log=lambda m: None)
+    ekf = df[df["predictor"] == "ekf"].iloc[0]
+    base = df[df["predictor"] == "none"].iloc[0]
+    assert ekf["pred_rmse_mm"] < 0.05
+    assert abs(ekf["mci_rmse_mm"] - ekf["mci_follow_rmse_mm"]) < 0.05
+    assert ekf["mci_rmse_mm"] < 0.1 * base["mci_rmse_mm"]

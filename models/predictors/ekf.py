@@ -57,6 +57,7 @@ class FourierEKF:
     n_init: int = 280
     rate_hz: float = 28.0
     nfft: int = 4096  # zero-padded FFT length of the rate search (0: bare N-point FFT)
+    structured: bool = True  # O(n^2) predict exploiting F = I + dt e_theta e_omega^T (else dense)
     name: str = "ekf"
 
     def default_params(self) -> EKFParams:
@@ -123,11 +124,28 @@ class FourierEKF:
         jac = jnp.concatenate([jnp.ones((1,), x.dtype), s, jnp.zeros((1,), x.dtype), r * c])
         return h, jac
 
-    def step(self, params: EKFParams, state: EKFState, z: jax.Array) -> EKFState:
+    def _propagate(self, params: EKFParams, state: EKFState):
+        """x- = F x and P- = F P F^T + Q.
+
+        Structured form: F = I + dt e w^T with w the unit vector of omega and e[theta_i] = i, so
+        F P F^T = P + dt (e v^T + v e^T) + dt^2 P_ww e e^T with v = P w (the omega column):
+        O(n^2) instead of two dense O(n^3) products; equal to rounding (tested).
+        """
         dtype = state.x.dtype
-        f_mat = self.transition(dtype)
-        x_pred = f_mat @ state.x
-        p_pred = f_mat @ state.cov @ f_mat.T + jnp.diag(self.process_noise(params, dtype))
+        q = self.process_noise(params, dtype)
+        if not self.structured:
+            f_mat = self.transition(dtype)
+            return f_mat @ state.x, f_mat @ state.cov @ f_mat.T + jnp.diag(q)
+        m, dt = self.harmonics, 1.0 / self.rate_hz
+        e = jnp.zeros((self.dim,), dtype).at[m + 2:].set(self._harm(dtype))
+        v = state.cov[:, m + 1]
+        x_pred = state.x + (dt * state.x[m + 1]) * e
+        p_pred = (state.cov + dt * (jnp.outer(e, v) + jnp.outer(v, e))
+                  + (dt * dt * v[m + 1]) * jnp.outer(e, e) + jnp.diag(q))
+        return x_pred, p_pred
+
+    def step(self, params: EKFParams, state: EKFState, z: jax.Array) -> EKFState:
+        x_pred, p_pred = self._propagate(params, state)
         h, jac = self.measurement(x_pred)
         u = p_pred @ jac
         s = params.sigma_r ** 2 + jac @ u
