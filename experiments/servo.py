@@ -59,7 +59,6 @@ import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-import tomllib  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
@@ -75,7 +74,7 @@ from mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from models import interp, mci  # noqa: E402
 from models.predictors import make_predictor  # noqa: E402
 
-from .config import ConfigError, PredictorConfig, parse_predictor, parse_section  # noqa: E402
+from .config import ConfigError, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
 from .sweep import atomic_write, environment  # noqa: E402
 
 # Yuen et al. (2009), printed beside the simulation (never used to compute it).  Section 6 / Figs.
@@ -230,14 +229,7 @@ def parse_servo_config(raw: dict) -> ServoConfig:
 
 
 def load_servo_config(path: str | Path) -> ServoConfig:
-    path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    return parse_servo_config(raw)
+    return parse_servo_config(read_toml(path))
 
 
 def _timing(cfg: ServoConfig) -> dict:
