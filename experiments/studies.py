@@ -2,7 +2,9 @@
 
 A config's kind is told by the table only it has: ``[subjects]`` (Fig. 11, RR-modulated traces),
 ``[instrument]`` (Section 6 servo through the MJX instrument), ``[treatment]`` (respiratory
-correlation study); anything else is a predictor sweep (Fig. 9).  Each runner returns a table.
+correlation study), ``[motion_table]`` (Schweikard Table 1: robot-arm lag), ``[internal]``
+(robot arm following a predicted internal target); anything else is a predictor sweep (Fig. 9).
+Each runner returns a table.
 """
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import pandas as pd
 
 from .config import ConfigError, read_toml
 
-KINDS = ("sweep", "fig11", "servo", "resp")
+KINDS = ("sweep", "fig11", "servo", "resp", "table1", "arm_tracking")
 
 
 def config_kind(raw: dict) -> str:
@@ -22,6 +24,10 @@ def config_kind(raw: dict) -> str:
         return "servo"
     if "treatment" in raw:
         return "resp"
+    if "motion_table" in raw:
+        return "table1"
+    if "internal" in raw:
+        return "arm_tracking"
     return "sweep"
 
 
@@ -53,6 +59,14 @@ def run_config(path: str | Path, out_dir: str | Path = "results", resume: bool =
         from .servo import run_servo
 
         return kind, run_servo(path, out_dir)
+    if kind == "table1":
+        from .robot_lag import run_table1
+
+        return kind, run_table1(path, out_dir)
+    if kind == "arm_tracking":
+        from .robot_lag import run_resp_tracking
+
+        return kind, run_resp_tracking(path, out_dir)
     from .resp_study import run_resp
 
     return kind, run_resp(path, out_dir)

@@ -170,7 +170,8 @@ def test_ekf_float32_stays_sound_over_10k_traces():
     state = jax.jit(jax.vmap(final))(z)
     cov = np.asarray(state.cov, np.float64)
     assert np.isfinite(np.asarray(state.x)).all() and np.isfinite(cov).all()
-    assert np.max(np.abs(cov - cov.transpose(0, 2, 1))) == 0.0
+    # symmetric to float32 rounding (XLA may round the (i, j) and (j, i) entries differently)
+    assert np.max(np.abs(cov - cov.transpose(0, 2, 1))) <= 1e-6 * np.max(np.abs(cov))
     assert np.linalg.eigvalsh(cov).min() > 0
 
 

@@ -1,0 +1,206 @@
+"""The radiosurgery arm (models/arm.py, models/mjcf/arm6.xml): Schweikard et al. (2000),
+"Accuracy of Motion Tracking" and Discussion.  Short rollouts only (one shared compilation)."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from models import arm
+
+
+@pytest.fixture(scope="module")
+def plain():
+    return arm.load_model(differentiable=False)
+
+
+# ---- independent forward kinematics (NumPy product of the body frames) ------------------------
+
+def _quat_to_mat(q):
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _axis_angle(axis, angle):
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+
+
+def _fk_numpy(m, q, site):
+    """World pose of ``site``: T = prod_b [body offset] [rotation about the joint axis through the
+    joint anchor], composed from the model's raw body frames (no MuJoCo kinematics call)."""
+    chain = []
+    b = m.site_bodyid[site]
+    while b != 0:
+        chain.append(b)
+        b = m.body_parentid[b]
+    r, p = np.eye(3), np.zeros(3)
+    for b in reversed(chain):
+        p = p + r @ m.body_pos[b]
+        r = r @ _quat_to_mat(m.body_quat[b])
+        for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+            rj = _axis_angle(m.jnt_axis[j], q[m.jnt_qposadr[j]])
+            anchor = m.jnt_pos[j]
+            p = p + r @ (anchor - rj @ anchor)
+            r = r @ rj
+    return p + r @ m.site_pos[site], r @ _quat_to_mat(m.site_quat[site])
+
+
+def test_forward_kinematics_matches_numpy_product_of_transforms(plain):
+    rng = np.random.default_rng(0)
+    d = mujoco.MjData(plain)
+    i = arm.ids(plain)
+    for _ in range(20):
+        q = rng.uniform(plain.jnt_range[:, 0], plain.jnt_range[:, 1])
+        d.qpos[:] = q
+        mujoco.mj_kinematics(plain, d)
+        for s in (i.focus, i.beam):
+            p, r = _fk_numpy(plain, q, s)
+            np.testing.assert_allclose(d.site_xpos[s], p, atol=1e-9)
+            np.testing.assert_allclose(d.site_xmat[s].reshape(3, 3), r, atol=1e-9)
+    # the model is what the XML says: 160 kg LINAC, beam down at the treatment pose
+    assert plain.body_mass[i.linac] == pytest.approx(160.0)
+    _, r = arm.focus_pose(plain, arm.home_qpos(plain))
+    np.testing.assert_allclose(r[:, 0], [0, 0, -1], atol=1e-6)
+
+
+def test_mjx_step_matches_plain_mujoco():
+    m = arm.load_model(differentiable=True)
+    assert not m.jnt_limited.any()
+    mx = arm.put_model(m)
+    rng = np.random.default_rng(1)
+    q0 = arm.home_qpos(m) + rng.normal(0, 0.05, m.nq)
+    v0 = rng.normal(0, 0.1, m.nv)
+    ctrl = rng.uniform(-0.3, 0.3, m.nu) * m.actuator_ctrlrange[:, 1]
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:], d.ctrl[:] = q0, v0, ctrl
+    n = 50
+    for _ in range(n):
+        mujoco.mj_step(m, d)
+    assert d.nefc == 0  # constraint-free, as grad through mjx.step requires
+    dx = mjx.make_data(mx, impl="jax").replace(qpos=jnp.asarray(q0, jnp.float32),
+                                               qvel=jnp.asarray(v0, jnp.float32),
+                                               ctrl=jnp.asarray(ctrl, jnp.float32))
+    step = jax.jit(lambda dd: mjx.step(mx, dd))
+    for _ in range(n):
+        dx = step(dx)
+    # float32 MJX vs float64 MuJoCo over 50 steps (0.2 s) of a moving heavy arm
+    np.testing.assert_allclose(np.asarray(dx.qpos), d.qpos, atol=1e-5)  # measured ~1e-7
+    assert np.max(np.abs(d.qpos - q0)) > 1e-2  # it did move (the comparison is not vacuous)
+
+
+# ---- closed-loop rollouts: one compiled batch (static target, ramp) ----------------------------
+
+DT = 0.004
+N_STEPS = 1250  # 5 s
+
+
+@pytest.fixture(scope="module")
+def rollouts(plain):
+    """Static 2 cm target step (L = T = 0) and a 6 mm/s ramp with the calibrated (L, T)."""
+    fit = arm.fit_lag_model([3.0, 6.0, 10.0], [0.9, 1.8, 2.8], [0.33, 0.30, 0.30], 20.0, 27.0, 1.0, DT)
+    q0 = arm.home_qpos(plain)
+    x0, _ = arm.focus_pose(plain, q0)
+    t = np.arange(N_STEPS) * DT
+    tg = np.zeros((2, N_STEPS, 3)) + x0
+    tg[0, :, 0] += 0.015
+    tg[0, :, 1] -= 0.010
+    v = 6e-3
+    tg[1, :, 1] += v * np.clip(t - 0.5, 0.0, None)
+    g = arm.default_gains(0.0, 0.0)
+    gains = jax.tree.map(lambda a, b: jnp.stack([a, b]), g,
+                         g._replace(latency_s=jnp.float32(fit.latency_s), tau_s=jnp.float32(fit.tau_s)))
+    a = arm.make_arm()
+    run = jax.jit(jax.vmap(lambda tt, gg: arm.rollout(a, tt, jnp.asarray(q0, jnp.float32), gg,
+                                                      jnp.asarray(x0, jnp.float32))))
+    x, q, tau = run(jnp.asarray(tg, jnp.float32), gains)
+    return {"fit": fit, "t": t, "target": tg, "x": np.asarray(x, float), "q": np.asarray(q, float),
+            "tau": np.asarray(tau, float), "v": v, "torque_max": np.asarray(a.phys.torque_max)}
+
+
+def test_static_target_is_reached(rollouts):
+    x, tg = rollouts["x"][0], rollouts["target"][0]
+    e = np.linalg.norm(x - tg, axis=1)
+    assert e[0] > 0.017  # started 18 mm away
+    # after 2 s the error is at the controller's own (float32) resolution: < 0.02 mm
+    assert np.max(e[500:]) < 2e-5
+    assert np.all(np.abs(rollouts["tau"][0]) <= rollouts["torque_max"] + 1e-3)
+
+
+def test_ramp_lag_matches_identified_latency_and_bandwidth(rollouts):
+    fit, x, tg, t, v = rollouts["fit"], rollouts["x"][1], rollouts["target"][1], rollouts["t"], rollouts["v"]
+    total = fit.latency_s + fit.tau_s
+    assert 0.28 < total < 0.35  # the fit lands on Table 1's 0.30-0.33 s
+    keep = t > 0.5 + total + 5 * fit.tau_s  # steady ramp
+    lag = arm.lag_s(x[keep, 1], tg[keep, 1], DT)
+    # the arm's own dynamics add < 10 ms to the identified e^{-sL}/(Ts+1)
+    assert lag == pytest.approx(total, abs=0.010)
+    # steady ramp error V (L + T), within 5 %
+    assert np.mean(tg[keep, 1] - x[keep, 1]) == pytest.approx(v * total, rel=0.05)
+    # and off-axis (orientation / other axes) the error stays below 0.05 mm
+    assert np.max(np.abs(x[keep][:, [0, 2]] - tg[keep][:, [0, 2]])) < 5e-5
+
+
+def test_lag_fit_recovers_known_parameters():
+    """The least squares inverts its own forward model (synthetic 'Table 1' from known L, T)."""
+    speeds = [3.0, 6.0, 10.0]
+    stats = arm.table1_statistics(speeds, 20.0, 14.0, 1.0, DT, 0.15, 0.12)
+    fit = arm.fit_lag_model(speeds, stats[:, 0], stats[:, 1], 20.0, 14.0, 1.0, DT, x0=(0.25, 0.05))
+    assert fit.latency_s == pytest.approx(0.15, abs=0.01)
+    assert fit.tau_s == pytest.approx(0.12, abs=0.01)
+
+
+# ---- offline kinematic check ------------------------------------------------------------------
+
+def test_envelope_check_passes_at_treatment_pose_and_flags_bad_targets(plain):
+    q0 = arm.home_qpos(plain)
+    x0, _ = arm.focus_pose(plain, q0)
+    ok = arm.check_envelope(plain, q0, arm.envelope_points(x0, arm.ENVELOPE_M))
+    assert ok.ok and ok.points.shape[0] > 20
+    far = arm.check_envelope(plain, q0, [x0 + np.array([3.0, 0.0, 0.0])])  # beyond the reach
+    assert not far.ok and not far.reachable[0] and far.residual_m[0] > 0.1
+    floor = arm.check_envelope(plain, q0, [x0 * np.array([1.0, 1.0, 0.0]) + [0, 0, -0.25]])
+    # focus 25 cm under the floor: reachable by IK, but the LINAC then penetrates the floor
+    assert floor.reachable[0] and not floor.collision_free[0] and not floor.ok
+
+
+def test_self_collision_is_detected(plain):
+    q = arm.home_qpos(plain)
+    assert arm.collisions(plain, q) == []
+    q[1], q[2] = 0.0, 2.0  # elbow folded: the forearm swings into the upper arm
+    pairs = {frozenset(c[:2]) for c in arm.collisions(plain, q)}
+    assert frozenset(("upper_arm", "forearm")) in pairs
+
+
+# ---- latency prediction and config validation --------------------------------------------------
+
+@pytest.mark.parametrize("n_shape, ratio", [(1, 0.05), (2, 0.3)])
+def test_nlms_removes_most_of_the_lag_on_breathing_motion(n_shape, ratio):
+    """Lujan shape -b cos^(2n)(pi t / tau - phi): n = 1 is one sinusoid (exactly predictable by a
+    linear filter), n = 2 has three harmonics (nLMS converges more slowly: a weaker bound)."""
+    rate, h = 25.0, 8  # 0.32 s ahead at 25 Hz
+    t = np.arange(1000) / rate
+    z = -10.0 * np.cos(np.pi * t / 4.5 - 0.3) ** (2 * n_shape)
+    p = np.asarray(arm.nlms_predict(jnp.asarray(z, jnp.float32), 12, h, 0.3), float)
+    e_pred = p[500:-h] - z[500 + h:]
+    e_hold = z[500:-h] - z[500 + h:]  # no prediction: the newest sample
+    assert np.sqrt(np.mean(e_pred ** 2)) < ratio * np.sqrt(np.mean(e_hold ** 2))
+
+
+def test_table1_config_is_validated(tmp_path):
+    from experiments.config import ConfigError
+    from experiments.robot_lag import load_config
+
+    good = load_config("configs/table1_robot_lag.toml")
+    assert good.motion_table.speeds_mm_s == (3.0, 6.0, 10.0)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[motion_table]\nstroke_mm = -1.0\n")
+    with pytest.raises(ConfigError, match="stroke_mm"):
+        load_config(bad)
+    bad.write_text("[paper]\nrms_mm = [0.9]\n")
+    with pytest.raises(ConfigError, match="one value per speed"):
+        load_config(bad)
