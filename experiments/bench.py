@@ -27,6 +27,9 @@ from mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from models.predictors import PREDICTORS, make_predictor, rmse  # noqa: E402
 
 
+VARIANTS = {"ekf_dense": ("ekf", {"structured": False})}  # the dense F P F^T reference
+
+
 def bench_predictor(name: str, batch: int, steps: int, dtype, repeat: int = 3) -> dict:
     rate = 28.0
     seconds = steps / rate
@@ -34,9 +37,10 @@ def bench_predictor(name: str, batch: int, steps: int, dtype, repeat: int = 3) -
     tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
     y, z = cardiac_batch(jax.random.split(jax.random.PRNGKey(0), batch), t, tpl,
                          make_condition(sigma_mm=1.3, dtype=dtype), seconds, 80.0)
-    pred = make_predictor(name, rate)
+    base, static = VARIANTS.get(name, (name, {}))
+    pred = make_predictor(base, rate, **static)
     params = pred.default_params()
-    if name == "ekf":
+    if base == "ekf":
         params = params._replace(sigma_r=jnp.asarray(1.3))
     params = jax.tree.map(lambda v: jnp.asarray(v, dtype), params)
     n_init = pred.min_history()
@@ -59,7 +63,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 100, 1000])
     ap.add_argument("--steps", type=int, default=1120)
-    ap.add_argument("--predictors", nargs="+", default=list(PREDICTORS))
+    ap.add_argument("--predictors", nargs="+", default=[*PREDICTORS, *VARIANTS],
+                    choices=[*PREDICTORS, *VARIANTS])
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--out", default="results/bench")

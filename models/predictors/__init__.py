@@ -59,17 +59,10 @@ def make_predictor(name: str, rate_hz: float, **static) -> Predictor:
     return cls(rate_hz=float(rate_hz), **defaults, **static)
 
 
-def with_params(params, **values):
-    """Replace fields of a params NamedTuple (values cast to arrays like the defaults)."""
-    import jax.numpy as jnp
-
-    return params._replace(**{k: jnp.asarray(v) for k, v in values.items()})
-
-
 __all__ = [
     "ARParams", "ARPredictor", "ARState", "EKFParams", "EKFState", "FourierEKF", "LastCycle",
     "LastCycleParams", "LastCycleState", "PARAM_RANGES", "PREDICTORS", "Predictor",
     "STATIC_RANGES", "WFLC", "WFLCParams", "WFLCState", "make_predictor", "rmse", "rmse_checked",
     "rollout_state", "state_is_sound",
-    "rollout", "scan_steps", "with_params",
+    "rollout", "scan_steps",
 ]
