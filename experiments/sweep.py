@@ -10,13 +10,10 @@ size (keys are split once for all trials).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
 import json
 import math
-import os
 import platform
-import shutil
 import subprocess
 import sys
 import time
@@ -34,6 +31,7 @@ from mocap.template import default_template, fit_cycle
 from mocap.traces import cardiac_batch, make_condition, recorded_batch
 from models.predictors import make_predictor, rmse, rmse_checked
 
+from .checkpoint import atomic_write, chunk_store, save_npz
 from .config import ConfigError, StudyConfig, conditions
 
 RESULT_COLUMNS = [
@@ -140,23 +138,6 @@ def environment() -> dict:
             "device_count": jax.device_count()}
 
 
-def _savez(path: Path, arrays: dict) -> None:
-    with path.open("wb") as fh:
-        np.savez(fh, **arrays)
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary file in the same folder, then rename (never a partial file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def key_record(cfg: StudyConfig) -> dict:
     """How the trial keys were made (the same for every condition and predictor)."""
     return {"seed": cfg.seed, "trials": cfg.eval.trials, "chunk": cfg.eval.chunk,
@@ -186,56 +167,22 @@ def run_study(cfg: StudyConfig, out_dir: str | Path = "results", resume: bool = 
 
     Returns the tidy result table (one row per predictor and condition).  Per-trial RMSEs are
     kept in ``<name>_trials.npz``.  Finished chunks live in ``<out_dir>/_work/<name>/`` until the
-    table is written; ``resume=True`` reuses them, refusing if the config changed.
+    table is written (``experiments.checkpoint``); ``resume=True`` reuses them, refusing if the
+    config changed.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out_dir = Path(out_dir)
     with precision(cfg.dtype):  # read and check any motion file before writing anything
         source = TraceSource(cfg, jnp.float64 if cfg.dtype == "float64" else jnp.float32)
-    with _exclusive(out_dir / "_work" / f"{cfg.name}.lock", cfg.name):
-        return _run_study_locked(cfg, out_dir, resume, log, source)
+    manifest = {"keys": key_record(cfg), "config": cfg.to_dict(), "environment": environment()}
+    with chunk_store(out_dir, cfg.name, cfg.digest(), manifest, resume) as store:
+        table, trials = _run_conditions(cfg, source, store, log)
+        write_results(cfg, table, trials, out_dir)
+        store.finish()
+    return table
 
 
-@contextlib.contextmanager
-def _exclusive(lock_path: Path, name: str):
-    """Refuse a second concurrent run of the same study into the same folder.
-
-    ``flock`` is released by the kernel when the process dies, so a killed run leaves no stale lock.
-    """
-    import fcntl
-
-    lock_path.parent.mkdir(parents=True, exist_ok=True)
-    with lock_path.open("a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ConfigError(f"another run of study {name!r} is writing into {lock_path.parent.parent}; "
-                              "wait for it or use --out to write elsewhere") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log,
-                      source: "TraceSource") -> pd.DataFrame:
-    work = out_dir / "_work" / cfg.name
-    digest = cfg.digest()
-    manifest = work / "manifest.json"
-    if resume and manifest.exists():
-        old = json.loads(manifest.read_text())
-        if old.get("digest") != digest:
-            raise ConfigError(f"cannot resume: {work} holds chunks of a different configuration "
-                              f"(digest {old.get('digest')} != {digest}); run without --resume to start over")
-        for stale in work.glob(".*.tmp"):  # a write cut off by a kill; its chunk is recomputed
-            stale.unlink()
-    elif work.exists():
-        shutil.rmtree(work)
-    if not manifest.exists():
-        atomic_write(manifest, lambda p: p.write_text(json.dumps(
-            {"digest": digest, "keys": key_record(cfg), "config": cfg.to_dict(),
-             "environment": environment()}, indent=2)))
-
+def _run_conditions(cfg: StudyConfig, source: TraceSource, store, log):
     conds = conditions(cfg)
     ev = cfg.eval
     with precision(cfg.dtype):
@@ -250,42 +197,35 @@ def _run_study_locked(cfg: StudyConfig, out_dir: Path, resume: bool, log,
             n_init = int(math.floor(cond.eval.init_s * fs + 1e-9))
             setups = [predictor_setup(p, cond, dtype) for p in cond.predictors]
             per_pred = {p.name: [] for p in cfg.predictors}
+
+            def compute(lo, hi):
+                y, z = source(keys[lo:hi], cond, t)
+                chunk = {}
+                for (pred, params), pc in zip(setups, cfg.predictors):
+                    r, sound = batch_checked_fn(pred, n_init, cond.total_horizon)(params, z, y)
+                    # a diverged trace is stored as NaN: counted, never averaged in
+                    chunk[pc.name] = np.where(np.asarray(sound), np.asarray(r), np.nan)
+                return chunk
+
             for k in range(n_chunks):
                 lo, hi = k * ev.chunk, min(ev.trials, (k + 1) * ev.chunk)
-                path = work / f"c{ci:04d}_t{lo:09d}.npz"
-                if path.exists():
-                    with np.load(path) as f:
-                        chunk = {name: f[name] for name in per_pred}
-                    log(f"[{cfg.name}] {cfg.sweep.param}={value:g} trials {lo}-{hi - 1}: reused")
-                else:
-                    t0 = time.perf_counter()
-                    y, z = source(keys[lo:hi], cond, t)
-                    chunk = {}
-                    for (pred, params), pc in zip(setups, cfg.predictors):
-                        fn = batch_checked_fn(pred, n_init, cond.total_horizon)
-                        r, sound = fn(params, z, y)
-                        # a diverged trace is stored as NaN: counted, never averaged in
-                        chunk[pc.name] = np.where(np.asarray(sound), np.asarray(r), np.nan)
-                    atomic_write(path, lambda p: _savez(p, chunk))
-                    log(f"[{cfg.name}] condition {ci + 1}/{len(conds)} {cfg.sweep.param}={value:g} "
-                        f"trials {lo}-{hi - 1}: {time.perf_counter() - t0:.2f} s "
-                        f"(elapsed {time.perf_counter() - t_start:.1f} s)")
+                t0 = time.perf_counter()
+                chunk, reused = store.load_or_compute(f"c{ci:04d}_t{lo:09d}", lambda: compute(lo, hi))
+                what = "reused" if reused else f"{time.perf_counter() - t0:.2f} s"
+                log(f"[{cfg.name}] condition {ci + 1}/{len(conds)} {cfg.sweep.param}={value:g} "
+                    f"trials {lo}-{hi - 1}: {what} (elapsed {time.perf_counter() - t_start:.1f} s)")
                 for name in per_pred:
                     per_pred[name].append(chunk[name])
             for pc in cfg.predictors:
                 r = np.concatenate(per_pred[pc.name])
                 trials[f"{pc.name}/{ci}"] = r
                 rows.append(_summarise(cfg, cond, value, pc.name, r))
-
-    table = pd.DataFrame(rows, columns=RESULT_COLUMNS)
-    write_results(cfg, table, trials, out_dir)
-    shutil.rmtree(work, ignore_errors=True)
-    return table
+    return pd.DataFrame(rows, columns=RESULT_COLUMNS), trials
 
 
 def write_results(cfg: StudyConfig, table: pd.DataFrame, trials: dict, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_dir / f"{cfg.name}_trials.npz", lambda p: _savez(p, trials))
+    atomic_write(out_dir / f"{cfg.name}_trials.npz", lambda p: save_npz(p, trials))
     meta = {"config": cfg.to_dict(), "digest": cfg.digest(), "keys": key_record(cfg),
             "environment": environment(), "columns": RESULT_COLUMNS}
     atomic_write(out_dir / f"{cfg.name}.json", lambda p: p.write_text(json.dumps(meta, indent=2)))
