@@ -23,6 +23,7 @@ of any folder of real RR records, side by side.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -46,6 +47,7 @@ from models.predictors import rollout
 
 from .config import (ConfigError, EvalConfig, SensorConfig, StudyConfig, parse_predictor, parse_section, read_toml,
                      validate_study)
+from .checkpoint import chunk_store
 from .sweep import atomic_write, environment, precision, predictor_setup
 
 # Paper's parameters (Section 4.2): the third study follows the second, so the EKF uses
@@ -214,8 +216,12 @@ def _summary(r: np.ndarray) -> tuple[float, float, float, int, int]:
 
 
 def run_fig11_config(cfg: Fig11Config, out_dir: str | Path = "results",
-                     log: Callable[[str], None] | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Run the study; returns (Fig. 11 table, Fig. 10B subject table) and writes the outputs."""
+                     log: Callable[[str], None] | None = None,
+                     resume: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Run the study; returns (Fig. 11 table, Fig. 10B subject table) and writes the outputs.
+
+    Each finished chunk of trials of a subject is kept under ``<out_dir>/_work/<name>/`` until
+    the tables are written; ``resume=True`` reuses them (``experiments.checkpoint``)."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     ev, sen = cfg.eval, cfg.sensor
     study = cfg.study()
@@ -223,7 +229,9 @@ def run_fig11_config(cfg: Fig11Config, out_dir: str | Path = "results",
     fs = sen.rate_hz
     n_init = int(math.floor(ev.init_s * fs + 1e-9))
     rows, subj_rows, trials = [], [], {}
-    with precision(cfg.dtype):
+    digest = hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:16]
+    manifest = {"config": cfg.to_dict(), "environment": environment()}
+    with chunk_store(out_dir, cfg.name, digest, manifest, resume) as store, precision(cfg.dtype):
         dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
         t = sample_times(duration, fs, dtype)
         tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
@@ -253,13 +261,20 @@ def run_fig11_config(cfg: Fig11Config, out_dir: str | Path = "results",
                 make = lambda k: rec_fn(k, spec.rr, spec.starts)  # noqa: E731
             else:
                 make = lambda k: synth_fn(k, spec)  # noqa: E731
-            for lo in range(0, ev.trials, ev.chunk):
+            def compute(lo, make=make):
                 y, z, rr = make(keys[lo:lo + ev.chunk])
-                used += beats_in_span(np.asarray(rr), duration)
+                beats = beats_in_span(np.asarray(rr), duration)
+                out = {"beats": np.concatenate(beats), "beat_counts": np.array([len(b) for b in beats])}
                 for name, _, params in setups:
-                    r, m = fns[name](params, z, y)
-                    per[name][0].append(np.asarray(r))
-                    per[name][1].append(np.asarray(m))
+                    out[f"{name}/rmse"], out[f"{name}/maxabs"] = fns[name](params, z, y)
+                return out
+
+            for lo in range(0, ev.trials, ev.chunk):
+                chunk, _ = store.load_or_compute(f"s{si:04d}_t{lo:09d}", lambda: compute(lo))
+                used += np.split(chunk["beats"], np.cumsum(chunk["beat_counts"])[:-1])
+                for name, _, _ in setups:
+                    per[name][0].append(chunk[f"{name}/rmse"])
+                    per[name][1].append(chunk[f"{name}/maxabs"])
             hr = _hr_stats(used)
             subj_rows.append({"subject": label, "source": source, **hr})
             msg = []
@@ -276,9 +291,10 @@ def run_fig11_config(cfg: Fig11Config, out_dir: str | Path = "results",
                 msg.append(f"{name}={rm:.3f}")
             log(f"[{cfg.name}] subject {si + 1}/{len(sources)} {label}: HR {hr['mean_hr_bpm']:.1f} "
                 f"+- {hr['std_hr_bpm']:.1f} bpm; RMSE " + " ".join(msg))
-    table = pd.DataFrame(rows, columns=RESULT_COLUMNS)
-    subjects = pd.DataFrame(subj_rows, columns=SUBJECT_COLUMNS)
-    _write(cfg, table, subjects, trials, Path(out_dir))
+        table = pd.DataFrame(rows, columns=RESULT_COLUMNS)
+        subjects = pd.DataFrame(subj_rows, columns=SUBJECT_COLUMNS)
+        _write(cfg, table, subjects, trials, Path(out_dir))
+        store.finish()
     return table, subjects
 
 

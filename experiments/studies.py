@@ -45,14 +45,14 @@ def run_config(path: str | Path, out_dir: str | Path = "results", resume: bool =
         table = run_study(cfg, out_dir=out_dir, resume=resume)
         plot_sweep(table, Path(out_dir) / f"{cfg.name}.png", title=cfg.title)
         return kind, table
-    if resume:
-        raise ConfigError(f"--resume: {kind} studies run in one piece and cannot be resumed")
     if kind == "fig11":
         from .fig11 import apply_fig11_overrides, load_fig11_config, run_fig11_config
 
         cfg = apply_fig11_overrides(load_fig11_config(path), overrides)
-        table, _ = run_fig11_config(cfg, out_dir)
+        table, _ = run_fig11_config(cfg, out_dir, resume=resume)
         return kind, table
+    if resume:
+        raise ConfigError(f"--resume: {kind} studies run in one piece and cannot be resumed")
     if overrides:
         raise ConfigError(f"--set is not supported for {kind} studies; edit the config file")
     if kind == "servo":

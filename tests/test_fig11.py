@@ -93,3 +93,24 @@ def test_overrides_are_validated():
         apply_fig11_overrides(cfg, ["sensor.sigma_mm=-1"])
     with pytest.raises(ConfigError, match="use sensor"):
         apply_fig11_overrides(cfg, ["motion.bpm=60"])
+
+
+def test_interrupted_fig11_resumes_to_the_same_tables(tmp_path):
+    """Stopped after the first subject, a resumed run reuses its finished chunks and writes the
+    same CSVs, byte for byte, as an uninterrupted run."""
+    cfg = parse_fig11_config(TINY)
+    run_fig11_config(cfg, tmp_path / "ref", log=lambda m: None)
+
+    class Stop(Exception):
+        pass
+
+    def stop(msg):
+        raise Stop
+
+    with pytest.raises(Stop):
+        run_fig11_config(cfg, tmp_path / "run", log=stop)
+    pieces = list((tmp_path / "run" / "_work" / cfg.name).glob("s*.npz"))
+    assert pieces and all(p.name.startswith("s0000_") for p in pieces)
+    run_fig11_config(cfg, tmp_path / "run", log=lambda m: None, resume=True)
+    for suffix in (".csv", "_subjects.csv", "_ordering.csv"):
+        assert (tmp_path / "ref" / f"tiny{suffix}").read_bytes() == (tmp_path / "run" / f"tiny{suffix}").read_bytes()
