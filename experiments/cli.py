@@ -32,6 +32,25 @@ def _cmd_validate_rr(args) -> int:
     return 0
 
 
+def _cmd_tune(args) -> int:
+    from .tune import run_tune
+
+    table = run_tune(args.config, out_dir=args.out)
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    print(f"wrote results under {args.out}/")
+    return 0
+
+
+def _cmd_correlate(args) -> int:
+    from .correlate import correlate_recording
+
+    _, summary = correlate_recording(args.internal, args.external, model=args.model,
+                                     xray_every_s=args.xray_every, fifo=args.fifo, out=args.out,
+                                     delta_mm=args.delta)
+    print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()))
+    return 0
+
+
 def _cmd_mci(args) -> int:
     from .mci_characterize import characterize
 
@@ -63,8 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
         "Monte Carlo studies of motion-compensation predictors (Yuen et al. 2009; "
         "Schweikard et al. 2000)."))
     sub = ap.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run the study of a TOML config (sweep, fig11, servo or resp); "
-                                   "writes results/<name>.*")
+    r = sub.add_parser("run", help="run the study of a TOML config (sweep, fig11, servo, resp, table1, "
+                                   "arm tracking); writes results/<name>.*")
     r.add_argument("config")
     r.add_argument("--out", default="results", help="output folder (default: results)")
     r.add_argument("--resume", action="store_true", help="continue an interrupted run")
@@ -77,6 +96,19 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", default="results")
     v.add_argument("--name", default="rr_validation", help="output file stem")
     v.set_defaults(func=_cmd_validate_rr)
+    t = sub.add_parser("tune", help="tune predictor noise terms / PID gains by gradient (optax)")
+    t.add_argument("config")
+    t.add_argument("--out", default="results")
+    t.set_defaults(func=_cmd_tune)
+    k = sub.add_parser("correlate", help="run a respiratory correlation model on a paired recording")
+    k.add_argument("internal", help="internal trace (IntERAct text, or one CSV with t, ext_*, int_*)")
+    k.add_argument("external", nargs="?", default=None, help="external trace (IntERAct *_resp.txt)")
+    k.add_argument("--model", default="deformation")
+    k.add_argument("--xray-every", type=float, default=10.0, help="seconds between X-ray snapshots")
+    k.add_argument("--fifo", type=int, default=5, help="snapshots kept in the model")
+    k.add_argument("--delta", type=float, default=None, help="patient-motion threshold (mm); off if absent")
+    k.add_argument("--out", required=True)
+    k.set_defaults(func=_cmd_correlate)
     c = sub.add_parser("mci-characterize", help="fit the MCI's PID and measure its closed loop in MJX")
     c.add_argument("--out", default="results")
     c.add_argument("--seed", type=int, default=0)
