@@ -44,10 +44,13 @@ def _cmd_tune(args) -> int:
 def _cmd_correlate(args) -> int:
     from .correlate import correlate_recording
 
+    from .correlate import format_summary
+
     _, summary = correlate_recording(args.internal, args.external, model=args.model,
                                      xray_every_s=args.xray_every, fifo=args.fifo, out=args.out,
-                                     delta_mm=args.delta)
-    print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()))
+                                     delta_mm=args.delta, vel_window_s=args.vel_window,
+                                     dtype=args.dtype)
+    print(format_summary(summary))
     return 0
 
 
@@ -102,11 +105,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_cmd_tune)
     k = sub.add_parser("correlate", help="run a respiratory correlation model on a paired recording")
     k.add_argument("internal", help="internal trace (IntERAct text, or one CSV with t, ext_*, int_*)")
-    k.add_argument("external", nargs="?", default=None, help="external trace (IntERAct *_resp.txt)")
-    k.add_argument("--model", default="deformation")
+    k.add_argument("external", nargs="?", default=None,
+                   help="external trace (IntERAct <name>_resp.txt; default: beside INTERNAL)")
+    k.add_argument("--model", default="linear",
+                   help="deformation (the paper's), deformation_segment, linear (default: best on real "
+                        "breathing in results/resp_correlation.json), quadratic, dual_linear, ...")
     k.add_argument("--xray-every", type=float, default=10.0, help="seconds between X-ray snapshots")
     k.add_argument("--fifo", type=int, default=5, help="snapshots kept in the model")
     k.add_argument("--delta", type=float, default=None, help="patient-motion threshold (mm); off if absent")
+    k.add_argument("--vel-window", type=float, default=0.4, help="velocity window for dual models (s)")
+    k.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     k.add_argument("--out", required=True)
     k.set_defaults(func=_cmd_correlate)
     c = sub.add_parser("mci-characterize", help="fit the MCI's PID and measure its closed loop in MJX")

@@ -90,3 +90,115 @@ def plot_real(table: pd.DataFrame, traces: dict, out: str | Path, title: str = "
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, out)
+
+
+def plot_training(table: pd.DataFrame, curves: dict, out: str | Path, title: str = "") -> Path:
+    """Fig. 9 style: RMS error vs training points, one panel per source, a line per method."""
+    out = Path(out)
+    sources = list(dict.fromkeys(table["source"]))
+    fig, axes = plt.subplots(1, len(sources), figsize=(5.5 * len(sources), 4.2), squeeze=False)
+    for ax, src in zip(axes[0], sources):
+        sub = table[table["source"] == src]
+        for m in dict.fromkeys(sub["method"]):
+            g = sub[sub["method"] == m].groupby("n_points")["rmse_mean_mm"]
+            ax.plot(g.mean().index, g.mean().to_numpy(), "o-", ms=3, label=LABELS.get(m, m).replace("\n", " "))
+            if m == "deformation":   # the paper's three curves: one per chest emitter / target
+                for _, gg in sub[sub["method"] == m].groupby(["trace", "target"]):
+                    ax.plot(gg["n_points"], gg["rmse_mean_mm"], color="tab:blue", alpha=0.15, lw=0.8)
+        ax.set_xlabel("training points")
+        ax.set_ylabel("RMS error of predicted chest marker (mm)")
+        n_pairs = sub.groupby(["trace", "target"]).ngroups
+        ax.set_title(f"{src}: mean over {n_pairs} input/target pairs"
+                     + (" x patients" if src == "synthetic" else ""), fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def plot_correlation(table: pd.DataFrame, extra: dict, out: str | Path, title: str = "") -> Path:
+    """Left: beam-on RMSE per model/FIFO on each source.  Middle: error over treatment time.
+    Right: the regression-line test (RMS per trace beside the paper's 0.61 mm)."""
+    out = Path(out)
+    series, reg = extra["series"], extra["regression"]
+    fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(16, 4.6))
+    agg = table.groupby(["source", "method", "fifo"])["rmse_mean_mm"].mean().reset_index()
+    labels = [f"{m}:{k}" for m, k in dict.fromkeys(zip(agg["method"], agg["fifo"]))]
+    x = np.arange(len(labels))
+    srcs = list(dict.fromkeys(agg["source"]))
+    w = 0.8 / max(len(srcs), 1)
+    for j, src in enumerate(srcs):
+        g = agg[agg["source"] == src].set_index(["method", "fifo"])["rmse_mean_mm"]
+        vals = [g.get(tuple([lab.split(":")[0], int(lab.split(":")[1])]), np.nan) for lab in labels]
+        a1.bar(x + (j - len(srcs) / 2 + 0.5) * w, vals, w, label=src)
+    a1.set_xticks(x, labels, rotation=60, ha="right", fontsize=7)
+    a1.set_ylabel("beam-on RMSE (mm), mean over patients / traces")
+    top = float(np.nanmedian(agg["rmse_mean_mm"])) * 3.0
+    if np.isfinite(top) and agg["rmse_mean_mm"].max() > top:      # extrapolation blow-ups
+        a1.set_ylim(0, top)
+        for j, src in enumerate(srcs):
+            g = agg[agg["source"] == src]
+            for _, r in g[g["rmse_mean_mm"] > top].iterrows():
+                i = labels.index(f"{r['method']}:{r['fifo']}")
+                a1.text(i + (j - len(srcs) / 2 + 0.5) * w, top * 0.97, f"{r['rmse_mean_mm']:.0f}",
+                        ha="center", va="top", fontsize=6, rotation=90)
+    a1.legend(fontsize=7)
+    a1.grid(alpha=0.3, axis="y")
+    if not series.empty:
+        src = "interact" if (series["source"] == "interact").any() else "synthetic"
+        s = series[series["source"] == src]
+        n_tr = s["trace"].nunique()
+        for (m, k), g in s.groupby(["method", "fifo"], sort=False):
+            if m in ("deformation", "linear", "dual_linear", "none") and k in (5, 10, 20):
+                gm = g.groupby("t_s")["rmse_mean_mm"].agg(["mean", "count"])
+                gm = gm[gm["count"] >= max(1, n_tr // 2)]["mean"]      # times most traces reach
+                sm = gm.rolling(3, center=True, min_periods=1).mean()  # 30-s running mean
+                a2.plot(sm.index, sm.to_numpy(), lw=1.2, label=f"{m}:{k}",
+                        ls="-" if k == 5 else ("--" if k == 10 else ":"))
+        a2.set_xlabel("time since treatment start (s); an X-ray every interval")
+        a2.set_ylabel(f"RMSE per X-ray interval (mm), {src}\n(mean over traces, 3-interval running mean)")
+        a2.legend(fontsize=6, ncol=2)
+        a2.grid(alpha=0.3)
+    if not reg.empty:
+        for j, (src, g) in enumerate(reg.groupby("source")):
+            a3.scatter(g["internal_range_mm"], g["rms_ext_on_int_mm"], s=10, label=f"{src}: external on internal")
+            a3.scatter(g["internal_range_mm"], g["rms_int_on_ext_mm"], s=10, marker="x",
+                       label=f"{src}: internal on external")
+        a3.axhline(float(reg["paper_rms_mm"].iloc[0]), color="k", ls="--", lw=1, label="paper: 0.61 mm (1 patient)")
+        a3.set_xlabel("range of internal absolute displacement at the snapshots (mm)")
+        a3.set_ylabel("regression-line RMS deviation (mm)")
+        a3.set_title(f"regression test, {int(reg['n_snapshots'].max())} snapshots per trace", fontsize=8)
+        a3.legend(fontsize=6)
+        a3.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def plot_motion(table: pd.DataFrame, extra: dict, out: str | Path, title: str = "") -> Path:
+    """ROC-style: detection at the next X-ray vs false-alarm probability per X-ray check, a curve
+    per shift size (points: the delta sweep; star: the calibrated delta), a panel per method."""
+    out = Path(out)
+    methods = list(dict.fromkeys(table["method"]))
+    fig, axes = plt.subplots(1, len(methods), figsize=(5.5 * len(methods), 4.4), squeeze=False)
+    for ax, m in zip(axes[0], methods):
+        sub = table[table["method"] == m]
+        for s, g in sub.groupby("shift_mm"):
+            fixed = g[g["delta"] != "calibrated"].sort_values("delta_mean_mm")
+            line, = ax.plot(fixed["false_alarm_per_check"], fixed["tpr_next_xray"], "o-", ms=3,
+                            label=f"shift {s:g} mm")
+            cal = g[g["delta"] == "calibrated"]
+            ax.plot(cal["false_alarm_per_check"], cal["tpr_next_xray"], "*", ms=10, color=line.get_color())
+        ax.set_xscale("symlog", linthresh=1e-3)
+        ax.set_xlabel("false alarms per X-ray check (no shift yet)")
+        ax.set_ylabel("shift detected at the next X-ray")
+        ax.set_title(f"{LABELS.get(m, m).replace(chr(10), ' ')}; points: delta sweep, star: calibrated",
+                     fontsize=8)
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, out)

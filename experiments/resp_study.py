@@ -17,6 +17,15 @@ Real data (``mode = "real"``): the IntERAct pairs (internal tumour trajectory, 1
 signal; X-ray snapshots are samples of the measured internal trajectory) and, with
 ``real.extmarker``, the paper's own hypothesis test on the ExtMarker sessions (one abdominal
 marker predicts each other marker, 3-D on both sides).  Absent folders are skipped with a message.
+
+Three further studies, each told by the one table only it has (``RespConfig.study``), all run by
+``run_resp``: ``[training_size]`` (Fig. 9: chest marker from an abdominal marker vs the number of
+training points; ``run_training_size``), ``[correlation_study]`` (correlation error over time with FIFO
+updates per model and FIFO size, the regression-line test and the recommended model;
+``run_correlation``) and ``[patient_motion]`` (ROC-style sweep of delta and shift size;
+``run_patient_motion``).  Each computes everything first, then writes ``<name>.csv`` (tidy),
+``<name>.json`` (config, environment, the paper's statement, summaries) and ``<name>.png``; the
+correlation study also ``<name>_series.csv`` and ``<name>_regression.csv``.
 """
 from __future__ import annotations
 
@@ -38,7 +47,7 @@ import pandas as pd
 from mocap.breathing import DEFAULT_SPEC, make_spec, simulate_batch, xray_localise
 from mocap.io import TraceFileError
 from mocap.resp_io import extmarker_sessions, interact_pairs, read_extmarker, read_interact
-from models.correlation import Snapshot, beam_on_rmse, default_monitor_params, track
+from models.correlation import External, Snapshot, beam_on_rmse, calibrate_delta, default_monitor_params, track
 from models.resp_comparators import METHODS, make_estimator
 
 from .config import ConfigError, check_value, parse_section, read_toml
@@ -132,6 +141,46 @@ class RealConfig:
 
 
 @dataclass(frozen=True)
+class TrainingConfig:
+    """Fig. 9: RMS error of predicting a chest marker from an abdominal one vs training points."""
+    n_points: tuple[int, ...] = field(
+        default=(2, 7, 12, 17, 22, 27, 32), metadata=_rng(2, 200, doc="training-set sizes (2, then steps of 5)"))
+    spacing_s: float = field(default=1.1, metadata=_rng(0.05, 60.0, doc="time between training points (s)"))
+    methods: tuple[str, ...] = field(
+        default=("deformation", "deformation_segment", "linear", "dual_linear"),
+        metadata={"choices": METHODS, "doc": "models built from the training points"})
+    rate_hz: float = field(default=10.0, metadata=_rng(1.0, 100.0, doc="sample rate (synthetic) and ExtMarker resampling (Hz)"))
+    duration_s: float = field(default=150.0, metadata=_rng(10.0, 1e4, doc="synthetic trace length (s)"))
+    input_marker: int = field(default=4, metadata=_rng(3, 5, doc="synthetic abdominal input marker (3-5); chest markers 0-2 are predicted"))
+    synthetic: bool = field(default=True, metadata={"doc": "run on synthetic vests"})
+    real: bool = field(default=True, metadata={"doc": "run on the ExtMarker sessions (real.extmarker_*)"})
+
+
+@dataclass(frozen=True)
+class CorrelationConfig:
+    """Correlation error over time with FIFO updates, per model and FIFO size."""
+    models: tuple[str, ...] = field(
+        default=("deformation:5", "deformation_segment:5", "linear:5", "quadratic:5", "dual_linear:5",
+                 "none:5", "deformation:10", "linear:10", "dual_linear:10", "linear:20", "dual_linear:20"),
+        metadata={"doc": "'method:fifo' entries (method from the study's methods, fifo 2-100)"})
+    synthetic: bool = field(default=True, metadata={"doc": "run on synthetic patients"})
+    real: bool = field(default=True, metadata={"doc": "run on the IntERAct pairs"})
+    regression_snapshots: int = field(
+        default=50, metadata=_rng(3, 100000, doc="snapshots of the regression-line test (50 in the paper)"))
+
+
+@dataclass(frozen=True)
+class PatientMotionConfig:
+    """Patient-motion detection: sweep of the threshold delta and of the shift size."""
+    delta_mm: tuple[float, ...] = field(
+        default=(0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0), metadata=_rng(0.0, 1000.0, False, True, doc="thresholds (mm)"))
+    shift_mm: tuple[float, ...] = field(
+        default=(1.0, 2.0, 3.0, 5.0, 8.0), metadata=_rng(0.0, 100.0, False, True, doc="rigid shift sizes (mm)"))
+    methods: tuple[str, ...] = field(default=("deformation", "linear"), metadata={
+        "choices": tuple(m for m in METHODS if m not in ("gating", "none")), "doc": "correlation models"})
+
+
+@dataclass(frozen=True)
 class RespConfig:
     name: str = "resp"
     title: str = ""
@@ -144,6 +193,17 @@ class RespConfig:
     treatment: TreatmentConfig = TreatmentConfig()
     eval: RespEvalConfig = RespEvalConfig()
     real: RealConfig = RealConfig()
+    training_size: TrainingConfig | None = None
+    correlation_study: CorrelationConfig | None = None
+    patient_motion: PatientMotionConfig | None = None
+
+    @property
+    def study(self) -> str:
+        """'training_size', 'correlation_study', 'patient_motion' (its table) or 'tracking'."""
+        for key in STUDY_TABLES:
+            if getattr(self, key) is not None:
+                return key
+        return "tracking"
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -152,7 +212,10 @@ class RespConfig:
 
 
 _SECTIONS = {"patients": PatientsConfig, "sensor": RespSensorConfig, "treatment": TreatmentConfig,
-             "eval": RespEvalConfig, "real": RealConfig}
+             "eval": RespEvalConfig, "real": RealConfig, "training_size": TrainingConfig,
+             "correlation_study": CorrelationConfig, "patient_motion": PatientMotionConfig}
+#: The distinctive tables of the respiratory studies (at most one per config).
+STUDY_TABLES = ("training_size", "correlation_study", "patient_motion")
 
 
 def parse_resp_config(raw: dict) -> RespConfig:
@@ -186,8 +249,14 @@ def parse_resp_config(raw: dict) -> RespConfig:
     for key, cls in _SECTIONS.items():
         if key in raw:
             kw[key] = parse_section(cls, raw[key], key)
+    present = [k for k in STUDY_TABLES if k in raw]
+    if len(present) > 1:
+        raise ConfigError(f"tables {present} in one config; a respiratory config has at most one of "
+                          f"{list(STUDY_TABLES)}")
     cfg = RespConfig(**kw)
     _validate(cfg)
+    if cfg.correlation_study is not None:
+        parse_model_specs(cfg.correlation_study.models)
     return cfg
 
 
@@ -213,6 +282,24 @@ def _validate(cfg: RespConfig) -> None:
                                   f"{s.ir_rate_hz} Hz; X-ray pairs are triggered on the IR clock")
         if tr.treat_s < s.xray_interval_s:
             raise ConfigError(f"treatment.treat_s = {tr.treat_s} holds no X-ray interval of {s.xray_interval_s} s")
+
+
+def parse_model_specs(specs) -> list[tuple[str, int]]:
+    """'method:fifo' (or 'method', FIFO of the treatment table... here 5) -> [(method, fifo)]."""
+    out = []
+    for i, spec in enumerate(specs):
+        name, _, k = spec.partition(":")
+        check_value(f"correlation_study.models[{i}]", name, {"choices": METHODS})
+        try:
+            fifo = int(k) if k else 5
+        except ValueError:
+            raise ConfigError(f"correlation_study.models[{i}] = {spec!r}: fifo {k!r} is not an integer; "
+                              f"write 'method:fifo' with fifo in [2, 100]") from None
+        check_value(f"correlation_study.models[{i}] fifo", fifo, {"range": (2, 100, True, True)})
+        out.append((name, fifo))
+    if len(set(out)) != len(out):
+        raise ConfigError(f"correlation_study.models has duplicated entries: {list(specs)}")
+    return out
 
 
 def load_resp_config(path: str | Path) -> RespConfig:
@@ -290,8 +377,18 @@ def _synthetic_fn(cfg: RespConfig):
         y = trace.target[sl].reshape(X, L, 3)
         out = {}
         for name, est, params in methods:
-            o = track(est, params, mparams, init, treat, e, v, y, **_track_kwargs(name, cfg))
-            out[name] = (beam_on_rmse(o.err, o.beam), jnp.mean(o.beam.astype(dtype)), o.detected, o.delta)
+            kw = _track_kwargs(name, cfg)
+            o = track(est, params, mparams, init, treat, e, v, y, **kw)
+            # Extra outputs for the correlation and patient-motion studies: per-interval RMSE
+            # over beam-on samples (X,), deviations at the X-rays (X,), and delta as the paper's
+            # rule would calibrate it even when detection is off.
+            w = o.beam.astype(dtype)
+            per_int = jnp.sqrt(jnp.sum(w * o.err ** 2, axis=1) / jnp.sum(w, axis=1))
+            cal = o.delta if (kw["detect"] or name in ("gating", "none")
+                              or tr.init_xrays <= est.table_size) else \
+                calibrate_delta(est, params, mparams, init)
+            out[name] = (beam_on_rmse(o.err, o.beam), jnp.mean(o.beam.astype(dtype)), o.detected,
+                         o.delta, per_int, o.dev, cal)
         return out
 
     def run(keys):
@@ -316,7 +413,9 @@ def _detection_stats(det: np.ndarray, t_x: np.ndarray, event_t: np.ndarray, wind
     return int(has.sum()), int(detected.sum()), float(delays.mean()) if delays.size else float("nan"), hit
 
 
-def run_synthetic(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataFrame, dict]:
+def synthetic_raw(cfg: RespConfig, log: Callable[[str], None]):
+    """Per-method arrays over all patients: (rmse, beam_on, detected (P, X), delta,
+    per-interval rmse (P, X), deviation (P, X), calibrated delta), events and X-ray times."""
     fn, t_x = _synthetic_fn(cfg)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.eval.patients)
     acc: dict[str, list] = {n: [] for n in cfg.methods}
@@ -328,12 +427,19 @@ def run_synthetic(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataF
             acc[n].append(tuple(np.asarray(a) for a in res[n]))
         ev_acc.append(tuple(np.asarray(a) for a in events))
         log(f"[{cfg.name}] patients {lo}-{hi - 1} done")
-    shift_t, shift_mm, relax_t = (np.concatenate([e[i] for e in ev_acc]) for i in range(3))
+    events = tuple(np.concatenate([e[i] for e in ev_acc]) for i in range(3))
+    raw = {n: tuple(np.concatenate([a[i] for a in acc[n]]) for i in range(len(acc[n][0])))
+           for n in cfg.methods}
+    return raw, events, t_x
+
+
+def run_synthetic(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataFrame, dict]:
+    raw, (shift_t, shift_mm, relax_t), t_x = synthetic_raw(cfg, log)
     duration_min = (t_x[-1] - t_x[0] + cfg.sensor.xray_interval_s) / 60.0
     rows, per_patient = [], {}
     win = cfg.eval.detect_window_s
     for n in cfg.methods:
-        rmse, frac, det, delta = (np.concatenate([a[i] for a in acc[n]]) for i in range(4))
+        rmse, frac, det, delta = raw[n][:4]
         per_patient[n] = {"rmse_mm": rmse, "beam_on": frac, "delta_mm": delta}
         ns, ds, delay_s, hit_s = _detection_stats(det, t_x, shift_t, win)
         nr, dr, delay_r, hit_r = _detection_stats(det, t_x, relax_t, win)
@@ -493,6 +599,293 @@ def _track_jit(est, detect: bool, update: bool, min_snapshots: int):
         est, params, mp, init, treat, e, v, y, detect=detect, min_snapshots=min_snapshots, update=update))
 
 
+# ---- Fig. 9: training-set size (chest marker predicted from an abdominal marker) --------------
+
+def _fit_predict(est, params, t_tr, e_tr, v_tr, y_tr, e_ev, v_ev):
+    """Model built once from the training points, then predicting ``y`` for every eval sample."""
+    state = est.init(params, Snapshot(t_tr, e_tr, v_tr, y_tr[:, None, :]))
+    return jax.vmap(lambda e, v: est.predict(params, state, External(e, v))[0])(e_ev, v_ev)
+
+
+@functools.lru_cache(maxsize=None)
+def _fit_predict_jit(est, batched: bool):
+    f = functools.partial(_fit_predict, est)
+    if batched:
+        f = jax.vmap(f, in_axes=(None, None, 0, 0, 0, 0, 0))
+    return jax.jit(f)
+
+
+def training_indices(n_points, spacing_s: float, rate_hz: float, n_samples: int):
+    """Training sample indices per size (the first n of one schedule) and the common evaluation
+    start (after the largest training set), so every size is scored on the same samples."""
+    n_max = max(n_points)
+    idx = np.round(np.arange(n_max) * spacing_s * rate_hz).astype(int)
+    start = int(idx[-1]) + 1
+    if start >= n_samples - 10:
+        raise ConfigError(f"training_size.n_points up to {n_max} at training_size.spacing_s = {spacing_s} "
+                          f"need {start / rate_hz:.1f} s; the traces are only {n_samples / rate_hz:.1f} s")
+    return idx, start
+
+
+def run_training_size(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataFrame, dict]:
+    from mocap.breathing import draw_patient, marker_motion, n_breaths_needed
+    from mocap.sensor import add_noise
+
+    tc = cfg.training_size
+    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    rate = tc.rate_hz
+    lag = max(1, int(round(cfg.sensor.vel_window_s * rate)))
+    rows, curves = [], {}
+
+    def setup(name, n):
+        est = make_estimator(name, n)
+        return est, jax.tree.map(lambda v: jnp.asarray(v, dtype), est.default_params())
+
+    if tc.synthetic:
+        n_s = int(round(tc.duration_s * rate))
+        idx, start = training_indices(tc.n_points, tc.spacing_s, rate, n_s)
+        t = jnp.arange(n_s, dtype=dtype) / rate
+        spec = make_spec(dtype, **dataclasses.asdict(cfg.patients))
+        nb = n_breaths_needed(tc.duration_s + 6.0)
+
+        @jax.jit
+        def vests(keys):
+            def one(k):
+                k1, k2 = jax.random.split(k)
+                m = marker_motion(draw_patient(k1, spec, nb), t)
+                return add_noise(k2, m, cfg.sensor.ir_sigma_mm)
+            return jax.vmap(one)(keys)
+
+        keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.eval.patients)
+        m = vests(keys)                                          # (P, N, 6, 3)
+        vel = jax.vmap(lambda x: backward_velocity(x, lag, rate))(m)
+        a = tc.input_marker
+        for name in tc.methods:
+            for n in tc.n_points:
+                est, params = setup(name, n)
+                f = _fit_predict_jit(est, True)
+                ii = idx[:n]
+                for c in range(3):
+                    pred = f(params, t[ii], m[:, ii, a], vel[:, ii, a], m[:, ii, c],
+                             m[:, start:, a], vel[:, start:, a])
+                    err = np.asarray(jnp.linalg.norm(pred - m[:, start:, c], axis=-1))
+                    r = np.sqrt(np.mean(err ** 2, axis=1))
+                    rows.append(_train_row(cfg, "synthetic", f"vest_marker{a}", f"chest{c}", name, n, r))
+            log(f"[{cfg.name}] synthetic {name} done")
+    if tc.real:
+        em = Path(cfg.real.extmarker_folder) if cfg.real.extmarker_folder else default_extmarker_folder()
+        if not em.is_dir():
+            log(f"[{cfg.name}] ExtMarker part skipped: the folder {em} is absent (set real.extmarker_folder)")
+        else:
+            for name_tr, t_r, target, inp in extmarker_pairs(em, cfg.real.extmarker_input, rate):
+                idx, start = training_indices(tc.n_points, tc.spacing_s, rate, t_r.size)
+                e = jnp.asarray(inp, dtype)
+                v = backward_velocity(e, lag, rate)
+                y = jnp.asarray(target, dtype)
+                tt = jnp.asarray(t_r, dtype)
+                for name in tc.methods:
+                    for n in tc.n_points:
+                        est, params = setup(name, n)
+                        ii = idx[:n]
+                        n_ev = t_r.size - start
+                        pad = -(-n_ev // 512) * 512 - n_ev      # shape buckets: fewer compilations
+                        e_ev = jnp.concatenate([e[start:], jnp.repeat(e[-1:], pad, 0)])
+                        v_ev = jnp.concatenate([v[start:], jnp.repeat(v[-1:], pad, 0)])
+                        pred = _fit_predict_jit(est, False)(params, tt[ii], e[ii], v[ii], y[ii], e_ev, v_ev)[:n_ev]
+                        err = np.asarray(jnp.linalg.norm(pred - y[start:], axis=-1))
+                        rows.append(_train_row(cfg, "extmarker", name_tr.split("_from_")[0],
+                                               name_tr.split("_")[2], name, n, np.sqrt([np.mean(err ** 2)])))
+                        if name == "deformation" and n == 7:
+                            curves.setdefault(name_tr, {"t": t_r[start:], "y": target[start:],
+                                                        "pred": np.asarray(pred)})
+                log(f"[{cfg.name}] {name_tr} done")
+    return pd.DataFrame(rows, columns=TRAIN_COLUMNS), curves
+
+
+TRAIN_COLUMNS = ["study", "source", "trace", "target", "method", "n_points", "n", "rmse_mean_mm",
+                 "rmse_median_mm", "rmse_p90_mm", "seed", "dtype"]
+
+
+def _train_row(cfg, source, trace, target, method, n, r):
+    r = np.asarray(r, float)
+    return {"study": cfg.name, "source": source, "trace": trace, "target": target, "method": method,
+            "n_points": int(n), "n": int(r.size), "rmse_mean_mm": float(r.mean()),
+            "rmse_median_mm": float(np.median(r)), "rmse_p90_mm": float(np.percentile(r, 90)),
+            "seed": cfg.seed, "dtype": cfg.dtype}
+
+
+# ---- correlation error over time with FIFO updates ------------------------------------------
+
+def _fifo_cfg(cfg: RespConfig, methods, fifo: int) -> RespConfig:
+    tr = dataclasses.replace(cfg.treatment, table_size=fifo, min_snapshots=fifo)
+    return dataclasses.replace(cfg, methods=tuple(methods), treatment=tr, correlation_study=None)
+
+
+def regression_rms(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """(slope, intercept, RMS of the pointwise deviation of y from the least-squares line)."""
+    a, b = np.polyfit(x, y, 1)
+    return float(a), float(b), float(np.sqrt(np.mean((y - (a * x + b)) ** 2)))
+
+
+def _regression_row(cfg, source, trace, internal, external, n_snap):
+    """The paper's test (Results, second experiment): absolute displacements (3-D distance from the
+    first snapshot, as for Fig. 10) of internal (x) and external (y) at ``n_snap`` snapshots."""
+    idx = np.unique(np.round(np.linspace(0, internal.shape[0] - 1, n_snap)).astype(int))
+    di = np.linalg.norm(internal[idx] - internal[idx[0]], axis=-1)
+    de = np.linalg.norm(external[idx] - external[idx[0]], axis=-1)
+    _, _, rms_paper = regression_rms(di, de)
+    a, b, rms_inv = regression_rms(de, di)
+    dia = np.linalg.norm(internal - internal[0], axis=-1)
+    dea = np.linalg.norm(external - external[0], axis=-1)
+    return {"study": cfg.name, "source": source, "trace": trace, "n_snapshots": int(idx.size),
+            "rms_ext_on_int_mm": rms_paper, "rms_int_on_ext_mm": rms_inv, "slope_int_per_ext": a,
+            "rms_int_on_ext_all_samples_mm": regression_rms(dea, dia)[2],
+            "r": float(np.corrcoef(di, de)[0, 1]), "internal_range_mm": float(np.ptp(di)),
+            "external_range_mm": float(np.ptp(de)), "paper_rms_mm": PAPER_REGRESSION_RMS_MM}
+
+
+#: Schweikard et al. (2000), Results: regression-line RMS of 50 X-ray pairs, one patient.
+PAPER_REGRESSION_RMS_MM = 0.61
+
+
+def run_correlation(cfg: RespConfig, log: Callable[[str], None]):
+    cc = cfg.correlation_study
+    specs = parse_model_specs(cc.models)
+    by_fifo: dict[int, list[str]] = {}
+    for name, k in specs:
+        by_fifo.setdefault(k, []).append(name)
+    dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
+    rows, series, reg = [], [], []
+    if cc.synthetic:
+        for k, names in by_fifo.items():
+            ck = _fifo_cfg(cfg, names, k)
+            raw, _, t_x = synthetic_raw(ck, log)
+            t_rel = t_x - t_x[0]
+            for n in names:
+                rmse, frac, per_int = raw[n][0], raw[n][1], raw[n][4]
+                rows.append(_corr_row(cfg, "synthetic", "synthetic", n, k, rmse, frac))
+                for j in range(per_int.shape[1]):
+                    col = per_int[:, j]
+                    series.append({"source": "synthetic", "trace": "synthetic", "method": n, "fifo": k,
+                                   "t_s": float(t_rel[j]), "rmse_mean_mm": float(np.nanmean(col)),
+                                   "rmse_median_mm": float(np.nanmedian(col)), "n": int(np.isfinite(col).sum())})
+        # The regression-line test on the same synthetic patients (IR rate, no X-ray noise).
+        spec = make_spec(dtype, **dataclasses.asdict(cfg.patients))
+        rate = cfg.sensor.ir_rate_hz
+        dur = cc.regression_snapshots * cfg.sensor.xray_interval_s / 4
+        tt = jnp.arange(int(dur * rate), dtype=dtype) / rate
+        keys = jax.random.split(jax.random.PRNGKey(cfg.seed), min(cfg.eval.patients, 200))
+        _, trs = jax.jit(lambda kk: simulate_batch(kk, tt, spec, cfg.sensor.ir_sigma_mm, dur))(keys)
+        tg, ex = np.asarray(trs.target, float), np.asarray(trs.ext, float)
+        for i in range(tg.shape[0]):
+            reg.append(_regression_row(cfg, "synthetic", f"patient{i}", tg[i], ex[i], cc.regression_snapshots))
+    if cc.real:
+        folder = Path(cfg.real.folder) if cfg.real.folder else default_real_folder()
+        if not folder.is_dir():
+            log(f"[{cfg.name}] real part skipped: the IntERAct folder {folder} is absent")
+        else:
+            paths = interact_pairs(folder, dedupe=cfg.real.dedupe)
+            key = jax.random.PRNGKey(cfg.seed)
+            for i, p in enumerate(paths):
+                pair = read_interact(p)
+                ext3 = np.stack([pair.external, 0 * pair.external, 0 * pair.external], 1)
+                reg.append(_regression_row(cfg, "interact", pair.name, pair.internal, ext3,
+                                           cc.regression_snapshots))
+                for k, names in by_fifo.items():
+                    ck = _fifo_cfg(cfg, names, k)
+                    mp = jax.tree.map(lambda v: jnp.asarray(v, dtype), default_monitor_params(
+                        ck.treatment.delta_scale, ck.treatment.delta_floor_mm))
+                    init, treat, e, v, y = real_snapshots(pair.t, pair.internal, pair.external, ck,
+                                                          jax.random.fold_in(key, i), dtype)
+                    for mname, est, params in _method_setup(ck, dtype):
+                        o = _track_jit(est, **_track_kwargs(mname, ck))(params, mp, init, treat, e, v, y)
+                        err, beam = np.asarray(o.err, float), np.asarray(o.beam)
+                        r = float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan")
+                        rows.append(_corr_row(cfg, "interact", pair.name, mname, k, np.asarray([r]),
+                                              np.asarray([beam.mean()])))
+                        L = err.shape[1] / float(1.0 / np.median(np.diff(pair.t)))
+                        for j in range(err.shape[0]):
+                            bj = beam[j]
+                            series.append({"source": "interact", "trace": pair.name, "method": mname, "fifo": k,
+                                           "t_s": j * L,
+                                           "rmse_mean_mm": float(np.sqrt(np.mean(err[j][bj] ** 2))) if bj.any() else float("nan"),
+                                           "rmse_median_mm": float("nan"), "n": int(bj.sum())})
+                log(f"[{cfg.name}] {pair.name}: done")
+    table = pd.DataFrame(rows, columns=CORR_COLUMNS)
+    return table, {"series": pd.DataFrame(series), "regression": pd.DataFrame(reg)}
+
+
+CORR_COLUMNS = ["study", "source", "trace", "method", "fifo", "n", "rmse_mean_mm", "rmse_median_mm",
+                "rmse_p95_mm", "beam_on_fraction", "seed", "dtype"]
+
+
+def _corr_row(cfg, source, trace, method, fifo, rmse, frac):
+    ok = np.isfinite(rmse)
+    pick = lambda f: float(f(rmse[ok])) if ok.any() else float("nan")  # noqa: E731
+    return {"study": cfg.name, "source": source, "trace": trace, "method": method, "fifo": int(fifo),
+            "n": int(rmse.size), "rmse_mean_mm": pick(np.mean), "rmse_median_mm": pick(np.median),
+            "rmse_p95_mm": pick(lambda a: np.percentile(a, 95)), "beam_on_fraction": float(np.mean(frac)),
+            "seed": cfg.seed, "dtype": cfg.dtype}
+
+
+def recommend(table: pd.DataFrame) -> dict:
+    """The best (method, fifo) by mean RMSE over the real IntERAct traces (synthetic if absent),
+    and its gain over the paper's deformation model with 5 snapshots."""
+    src = "interact" if (table["source"] == "interact").any() else "synthetic"
+    sub = table[(table["source"] == src) & (table["method"] != "none")]
+    agg = sub.groupby(["method", "fifo"])["rmse_mean_mm"].mean().sort_values()
+    (m, k), best = agg.index[0], float(agg.iloc[0])
+    ref = float(agg.get(("deformation", 5), float("nan")))
+    return {"model": m, "fifo": int(k), "criterion": f"lowest mean beam-on RMSE over the {src} traces",
+            "rmse_mm": best, "deformation_fifo5_rmse_mm": ref,
+            "reduction_vs_deformation_fifo5": (1.0 - best / ref) if ref == ref else None,
+            "ranking": [{"method": a, "fifo": int(b), "rmse_mm": float(v)} for (a, b), v in agg.items()]}
+
+
+# ---- patient-motion detection: ROC over delta and shift size ---------------------------------
+
+def run_patient_motion(cfg: RespConfig, log: Callable[[str], None]):
+    """Every synthetic patient shifts once (rigidly, random direction) at a time drawn in
+    [event_t_lo_s, event_t_hi_s]; per shift size the same patients (same seed).  Detection is
+    judged on the deviations of a run without detection: before the first detection, a run with
+    detection is identical, so the first exceedance of delta IS the first detection (``track``)."""
+    mc = cfg.patient_motion
+    rows = []
+    win = cfg.eval.detect_window_s
+    for s_mm in mc.shift_mm:
+        pat = dataclasses.replace(cfg.patients, shift_prob=1.0, shift_lo_mm=s_mm, shift_hi_mm=s_mm,
+                                  relax_prob=0.0)
+        tr = dataclasses.replace(cfg.treatment, detect=False)
+        cs = dataclasses.replace(cfg, methods=tuple(mc.methods), patients=pat, treatment=tr, patient_motion=None)
+        raw, (shift_t, _, _), t_x = synthetic_raw(cs, log)
+        after = t_x[None, :] >= shift_t[:, None]
+        nxt = np.argmax(after, axis=1)
+        has_next = after.any(axis=1)
+        in_win = after & (t_x[None, :] <= shift_t[:, None] + win)
+        pre = ~after
+        for n in mc.methods:
+            dev, cal = raw[n][5], raw[n][6]
+            for label, d in [(f"{x:g}", np.full(dev.shape[0], x)) for x in mc.delta_mm] + [("calibrated", cal)]:
+                exceed = dev > d[:, None]
+                first_pre = (exceed & pre).any(axis=1)
+                rows.append({
+                    "study": cfg.name, "method": n, "shift_mm": float(s_mm), "delta": label,
+                    "delta_mean_mm": float(np.mean(d)), "n_patients": int(dev.shape[0]),
+                    "tpr_next_xray": float(np.mean(exceed[np.arange(dev.shape[0]), nxt][has_next])),
+                    "tpr_window": float(np.mean((exceed & in_win).any(axis=1)[has_next])),
+                    "tpr_next_xray_no_prior_alarm": float(np.mean(
+                        (exceed[np.arange(dev.shape[0]), nxt] & ~first_pre)[has_next])),
+                    "false_alarm_per_check": float((exceed & pre).sum() / max(pre.sum(), 1)),
+                    "false_alarms_per_min": float((exceed & pre).sum()
+                                                  / max(pre.sum() * cfg.sensor.xray_interval_s / 60.0, 1e-9)),
+                    "patients_with_false_alarm": float(first_pre.mean()),
+                    "dev_after_shift_median_mm": float(np.median(dev[np.arange(dev.shape[0]), nxt][has_next])),
+                    "dev_before_shift_p95_mm": float(np.percentile(dev[pre], 95)),
+                    "seed": cfg.seed, "dtype": cfg.dtype})
+        log(f"[{cfg.name}] shift {s_mm:g} mm done")
+    return pd.DataFrame(rows), {}
+
+
 # ---- entry point -----------------------------------------------------------------------------
 
 def run_resp(config_path: str | Path, out_dir: str | Path = "results",
@@ -504,6 +897,8 @@ def run_resp(config_path: str | Path, out_dir: str | Path = "results",
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     cfg = load_resp_config(config_path)
     out_dir = Path(out_dir)
+    if cfg.study != "tracking":
+        return _run_study_table(cfg, out_dir, log)
     with precision(cfg.dtype):
         if cfg.mode == "synthetic":
             table, extra = run_synthetic(cfg, log)
@@ -514,8 +909,7 @@ def run_resp(config_path: str | Path, out_dir: str | Path = "results",
         return table
     meta = {"config": cfg.to_dict(), "environment": environment(), "columns": list(table.columns)}
     atomic_write(out_dir / f"{cfg.name}.json", lambda p: p.write_text(json.dumps(meta, indent=2)))
-    atomic_write(out_dir / f"{cfg.name}.csv",
-                 lambda p: table.to_csv(p, index=False, float_format="%.6g", lineterminator="\n"))
+    _write_csv(out_dir / f"{cfg.name}.csv", table)
     from .resp_plots import plot_real, plot_synthetic
 
     if cfg.mode == "synthetic":
@@ -523,3 +917,63 @@ def run_resp(config_path: str | Path, out_dir: str | Path = "results",
     else:
         plot_real(table, extra, out_dir / f"{cfg.name}.png", cfg.title or cfg.name)
     return table
+
+
+def _write_csv(path: Path, table: pd.DataFrame) -> None:
+    atomic_write(path, lambda p: table.to_csv(p, index=False, float_format="%.6g", lineterminator="\n"))
+
+
+STUDY_RUNNERS = {"training_size": "run_training_size", "correlation_study": "run_correlation",
+                 "patient_motion": "run_patient_motion"}
+
+
+def _run_study_table(cfg: RespConfig, out_dir: Path, log) -> pd.DataFrame:
+    """The studies of the [training_size], [correlation_study] and [patient_motion] tables: compute everything,
+    then write <name>.csv (+ side tables), <name>.json and <name>.png."""
+    from . import resp_plots
+
+    runner = globals()[STUDY_RUNNERS[cfg.study]]
+    with precision(cfg.dtype):
+        table, extra = runner(cfg, log)
+    if table.empty:
+        log(f"[{cfg.name}] no data: nothing written")
+        return table
+    meta = {"config": cfg.to_dict(), "study": cfg.study, "environment": environment(),
+            "columns": list(table.columns), "paper": PAPER_STATEMENTS[cfg.study]}
+    if cfg.study == "correlation_study":
+        meta["recommended"] = recommend(table)
+        reg = extra["regression"]
+        if not reg.empty:
+            meta["regression_summary"] = {
+                src: {"traces": int(len(g)), "rms_ext_on_int_mm_median": float(g["rms_ext_on_int_mm"].median()),
+                      "rms_int_on_ext_mm_median": float(g["rms_int_on_ext_mm"].median()),
+                      "paper_rms_mm": PAPER_REGRESSION_RMS_MM}
+                for src, g in reg.groupby("source")}
+        for key in ("series", "regression"):
+            if not extra[key].empty:
+                _write_csv(out_dir / f"{cfg.name}_{key}.csv", extra[key])
+    if cfg.study == "training_size":
+        meta["summary"] = (table.groupby(["source", "method", "n_points"])["rmse_mean_mm"].mean()
+                           .unstack("n_points").round(4).to_dict(orient="index"))
+        meta["summary"] = {f"{a}/{b}": {str(k): v for k, v in d.items()} for (a, b), d in meta["summary"].items()}
+    _write_csv(out_dir / f"{cfg.name}.csv", table)
+    atomic_write(out_dir / f"{cfg.name}.json", lambda p: p.write_text(json.dumps(meta, indent=2, default=str)))
+    plot = {"training_size": resp_plots.plot_training, "correlation_study": resp_plots.plot_correlation,
+            "patient_motion": resp_plots.plot_motion}[cfg.study]
+    plot(table, extra, out_dir / f"{cfg.name}.png", cfg.title or cfg.name)
+    return table
+
+
+#: What the paper states beside each study (quoted or paraphrased; no numbers of ours).
+PAPER_STATEMENTS = {
+    "training_size": "Fig. 9: RMS error of the predicted chest motion vs the number of training points "
+                "(2, then steps of 5), three chest emitters from one abdominal emitter; 'only a few "
+                "time points are sufficient for predicting the chest motion ... with high accuracy'.",
+    "correlation_study": "Results: regression line of 50 X-ray pairs (staple vs fiducial absolute "
+                   "displacement), RMS deviation 0.61 mm on one pancreas patient; the FIFO of five "
+                   "snapshots 'can compensate both for systematic drift ... and for small changes in "
+                   "the pattern of respiration'.",
+    "patient_motion": "Detecting Patient Motion: a deviation above delta between predicted and X-ray "
+              "positions switches the beam off; 'small values for delta give better accuracy, but "
+              "necessitate frequent re-computations'; delta set from the initialisation interval.",
+}

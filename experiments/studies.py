@@ -1,8 +1,8 @@
 """Which study a TOML config describes, and how to run it (``mocomp run`` dispatches here).
 
 A config's kind is told by the table only it has: ``[subjects]`` (Fig. 11, RR-modulated traces),
-``[instrument]`` (Section 6 servo through the MJX instrument), ``[treatment]`` (respiratory
-correlation study), ``[motion_table]`` (Schweikard Table 1: robot-arm lag), ``[internal]``
+``[instrument]`` (Section 6 servo through the MJX instrument), ``[treatment]``,
+``[training_size]``, ``[correlation_study]`` or ``[patient_motion]`` (respiratory studies), ``[motion_table]`` (Schweikard Table 1: robot-arm lag), ``[internal]``
 (robot arm following a predicted internal target); anything else is a predictor sweep (Fig. 9).
 Each runner returns a table.
 """
@@ -22,7 +22,7 @@ def config_kind(raw: dict) -> str:
         return "fig11"
     if "instrument" in raw:
         return "servo"
-    if "treatment" in raw:
+    if "treatment" in raw or any(k in raw for k in ("training_size", "correlation_study", "patient_motion")):
         return "resp"
     if "motion_table" in raw:
         return "table1"

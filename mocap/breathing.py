@@ -154,12 +154,12 @@ def draw_patient(key: jax.Array, spec: BreathingSpec, n_breaths: int) -> Patient
     """Draw one patient from ``spec`` (``n_breaths`` static)."""
     dt = spec.period_lo_s.dtype
     ks = jax.random.split(key, 25)
-    u = lambda k, lo, hi, shape=(): lo + (hi - lo) * jax.random.uniform(k, shape, dt)  # noqa: E731
+    u = lambda k, lo, hi, shape=(): lo + (hi - lo) * jax.random.uniform(k, shape, jnp.float32).astype(dt)  # noqa: E731
     mean_period = u(ks[0], spec.period_lo_s, spec.period_hi_s)
-    periods = jnp.clip(mean_period * (1.0 + spec.period_cv * jax.random.normal(ks[1], (n_breaths,), dt)),
+    periods = jnp.clip(mean_period * (1.0 + spec.period_cv * jax.random.normal(ks[1], (n_breaths,), jnp.float32).astype(dt)),
                        2.0, 6.0)
-    deep = jax.random.uniform(ks[2], (n_breaths + 1,), dt) < spec.deep_prob
-    depth = jnp.maximum(1.0 + spec.amp_cv * jax.random.normal(ks[3], (n_breaths + 1,), dt), 0.2)
+    deep = jax.random.uniform(ks[2], (n_breaths + 1,), jnp.float32).astype(dt) < spec.deep_prob
+    depth = jnp.maximum(1.0 + spec.amp_cv * jax.random.normal(ks[3], (n_breaths + 1,), jnp.float32).astype(dt), 0.2)
     depth = jnp.where(deep, depth * spec.deep_scale, depth)
     n = jax.random.randint(ks[4], (), 1, 4).astype(dt)
     b_si = u(ks[5], spec.amp_si_lo_mm, spec.amp_si_hi_mm)
@@ -170,32 +170,32 @@ def draw_patient(key: jax.Array, spec: BreathingSpec, n_breaths: int) -> Patient
     amp = jnp.stack([b_perp * jnp.cos(ang), b_si, b_perp * jnp.sin(ang)])
     sign = jnp.where(jax.random.bernoulli(ks[9]), 1.0, -1.0).astype(dt)
     lag = sign * lag_for_hysteresis(h, b_perp, n)
-    base = jnp.asarray([0.0, 0.0, 0.0], dt) + 5.0 * jax.random.normal(ks[10], (3,), dt)
-    fid_offset = 10.0 * jax.random.normal(ks[11], (N_FIDUCIALS, 3), dt)
-    fid_scale = 1.0 + spec.fiducial_strain * jax.random.normal(ks[12], (N_FIDUCIALS,), dt)
-    drift_dir = _unit(jax.random.normal(ks[13], (3,), dt) * jnp.asarray([0.5, 1.0, 0.5], dt))
+    base = jnp.asarray([0.0, 0.0, 0.0], dt) + 5.0 * jax.random.normal(ks[10], (3,), jnp.float32).astype(dt)
+    fid_offset = 10.0 * jax.random.normal(ks[11], (N_FIDUCIALS, 3), jnp.float32).astype(dt)
+    fid_scale = 1.0 + spec.fiducial_strain * jax.random.normal(ks[12], (N_FIDUCIALS,), jnp.float32).astype(dt)
+    drift_dir = _unit(jax.random.normal(ks[13], (3,), jnp.float32).astype(dt) * jnp.asarray([0.5, 1.0, 0.5], dt))
     drift = u(ks[14], 0.0, spec.drift_max_mm_s) * drift_dir
     # Vest: chest row (SI +120 mm) and abdomen row (SI -30 mm), LR -60/0/+60, on the surface AP 100.
     lr = jnp.asarray([-60.0, 0.0, 60.0, -60.0, 0.0, 60.0], dt)
     si = jnp.asarray([120.0, 120.0, 120.0, -30.0, -30.0, -30.0], dt)
     marker_base = jnp.stack([lr, si, jnp.full((N_MARKERS,), 100.0, dt)], axis=1)
-    tilt = spec.ext_tilt * jax.random.normal(ks[15], (N_MARKERS, 2), dt)
+    tilt = spec.ext_tilt * jax.random.normal(ks[15], (N_MARKERS, 2), jnp.float32).astype(dt)
     marker_dir = _unit(jnp.concatenate([tilt, jnp.ones((N_MARKERS, 1), dt)], axis=1))
     chest = u(ks[16], spec.chest_amp_lo_mm, spec.chest_amp_hi_mm, (3,))
     abdomen = u(ks[17], spec.abdomen_amp_lo_mm, spec.abdomen_amp_hi_mm, (3,))
     marker_amp = jnp.concatenate([chest, abdomen])
     marker_phase = u(ks[18], -spec.ext_phase_max, spec.ext_phase_max, (N_MARKERS,))
-    has_shift = jax.random.uniform(ks[19], (), dt) < spec.shift_prob
+    has_shift = jax.random.uniform(ks[19], (), jnp.float32).astype(dt) < spec.shift_prob
     shift_t = jnp.where(has_shift, u(ks[20], spec.event_t_lo_s, spec.event_t_hi_s), jnp.inf)
     shift_vec = jnp.where(has_shift, u(ks[21], spec.shift_lo_mm, spec.shift_hi_mm)
-                          * _unit(jax.random.normal(ks[22], (3,), dt)), 0.0)
+                          * _unit(jax.random.normal(ks[22], (3,), jnp.float32).astype(dt)), 0.0)
     kr = jax.random.split(ks[23], 3)
-    has_relax = jax.random.uniform(kr[0], (), dt) < spec.relax_prob
+    has_relax = jax.random.uniform(kr[0], (), jnp.float32).astype(dt) < spec.relax_prob
     relax_t = jnp.where(has_relax, u(kr[1], spec.event_t_lo_s, spec.event_t_hi_s), jnp.inf)
     # Muscle relaxation: the patient sinks posteriorly and slides a little along SI.
-    relax_dir = _unit(jnp.asarray([0.0, 0.0, -1.0], dt) + 0.3 * jax.random.normal(kr[2], (3,), dt))
+    relax_dir = _unit(jnp.asarray([0.0, 0.0, -1.0], dt) + 0.3 * jax.random.normal(kr[2], (3,), jnp.float32).astype(dt))
     relax_vec = jnp.where(has_relax, spec.relax_mm * relax_dir, 0.0)
-    return Patient(periods, depth, jax.random.uniform(ks[24], (), dt), n, amp, lag, h, base,
+    return Patient(periods, depth, jax.random.uniform(ks[24], (), jnp.float32).astype(dt), n, amp, lag, h, base,
                    fid_offset, fid_scale, drift, marker_base, marker_dir, marker_amp, marker_phase,
                    shift_t, shift_vec, relax_t, relax_vec, jnp.broadcast_to(spec.relax_tau_s, ()))
 

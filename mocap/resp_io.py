@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .io import TraceFileError
+from .io import TraceFileError, read_columns
 
 EXTMARKER_HEADER = ("Frame", "Timestamp", "x", "y", "z")
 
@@ -209,3 +209,42 @@ def interact_pairs(folder: str | Path, dedupe: bool = True) -> list[Path]:
         seen.add(digest)
         out.append(p)
     return out
+
+
+class PairedRecording(NamedTuple):
+    """A user's paired recording: time, external and internal columns (names without prefix)."""
+
+    path: Path
+    t: np.ndarray              # (N,) s, strictly increasing
+    external: np.ndarray       # (N, E) external columns ``ext_*``
+    internal: np.ndarray       # (N, I) internal columns ``int_*``
+    ext_names: tuple[str, ...]
+    int_names: tuple[str, ...]
+
+
+def read_paired_csv(path: str | Path, min_rows: int = 4) -> PairedRecording:
+    """A CSV with a header: ``t``, external columns named ``ext_*`` and internal ones ``int_*``
+    (other columns are ignored).  Refuses, naming file and line, a missing ``t``/``ext_*``/
+    ``int_*`` column, a row with the wrong field count, NaN/inf/non-numeric fields and
+    non-increasing time (``mocap.io.read_columns``)."""
+    import csv
+
+    path = Path(path)
+    if not path.is_file():
+        raise TraceFileError(f"{path}: no such file")
+    with path.open(newline="") as fh:
+        try:
+            header = [h.strip() for h in next(csv.reader(fh))]
+        except StopIteration:
+            raise TraceFileError(f"{path}: the file is empty") from None
+    ext = tuple(h for h in header if h.startswith("ext_"))
+    intl = tuple(h for h in header if h.startswith("int_"))
+    if "t" not in header or not ext or not intl:
+        raise TraceFileError(f"{path}, line 1: header {header} needs a column 't', at least one "
+                             f"'ext_*' (external) and at least one 'int_*' (internal) column")
+    dup = sorted({h for h in header if header.count(h) > 1})
+    if dup:
+        raise TraceFileError(f"{path}, line 1: duplicated column(s) {dup}")
+    cols = read_columns(path, ("t", *ext, *intl), min_rows=min_rows)
+    return PairedRecording(path, cols["t"], np.stack([cols[c] for c in ext], 1),
+                           np.stack([cols[c] for c in intl], 1), ext, intl)

@@ -262,3 +262,58 @@ def beam_on_rmse(err: jax.Array, beam: jax.Array) -> jax.Array:
     w = beam.astype(err.dtype)
     return jnp.sqrt(jnp.sum(w * err * err) / jnp.sum(w))
 
+
+
+class StreamOutput(NamedTuple):
+    pred: jax.Array      # (N, M, 3) predicted internal markers at every sample
+    beam: jax.Array      # (N,) beam on
+    dev: jax.Array       # (N,) deviation at snapshot samples (NaN elsewhere)
+    detected: jax.Array  # (N,) motion detected at this sample's snapshot
+    count: jax.Array     # (N,) snapshots in the table used for this sample's prediction
+
+
+def track_stream(est, params, is_snap: jax.Array, t: jax.Array, ext: jax.Array, ext_vel: jax.Array,
+                 internal: jax.Array, delta: jax.Array | float = jnp.inf,
+                 min_snapshots: int | None = None, freeze_when_full: bool = False) -> StreamOutput:
+    """Sample-by-sample treatment of one recording, causal by construction.
+
+    At a sample with ``is_snap`` the X-ray of that sample (``internal[i]``, (M, 3)) is first
+    compared with the model's prediction (motion detection against ``delta``, once the table has
+    ``min_snapshots`` fresh snapshots), then pushed into the FIFO (or, on a detection, the table
+    is emptied and the snapshot dropped, as in ``track``); the prediction of sample i uses the
+    table after that step, i.e. only snapshots taken at or before ``t[i]``.  The beam is on
+    while the table holds ``min_snapshots`` (default: the table size) fresh snapshots and the
+    estimator's own ``beam`` is on.  ``freeze_when_full`` stops updating once the table is full
+    (the static plan of ``NoCompensation``).  ``internal`` at non-snapshot samples is unused."""
+    k_min = est.table_size if min_snapshots is None else min_snapshots
+    delta = jnp.asarray(delta, ext.dtype)
+    first = Snapshot(t[0], ext[0], ext_vel[0], internal[0])
+    state0 = est.rebuild(params, clear(table_from(jax.tree.map(lambda a: a[None], first), est.table_size)))
+    nan = jnp.asarray(jnp.nan, ext.dtype)
+
+    def body(carry, xs):
+        state, fresh = carry
+        flag, ti, e, v, y = xs
+        snap = Snapshot(ti, e, v, y)
+
+        def on_snap(state, fresh):
+            dev = deviation(est.predict(params, state, External(e, v)), y)
+            detected = (fresh >= k_min) & (dev > delta)
+            full = state.table.count >= est.table_size
+            keep = freeze_when_full & full
+            pushed = jax.tree.map(lambda a, b: jnp.where(keep, a, b), state.table, push(state.table, snap))
+            table = jax.tree.map(lambda a, b: jnp.where(detected, b, a), pushed, clear(state.table))
+            fresh = jnp.where(detected, 0, jnp.where(keep, fresh, fresh + 1))
+            return est.rebuild(params, table), fresh.astype(jnp.int32), dev, detected
+
+        def off_snap(state, fresh):
+            return state, fresh, nan, jnp.asarray(False)
+
+        state, fresh, dev, detected = jax.lax.cond(flag, on_snap, off_snap, state, fresh)
+        pred = est.predict(params, state, External(e, v))
+        beam = est.beam(params, state, External(e, v)) & (fresh >= k_min) & (state.table.count >= 1)
+        return (state, fresh), (pred, beam, dev, detected, state.table.count)
+
+    fresh0 = jnp.zeros((), jnp.int32)
+    _, out = jax.lax.scan(body, (state0, fresh0), (is_snap, t, ext, ext_vel, internal))
+    return StreamOutput(*out)

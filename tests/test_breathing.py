@@ -278,3 +278,15 @@ def test_interact_bad_files(tmp_path):
     (tmp_path / "c_resp.txt").write_text("\n".join(ext) + "\n")
     with pytest.raises(TraceFileError, match=r"c\.txt, line 7: sample spacing"):
         read_interact(tmp_path / "c.txt")
+
+
+def test_float64_patient_draws_the_float32_numbers():
+    """Random draws are made in float32 and cast: a float64 run sees the same patients."""
+    key = jax.random.PRNGKey(3)
+    p32 = jax.jit(lambda k: br.draw_patient(k, br.make_spec(jnp.float32), 20))(key)
+    with jax.enable_x64(True):
+        p64 = jax.jit(lambda k: br.draw_patient(k, br.make_spec(jnp.float64), 20))(key)
+        assert p64.periods.dtype == jnp.float64
+        for f in ("periods", "depth", "amp", "fid_offset", "marker_amp", "marker_phase", "base"):
+            np.testing.assert_allclose(np.asarray(getattr(p64, f)), np.asarray(getattr(p32, f)),
+                                       rtol=1e-5, atol=1e-5, err_msg=f)

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
 
 from models.correlation import (DeformationModel, External, Snapshot, calibrate_delta, clear,
                                 default_monitor_params, push, table_from, track)
@@ -384,3 +386,187 @@ def test_real_study_one_trace(shared_data, tmp_path):
     table = run_resp(cfg, tmp_path, log=lambda m: None).set_index("method")
     assert table.loc["none", "beam_on_fraction"] == 1.0
     assert table.loc["deformation", "rmse_mm"] < table.loc["none", "rmse_mm"]
+
+
+# ---- exact recovery of piecewise-linear relations ---------------------------------------------
+
+def _bent_path(rng, k=5):
+    """External snapshots on a bent 3-D path, acquired in order along it (one breath sweep)."""
+    steps = rng.normal(size=(k - 1, 3))
+    steps /= np.linalg.norm(steps, axis=1, keepdims=True)
+    lengths = rng.uniform(1.0, 4.0, k - 1)
+    origin = rng.normal(size=3)
+    return np.concatenate([[origin], origin + np.cumsum(steps * lengths[:, None], 0)]), lengths
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_piecewise_linear_recovered_exactly_per_segment(seed):
+    """Internal motion a piecewise-linear function of the external motion with its kinks at the
+    snapshots: the per-segment construction reproduces it exactly on the external curve."""
+    rng = np.random.default_rng(seed)
+    ext, _ = _bent_path(rng)
+    internal = rng.normal(size=(5, 2, 3)) * 4.0          # arbitrary vertices: gains differ per piece
+    model = DeformationModel(table_size=5, per_segment=True)
+    params = model.default_params()
+    state = model.init(params, snaps(ext, internal))
+    for i in range(4):
+        for mu in (0.1, 0.5, 0.9):
+            x = ext[i] + mu * (ext[i + 1] - ext[i])
+            want = internal[i] + mu * (internal[i + 1] - internal[i])
+            np.testing.assert_allclose(np.asarray(model.predict(params, state, ext_reading(x))), want, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_piecewise_linear_recovered_exactly_arc_length_when_speeds_proportional(seed):
+    """The paper's shared arc-length lambda is exact for a piecewise-linear internal path whose
+    pieces are traversed at a speed proportional to the external one (direction may change at
+    every snapshot); with unequal gains per piece it is not (the per-segment variant is)."""
+    rng = np.random.default_rng(100 + seed)
+    ext, lengths = _bent_path(rng)
+    dirs = rng.normal(size=(4, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    gain = 2.5
+    internal = np.concatenate([[np.zeros(3)], np.cumsum(dirs * (gain * lengths)[:, None], 0)])[:, None, :]
+    model = DeformationModel(table_size=5)
+    params = model.default_params()
+    state = model.init(params, snaps(ext, internal))
+    for i in range(4):
+        for mu in (0.2, 0.7):
+            x = ext[i] + mu * (ext[i + 1] - ext[i])
+            want = internal[i] + mu * (internal[i + 1] - internal[i])
+            np.testing.assert_allclose(np.asarray(model.predict(params, state, ext_reading(x))), want, atol=1e-9)
+    # Unequal gains per piece: the global lambda misplaces interior points.
+    uneven = np.concatenate([[np.zeros(3)], np.cumsum(dirs * (lengths * [1.0, 4.0, 0.5, 2.0])[:, None], 0)])[:, None, :]
+    st2 = model.init(params, snaps(ext, uneven))
+    x = ext[1] + 0.5 * (ext[2] - ext[1])
+    exact = uneven[1] + 0.5 * (uneven[2] - uneven[1])
+    assert np.linalg.norm(np.asarray(model.predict(params, st2, ext_reading(x))) - exact) > 0.1
+
+
+# ---- a shift larger than delta is always detected at the next X-ray ---------------------------
+
+_track_det = {}
+
+
+def _track_detect(name):
+    if name not in _track_det:
+        est = make_estimator(name)
+        _track_det[name] = (est, jax.jit(lambda p, mp, i, s, e, v, y: track(
+            est, p, mp, i, s, e, v, y, detect=True, min_snapshots=5)))
+    return _track_det[name]
+
+
+@pytest.mark.parametrize("name", ["deformation", "linear"])
+@given(shift_at=st.integers(1, 11), delta=st.floats(0.2, 5.0),
+       excess=st.floats(0.05, 10.0), direction=st.tuples(*[st.floats(-1, 1)] * 3))
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_shift_larger_than_delta_detected_at_next_xray(name, shift_at, delta, excess, direction):
+    """'Any deviation (exceeding a fixed threshold value delta) between predicted and actual
+    placement is thus regarded as displacement caused by patient motion': in a world the model
+    reproduces exactly, an internal shift of |s| > delta is flagged at the first X-ray after it,
+    and never before."""
+    d = np.asarray(direction)
+    assume(np.linalg.norm(d) > 0.1)
+    shift = (delta + excess) * d / np.linalg.norm(d)
+    init, treat, e, v, y = _linear_world(shift_at=shift_at, shift=tuple(shift))
+    est, fn = _track_detect(name)
+    mp = default_monitor_params(delta_scale=1.0, delta_floor_mm=delta)
+    out = fn(est.default_params(), mp, init, treat, e, v, y)
+    det = np.asarray(out.detected)
+    assert float(out.delta) == pytest.approx(delta, rel=1e-6)
+    assert det[shift_at] and not det[:shift_at].any()
+
+
+# ---- FIFO order ------------------------------------------------------------------------------
+
+@given(k=st.integers(2, 6), n=st.integers(1, 9))
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_fifo_order_matches_a_deque(k, n):
+    """push keeps the last k snapshots in acquisition order, oldest first (a deque of maxlen k);
+    while fewer than k are held, the leading slots repeat the oldest."""
+    from collections import deque
+
+    ref = deque(maxlen=k)
+    s0 = Snapshot(jnp.asarray(0.0), jnp.zeros(3), jnp.zeros(3), jnp.zeros((1, 3)))
+    tab = clear(table_from(jax.tree.map(lambda a: a[None], s0), k))
+    for j in range(n):
+        snap = Snapshot(jnp.asarray(float(j + 1)), jnp.full(3, j + 1.0), jnp.zeros(3), jnp.full((1, 3), -(j + 1.0)))
+        tab = push(tab, snap)
+        ref.append(j + 1.0)
+        want = [ref[0]] * (k - len(ref)) + list(ref)
+        np.testing.assert_array_equal(np.asarray(tab.t), want)
+        np.testing.assert_array_equal(np.asarray(tab.ext)[:, 0], want)
+        np.testing.assert_array_equal(np.asarray(tab.internal)[:, 0, 0], -np.asarray(want))
+        assert int(tab.count) == len(ref)
+
+
+# ---- track_stream (sample by sample) against track (interval by interval) ------------------
+
+def test_track_stream_matches_track_after_initialisation():
+    """Same snapshots and IR stream: the sample-wise loop of ``correlate`` predicts what the
+    interval-wise ``track`` of the studies predicts, once both tables hold the same snapshots."""
+    from models.correlation import track_stream
+
+    init, treat, e, v, y = _linear_world(n_init=5, n_x=6, L=4, shift_at=99)
+    rng = np.random.default_rng(0)
+    e = e + jnp.asarray(rng.normal(size=e.shape) * [0.5, 0.3, 0.2])      # off the line too
+    est = make_estimator("deformation")
+    params = est.default_params()
+    out = track(est, params, default_monitor_params(), init, treat, e, v, y, detect=False)
+    # Stream: the 5 init snapshots, then per interval its X-ray sample followed by L - 1 IR samples
+    # (the X-ray sample's reading is the snapshot's own; track predicts L samples after it).
+    ts, es, vs, ys, flag = [], [], [], [], []
+    for j in range(5):
+        ts.append(init.t[j]); es.append(init.ext[j]); vs.append(init.ext_vel[j]); ys.append(init.internal[j]); flag.append(True)
+    for k in range(6):
+        ts.append(treat.t[k]); es.append(treat.ext[k]); vs.append(treat.ext_vel[k]); ys.append(treat.internal[k]); flag.append(True)
+        for j in range(4):
+            ts.append(treat.t[k] + 0.1 * (j + 1)); es.append(e[k, j]); vs.append(v[k, j]); ys.append(treat.internal[k]); flag.append(False)
+    o = track_stream(est, params, jnp.asarray(flag), jnp.stack(ts), jnp.stack(es), jnp.stack(vs), jnp.stack(ys))
+    pred = np.asarray(o.pred)[np.asarray(flag) == False][:, 0, :]       # noqa: E712
+    np.testing.assert_allclose(pred, np.asarray(out.pred).reshape(-1, 3), atol=1e-9)
+    assert np.asarray(o.beam)[4:].all() and not np.asarray(o.beam)[:4].any()
+
+
+# ---- the new study tables --------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, msg", [
+    ('[correlation_study]\nmodels = ["linear:1"]\n', r"correlation_study\.models\[0\] fifo = 1 is out of range; allowed \[2, 100\]"),
+    ('[correlation_study]\nmodels = ["kalman:5"]\n', r"correlation_study\.models\[0\] = 'kalman' is not allowed"),
+    ('[correlation_study]\nmodels = ["linear:x"]\n', r"fifo 'x' is not an integer"),
+    ('[training_size]\nn_points = [1, 5]\n', r"training_size\.n_points\[0\] = 1 is out of range"),
+    ('[patient_motion]\nmethods = ["gating"]\n', r"patient_motion\.methods\[0\] = 'gating' is not allowed"),
+    ('[patient_motion]\ndelta_mm = [0.0]\n', r"patient_motion\.delta_mm\[0\] = 0.0 is out of range"),
+    ('[patient_motion]\n[training_size]\n', r"at most one of"),
+])
+def test_study_tables_refused_with_key_and_range(tmp_path, text, msg):
+    from experiments.config import ConfigError
+    from experiments.resp_study import load_resp_config
+
+    with pytest.raises(ConfigError, match=msg):
+        load_resp_config(_toml(tmp_path, text))
+
+
+def test_shipped_study_configs_parse():
+    from pathlib import Path
+
+    from experiments.resp_study import load_resp_config
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    kinds = {n: load_resp_config(root / f"resp_{n}.toml").study
+             for n in ("training_size", "correlation", "patient_motion")}
+    assert kinds == {"training_size": "training_size", "correlation": "correlation_study",
+                     "patient_motion": "patient_motion"}
+
+
+def test_regression_rms_and_training_schedule():
+    from experiments.resp_study import regression_rms, training_indices
+
+    x = np.linspace(0, 10, 50)
+    noise = np.tile([0.3, -0.3], 25)
+    a, b, r = regression_rms(x, 2.0 * x + 1.0 + noise)
+    # The alternating +-0.3 is (almost) orthogonal to the line: slope ~2, RMS ~0.3.
+    assert a == pytest.approx(2.0, abs=0.02) and r == pytest.approx(0.3, abs=0.01)
+    idx, start = training_indices((2, 7, 12), 1.1, 10.0, 1000)
+    np.testing.assert_array_equal(idx[:3], [0, 11, 22])
+    assert start == idx[11] + 1 and len(idx) == 12

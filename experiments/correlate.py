@@ -1,0 +1,200 @@
+"""Run one correlation model on a user's paired internal/external recording (``mocomp correlate``).
+
+Schweikard et al. (2000), "Computation of a Deformation Model" and "Practical Improvements":
+snapshots (X-ray pairs) are taken every ``xray_every_s`` seconds -- here, samples of the
+recorded internal trace play the X-ray role -- and the external trace plays the IR role at its
+full rate.  The FIFO of ``fifo`` snapshots is updated at every new snapshot and the model
+predicts the internal position at every sample from the external reading alone.  The
+prediction at time t uses only snapshots taken at or before t (``models.correlation.track_stream``).
+
+Inputs (``mocap.resp_io``):
+
+* an IntERAct text pair: ``internal`` = ``<name>.txt`` (``t LR SI AP rot1 rot2 rot3``) and
+  ``external`` = ``<name>_resp.txt`` (``t displacement_mm``; default: the partner beside it);
+* one CSV with a header: ``t``, external columns ``ext_*``, internal columns ``int_*``
+  (``external`` must then be None).  1-3 external columns are one point (missing axes zero);
+  3k columns (k > 1) are k markers, x/y/z in column order, and their centre of mass is the
+  external signal, as in the paper.  Internal columns likewise: 1-3 columns are one target,
+  3k columns k fiducials (the error is that of their centre of mass, as in the study).
+
+Output: one row per sample from the first snapshot on: ``t``, the external columns, for every
+internal column its true value and ``pred_<column>``, ``err_mm`` (3-D distance of the predicted
+target from the true one), ``beam`` (1 on / 0 off: off until the table holds ``fifo``
+snapshots, and after a detected patient motion until it is rebuilt), ``snapshot`` (1 where an
+X-ray was taken) and ``n_snapshots`` (table fill).  The summary's ``rmse_3d_mm`` is over the
+beam-on samples.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from mocap.io import TraceFileError
+from mocap.resp_io import read_interact, read_paired_csv
+from models.correlation import track_stream
+from models.resp_comparators import METHODS, make_estimator
+
+from .config import ConfigError, check_value
+from .sweep import atomic_write, precision
+
+#: The model the respiratory studies recommend (results/resp_correlation.json, "recommended").
+RECOMMENDED_MODEL = "linear"
+RECOMMENDED_FIFO = 10
+
+FIFO_RANGE = (2, 100)
+
+
+def load_recording(internal: str | Path, external: str | Path | None = None):
+    """(t (N,), ext columns (N, E), ext (N, 3), int (N, M, 3), ext_names, int_names, source)."""
+    ip = Path(internal)
+    if ip.suffix.lower() == ".csv":
+        if external is not None:
+            raise ConfigError(f"external = {str(external)!r}: a CSV recording holds both traces "
+                              f"(columns ext_* and int_*); give no external file")
+        rec = read_paired_csv(ip)
+        ext = _points(rec.external, rec.path, "ext_*").mean(axis=1)
+        intl = _points(rec.internal, rec.path, "int_*")
+        return rec.t, rec.external, ext, intl, rec.ext_names, rec.int_names, "csv"
+    tr = read_interact(ip, external)
+    ext = np.stack([tr.external, np.zeros_like(tr.external), np.zeros_like(tr.external)], 1)
+    return (tr.t, tr.external[:, None], ext, tr.internal[:, None, :], ("ext_disp",),
+            ("int_lr", "int_si", "int_ap"), "interact")
+
+
+def _points(a: np.ndarray, path: Path, what: str) -> np.ndarray:
+    """(N, k, 3) points from (N, C) columns: C <= 3 one point (zero-padded), C = 3k k points."""
+    n, c = a.shape
+    if c <= 3:
+        return np.concatenate([a, np.zeros((n, 3 - c))], 1)[:, None, :]
+    if c % 3:
+        raise TraceFileError(f"{path}, line 1: {c} {what} columns; use 1-3 (one point) or a "
+                             f"multiple of 3 (markers, x/y/z each)")
+    return a.reshape(n, c // 3, 3)
+
+
+def snapshot_mask(t: np.ndarray, every_s: float) -> np.ndarray:
+    """(N,) True at the first sample at or after t[0] + j * every_s, j = 0, 1, ..."""
+    targets = t[0] + every_s * np.arange(int(math.floor((t[-1] - t[0]) / every_s + 1e-9)) + 1)
+    idx = np.unique(np.searchsorted(t, targets - 1e-9 * every_s, side="left"))
+    mask = np.zeros(t.shape[0], bool)
+    mask[idx[idx < t.shape[0]]] = True
+    return mask
+
+
+def backward_velocity_np(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
+    """Causal velocity (x[i] - x[i - lag]) / (t[i] - t[i - lag]), lag ~ window_s (first rows 0)."""
+    dt = float(np.median(np.diff(t)))
+    lag = max(1, int(round(window_s / dt)))
+    v = np.zeros_like(x)
+    if x.shape[0] > lag:
+        v[lag:] = (x[lag:] - x[:-lag]) / (t[lag:] - t[:-lag])[:, None]
+    return v
+
+
+def check_options(model: str, xray_every_s: float, fifo: int, delta_mm, dtype: str) -> None:
+    check_value("model", model, {"choices": METHODS})
+    if isinstance(fifo, bool) or not isinstance(fifo, (int, np.integer)):
+        raise ConfigError(f"fifo = {fifo!r} must be an integer; allowed [{FIFO_RANGE[0]}, {FIFO_RANGE[1]}]")
+    check_value("fifo", int(fifo), {"range": (*FIFO_RANGE, True, True)})
+    if not isinstance(xray_every_s, (int, float)) or isinstance(xray_every_s, bool) \
+            or not math.isfinite(xray_every_s) or xray_every_s <= 0:
+        raise ConfigError(f"xray_every_s = {xray_every_s!r} is out of range; allowed (0, inf) s, "
+                          f"at least one sample interval")
+    if delta_mm is not None:
+        check_value("delta_mm", float(delta_mm), {"range": (0.0, math.inf, False, False)})
+    check_value("dtype", dtype, {"choices": ("float32", "float64")})
+
+
+def correlate_recording(internal: str | Path, external: str | Path | None = None,
+                        model: str = "deformation", xray_every_s: float = 10.0, fifo: int = 5,
+                        out: str | Path | None = None, delta_mm: float | None = None,
+                        vel_window_s: float = 0.4, dtype: str = "float32"):
+    """Run ``model`` over a paired recording; returns (per-sample DataFrame, summary dict).
+
+    ``delta_mm``: patient-motion threshold (None: no detection).  ``vel_window_s``: backward
+    difference of the external signal for the inhale/exhale branch of the dual models.  Writes
+    ``out`` (CSV, atomically) only when everything succeeded.  Bad files raise
+    ``mocap.io.TraceFileError`` (file and line), bad options ``ConfigError`` (option, range)."""
+    check_options(model, xray_every_s, fifo, delta_mm, dtype)
+    if not (isinstance(vel_window_s, (int, float)) and 0 < vel_window_s <= 10):
+        raise ConfigError(f"vel_window_s = {vel_window_s!r} is out of range; allowed (0, 10] s")
+    t, ext_raw, ext, intl, ext_names, int_names, source = load_recording(internal, external)
+    dt = float(np.median(np.diff(t)))
+    duration = float(t[-1] - t[0])
+    max_every = duration / (fifo - 1)
+    if xray_every_s < dt * (1 - 1e-6) or xray_every_s > max_every:
+        raise ConfigError(f"xray_every_s = {xray_every_s:g} is out of range for this recording "
+                          f"({t.size} samples, {dt:g} s apart, {duration:g} s) and fifo = {fifo}; "
+                          f"allowed [{dt:g}, {max_every:g}] s")
+    mask = snapshot_mask(t, float(xray_every_s))
+    vel = backward_velocity_np(t, ext, vel_window_s)
+    est = make_estimator(model, int(fifo))
+    jdt = jnp.float64 if dtype == "float64" else jnp.float32
+    model_based = model not in ("gating", "none")
+    with precision(dtype):
+        params = jax.tree.map(lambda v: jnp.asarray(v, jdt), est.default_params())
+        delta = math.inf if (delta_mm is None or not model_based) else float(delta_mm)
+        o = _stream_jit(est, int(fifo), model == "none")(
+            params, jnp.asarray(mask), jnp.asarray(t - t[0], jdt), jnp.asarray(ext, jdt),
+            jnp.asarray(vel, jdt), jnp.asarray(intl, jdt), jnp.asarray(delta, jdt))
+        pred = np.asarray(o.pred, float)
+        beam = np.asarray(o.beam)
+        det = np.asarray(o.detected)
+        count = np.asarray(o.count)
+    target = intl.mean(axis=1)
+    err = np.linalg.norm(pred.mean(axis=1) - target, axis=-1)
+    df = _frame(t, ext_raw, intl, pred, err, beam, mask, count, ext_names, int_names)
+    on = beam.astype(bool)
+    summary = {
+        "internal": str(internal), "external": None if external is None else str(external),
+        "format": source, "model": model, "fifo": int(fifo), "xray_every_s": float(xray_every_s),
+        "delta_mm": None if delta_mm is None else float(delta_mm), "n_samples": int(t.size),
+        "sample_interval_s": dt, "n_snapshots": int(mask.sum()),
+        "beam_on_fraction": float(on.mean()),
+        "rmse_3d_mm": float(np.sqrt(np.mean(err[on] ** 2))) if on.any() else float("nan"),
+        "rmse_3d_all_mm": float(np.sqrt(np.mean(err[count >= 1] ** 2))),
+        "max_err_mm": float(err[on].max()) if on.any() else float("nan"),
+        "detections": int(det.sum()), "dtype": dtype, "out": None if out is None else str(out),
+    }
+    if out is not None:
+        out = Path(out)
+        atomic_write(out, lambda p: df.to_csv(p, index=False, float_format="%.6g", lineterminator="\n"))
+    return df, summary
+
+
+@functools.lru_cache(maxsize=None)
+def _stream_jit(est, fifo: int, freeze: bool):
+    return jax.jit(lambda p, m, tt, e, v, y, delta: track_stream(
+        est, p, m, tt, e, v, y, delta, fifo, freeze_when_full=freeze))
+
+
+def _frame(t, ext_raw, intl, pred, err, beam, mask, count, ext_names, int_names) -> pd.DataFrame:
+    n = len(t)
+    true_cols = intl.reshape(n, -1)[:, :len(int_names)]
+    pred_cols = pred.reshape(n, -1)[:, :len(int_names)]
+    out = pd.DataFrame({"t": t})
+    for j, name in enumerate(ext_names):
+        out[name] = ext_raw[:, j]
+    for j, name in enumerate(int_names):
+        out[name] = true_cols[:, j]
+    for j, name in enumerate(int_names):
+        out["pred_" + name] = pred_cols[:, j]
+    out["err_mm"] = err
+    out["beam"] = beam.astype(np.int8)
+    out["snapshot"] = mask.astype(np.int8)
+    out["n_snapshots"] = count.astype(np.int32)
+    return out
+
+
+def format_summary(s: dict) -> str:
+    """The one-line stdout summary of ``mocomp correlate``."""
+    return (f"{s['model']} (FIFO {s['fifo']}, X-ray every {s['xray_every_s']:g} s): 3-D RMSE "
+            f"{s['rmse_3d_mm']:.3f} mm over beam-on samples ({s['beam_on_fraction']:.1%} of "
+            f"{s['n_samples']}), {s['n_snapshots']} snapshots, {s['detections']} motion detections"
+            + (f"; wrote {s['out']}" if s.get("out") else ""))

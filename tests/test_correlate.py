@@ -1,0 +1,234 @@
+"""``experiments.correlate.correlate_recording``: one correlation model over a paired recording.
+
+References are closed forms (an exactly linear internal/external relation, snapshot counting)
+and perturbation tests (causality: changing the future never changes the past).
+"""
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from experiments.config import ConfigError
+from experiments.correlate import correlate_recording, format_summary, snapshot_mask
+from mocap.io import TraceFileError
+
+RATE = 5.0
+
+
+def _world(n=400, seed=0, gain=(0.5, 2.0, -1.0), offset=(1.0, -2.0, 3.0)):
+    """1-D external breathing, internal exactly affine in it (any model with >= 2 snapshots
+    spanning the range is exact inside it)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / RATE
+    phase = 2 * np.pi * t / 4.0 + 0.3 * np.sin(0.05 * t)
+    e = 5.0 * np.sin(phase) ** 2 + 0.05 * rng.normal(size=n)
+    y = np.asarray(offset) + e[:, None] * np.asarray(gain)
+    return t, e, y
+
+
+def _csv(path, t, e, y, extra_cols=None):
+    df = pd.DataFrame({"t": t, "ext_ap": e, "int_lr": y[:, 0], "int_si": y[:, 1], "int_ap": y[:, 2]})
+    for k, v in (extra_cols or {}).items():
+        df[k] = v
+    df.to_csv(path, index=False)
+    return path
+
+
+def _interact(folder, t, e, y, name="rec"):
+    rows = [f"{ti:.1f} {a:.6f} {b:.6f} {c:.6f} 0 0 0" for ti, (a, b, c) in zip(t, y)]
+    (folder / f"{name}.txt").write_text("\n".join(rows) + "\n")
+    (folder / f"{name}_resp.txt").write_text("\n".join(f"{ti:.1f} {x:.6f}" for ti, x in zip(t, e)) + "\n")
+    return folder / f"{name}.txt"
+
+
+def test_output_columns_and_summary_csv(tmp_path):
+    t, e, y = _world()
+    out = tmp_path / "o.csv"
+    df, s = correlate_recording(_csv(tmp_path / "r.csv", t, e, y), model="linear", xray_every_s=2.0,
+                                fifo=5, out=out)
+    assert list(df.columns) == ["t", "ext_ap", "int_lr", "int_si", "int_ap", "pred_int_lr", "pred_int_si",
+                                "pred_int_ap", "err_mm", "beam", "snapshot", "n_snapshots"]
+    assert len(df) == len(t) and out.exists()
+    back = pd.read_csv(out)
+    assert list(back.columns) == list(df.columns) and len(back) == len(df)
+    np.testing.assert_allclose(df["int_si"], y[:, 1])
+    # err_mm is the 3-D distance of prediction and truth.
+    d = df[["pred_int_lr", "pred_int_si", "pred_int_ap"]].to_numpy() - y
+    np.testing.assert_allclose(df["err_mm"], np.linalg.norm(d, axis=1), rtol=1e-5, atol=1e-5)
+    assert s["n_snapshots"] == int(df["snapshot"].sum()) == 40
+    assert s["rmse_3d_mm"] == pytest.approx(math.sqrt((df["err_mm"][df["beam"] == 1] ** 2).mean()), rel=1e-6)
+    line = format_summary(s)
+    assert "\n" not in line and "3-D RMSE" in line and f"{s['rmse_3d_mm']:.3f}" in line
+
+
+def test_interact_pair_columns_and_exactness(tmp_path):
+    t, e, y = _world(seed=1)
+    df, s = correlate_recording(_interact(tmp_path, t, e, y), model="linear", xray_every_s=2.0, fifo=5)
+    assert list(df.columns)[:5] == ["t", "ext_disp", "int_lr", "int_si", "int_ap"]
+    assert s["format"] == "interact"
+    # An affine relation: the linear model is exact (to the file's 6 decimals and the external
+    # noise entering the fit, which is the same affine map) once the table is full.
+    on = df["beam"] == 1
+    assert on.any() and df["err_mm"][on].max() < 1e-3
+
+
+def test_beam_off_until_table_full_and_counts(tmp_path):
+    t, e, y = _world()
+    df, _ = correlate_recording(_csv(tmp_path / "r.csv", t, e, y), model="deformation",
+                                xray_every_s=3.0, fifo=4)
+    snap = df["snapshot"].to_numpy().astype(bool)
+    assert snap[0] and np.allclose(np.diff(df["t"][snap]), 3.0)
+    # n_snapshots = snapshots taken at or before t (the FIFO holds at most 4).
+    np.testing.assert_array_equal(df["n_snapshots"], np.minimum(np.cumsum(snap), 4))
+    np.testing.assert_array_equal(df["beam"], (np.cumsum(snap) >= 4).astype(int))
+
+
+@pytest.mark.parametrize("model", ["deformation", "dual_linear", "none"])
+def test_causality_future_changes_never_change_the_past(tmp_path, model):
+    """The prediction at time t uses only snapshots taken at or before t: rewriting the internal
+    AND external traces from sample i0 on leaves every prediction before i0 unchanged, and the
+    predictions from i0 on do change (the test can fail)."""
+    t, e, y = _world(seed=2)
+    i0 = 173                                   # between snapshots (every 10 samples)
+    e2, y2 = e.copy(), y.copy()
+    e2[i0:] += 3.0
+    y2[i0:] += np.array([4.0, -3.0, 2.0])
+    kw = dict(model=model, xray_every_s=2.0, fifo=5)
+    a, _ = correlate_recording(_csv(tmp_path / "a.csv", t, e, y), **kw)
+    b, _ = correlate_recording(_csv(tmp_path / "b.csv", t, e2, y2), **kw)
+    cols = ["pred_int_lr", "pred_int_si", "pred_int_ap", "beam", "n_snapshots"]
+    pd.testing.assert_frame_equal(a[cols].iloc[:i0], b[cols].iloc[:i0])
+    if model != "none":
+        assert not np.allclose(a[cols[:3]].iloc[i0:], b[cols[:3]].iloc[i0:])
+
+
+def test_prediction_at_a_snapshot_uses_that_snapshot(tmp_path):
+    """'At or before t': changing only the internal value at snapshot sample k changes the
+    predictions from k on, not before."""
+    t, e, y = _world(seed=3)
+    k = 120                                    # a snapshot sample (every 10)
+    y2 = y.copy()
+    y2[k] += 5.0
+    kw = dict(model="linear", xray_every_s=2.0, fifo=5)
+    a, _ = correlate_recording(_csv(tmp_path / "a.csv", t, e, y), **kw)
+    b, _ = correlate_recording(_csv(tmp_path / "b.csv", t, e, y2), **kw)
+    p = ["pred_int_lr", "pred_int_si", "pred_int_ap"]
+    assert a["snapshot"][k] == 1
+    np.testing.assert_array_equal(a[p].iloc[:k].to_numpy(), b[p].iloc[:k].to_numpy())
+    assert np.abs(a[p].iloc[k].to_numpy() - b[p].iloc[k].to_numpy()).max() > 0.1
+    # Internal values between snapshots are never read.
+    y3 = y.copy()
+    y3[k + 1:k + 10] += 50.0
+    c, _ = correlate_recording(_csv(tmp_path / "c.csv", t, e, y3), **kw)
+    np.testing.assert_array_equal(a[p].to_numpy(), c[p].to_numpy())
+
+
+def test_shift_detected_at_next_snapshot_with_delta(tmp_path):
+    t, e, y = _world(n=500, seed=4)
+    y2 = y.copy()
+    y2[255:] += np.array([0.0, 4.0, 0.0])      # next snapshot at sample 260
+    df, s = correlate_recording(_csv(tmp_path / "r.csv", t, e, y2), model="linear", xray_every_s=2.0,
+                                fifo=5, delta_mm=1.0)
+    assert s["detections"] == 1
+    beam = df["beam"].to_numpy()
+    assert beam[259] == 1 and beam[260] == 0
+    # Off until 5 fresh snapshots (270, 280, ..., 310) rebuilt the table; the rebuilt model is exact.
+    assert beam[260:310].sum() == 0 and beam[310] == 1
+    assert df["err_mm"][310:].max() < 1e-3
+
+
+def test_multi_marker_csv_uses_centres_of_mass(tmp_path):
+    t, e, y = _world(seed=5)
+    cols = {"ext_m1_x": e - 1.0, "ext_m1_y": 0 * e, "ext_m1_z": 0 * e,
+            "ext_m2_x": e + 1.0, "ext_m2_y": 0 * e, "ext_m2_z": 0 * e}
+    df = pd.DataFrame({"t": t, **cols, "int_x": y[:, 0], "int_y": y[:, 1], "int_z": y[:, 2]})
+    df.to_csv(tmp_path / "m.csv", index=False)
+    out, s = correlate_recording(tmp_path / "m.csv", model="linear", xray_every_s=2.0)
+    assert s["rmse_3d_mm"] < 1e-3 and "pred_int_z" in out.columns and "ext_m2_x" in out.columns
+
+
+# ---- refusals: options (ConfigError) and files (TraceFileError), nothing written -------------
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(model="kalman"), r"model = 'kalman' is not allowed; choose one of"),
+    (dict(fifo=1), r"fifo = 1 is out of range; allowed \[2, 100\]"),
+    (dict(fifo=2.5), r"fifo = 2.5 must be an integer; allowed \[2, 100\]"),
+    (dict(xray_every_s=0.0), r"xray_every_s = 0.0 is out of range"),
+    (dict(xray_every_s=0.05), r"xray_every_s = 0.05 is out of range for this recording .* allowed \[0.2, "),
+    (dict(xray_every_s=30.0, fifo=5), r"xray_every_s = 30 is out of range .* fifo = 5"),
+    (dict(delta_mm=-1.0), r"delta_mm = -1.0 is out of range"),
+])
+def test_bad_options_refused_and_nothing_written(tmp_path, kw, msg):
+    t, e, y = _world(n=400)
+    src = _csv(tmp_path / "r.csv", t, e, y)
+    out = tmp_path / "o.csv"
+    with pytest.raises(ConfigError, match=msg):
+        correlate_recording(src, out=out, **kw)
+    assert not out.exists()
+
+
+def _lines_csv(t, e, y):
+    return ["t,ext_ap,int_lr,int_si,int_ap"] + [f"{a:.1f},{b:.4f},{c:.4f},{d:.4f},{f:.4f}"
+                                                 for a, b, (c, d, f) in zip(t, e, y)]
+
+
+@pytest.mark.parametrize("edit, line, msg", [
+    (lambda L: L.__setitem__(6, "1.0,nan,0.1,0.2,0.3"), 7, "not finite"),
+    (lambda L: L.__setitem__(9, "0.2,1.0,0.1,0.2,0.3"), 10, "does not increase"),
+    (lambda L: L.__setitem__(4, "0.6,1.0,0.1,0.2"), 5, "4 fields, the header has 5"),
+    (lambda L: L.__setitem__(0, "t,int_lr,int_si"), 1, "needs a column 't', at least one 'ext_*'"),
+])
+def test_bad_csv_files_name_file_and_line(tmp_path, edit, line, msg):
+    """``line`` is the file's 1-based line (list index + 1)."""
+    t, e, y = _world(n=60)
+    lines = _lines_csv(t, e, y)
+    edit(lines)
+    src = tmp_path / "bad.csv"
+    src.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "o.csv"
+    with pytest.raises(TraceFileError) as err:
+        correlate_recording(src, xray_every_s=1.0, out=out)
+    assert f"bad.csv, line {line}" in str(err.value) and msg in str(err.value)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("which, row, text, msg", [
+    ("int", 5, "1.0 nan 0.2 0.3 0 0 0", "is not finite"),
+    ("int", 8, "0.4 0.1 0.2 0.3 0 0 0", "does not increase"),
+    ("int", 3, "0.4 0.1 0.2 0.3 0 0", "6 fields, an internal trace"),
+    ("ext", 7, "1.2 0.5 0.1", "3 fields, an external trace"),
+    ("ext", 4, "0.6 inf", "is not finite"),
+])
+def test_bad_interact_files_name_file_and_line(tmp_path, which, row, text, msg):
+    t, e, y = _world(n=60)
+    src = _interact(tmp_path, t, e, y)
+    target = src if which == "int" else tmp_path / "rec_resp.txt"
+    lines = target.read_text().splitlines()
+    lines[row - 1] = text
+    target.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "o.csv"
+    with pytest.raises(TraceFileError) as err:
+        correlate_recording(src, xray_every_s=1.0, out=out)
+    assert f"{target.name}, line {row}" in str(err.value) and msg in str(err.value)
+    assert not out.exists()
+
+
+def test_csv_with_external_argument_refused(tmp_path):
+    t, e, y = _world(n=60)
+    with pytest.raises(ConfigError, match="external"):
+        correlate_recording(_csv(tmp_path / "r.csv", t, e, y), external=tmp_path / "x.txt")
+
+
+def test_snapshot_mask_non_uniform_times():
+    t = np.array([0.0, 0.4, 0.9, 1.0, 1.6, 2.1, 2.9, 3.05])
+    np.testing.assert_array_equal(np.nonzero(snapshot_mask(t, 1.0))[0], [0, 3, 5, 7])
+
+
+def test_real_interact_pair(shared_data):
+    p = shared_data / "respiratory" / "interact_lark" / "1.Mean_motion_1_092.txt"
+    df, s = correlate_recording(p, model="linear", xray_every_s=10.0, fifo=5)
+    _, s_none = correlate_recording(p, model="none", xray_every_s=10.0, fifo=5)
+    assert s["n_samples"] == len(df) > 1000 and 0.5 < s["beam_on_fraction"] < 1.0
+    # Real breathing: tracking with the correlation model beats the static plan.
+    assert s["rmse_3d_mm"] < 0.6 * s_none["rmse_3d_mm"]
