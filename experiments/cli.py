@@ -7,7 +7,9 @@ from __future__ import annotations
 import os
 
 # Must be set before JAX initialises (measured: large CPU speed-ups for scans, see README).
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from experiments.xla_flags import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
 
 import argparse  # noqa: E402
 import sys  # noqa: E402

@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from experiments.xla_flags import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
 
 import json  # noqa: E402
 import math  # noqa: E402

@@ -37,6 +37,11 @@ The closed loop from the target to the focus is thus close to e^{-sL} / (T s + 1
 intrinsic lag of the arm itself (delta, measured by ``experiments.robot_lag``).  ``fit_lag_model``
 computes (L, T) from Table 1 by least squares on the very statistics the paper reports.
 
+Radiosurgical error: ``beam_errors`` gives the distance of a target from the beam's central axis
+(what a pencil beam misses by) beside the distance from the focus (plain MuJoCo FK of the joint
+angles a rollout returns).  Latency predictors for breathing beyond ``nlms_predict`` (the
+wavelet-LMS) live in ``models.resp_predictors``.
+
 Positions are in metres inside this module; experiments convert from millimetres.
 """
 from __future__ import annotations
@@ -494,3 +499,30 @@ def nlms_predict(z: jax.Array, order: int, horizon: int, mu, eps=1e-6) -> jax.Ar
 
     _, out = jax.lax.scan(body, st0, z)
     return out
+
+
+# ---- beam-axis error (the radiosurgical error: a pencil beam misses the target by its distance
+# from the beam's central axis; an error along the axis moves only the depth of the focus) -------
+
+def beam_errors(m: mujoco.MjModel, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance of ``points`` (N, 3) from the beam's central axis -- the +x axis of site "beam",
+    a line through the site --, distance from the focus site) in m at joint angles ``q`` (N, 6);
+    plain MuJoCo FK."""
+    d = mujoco.MjData(m)
+    i = ids(m)
+    q, points = np.atleast_2d(q), np.atleast_2d(points)
+    axis, focus = np.empty(q.shape[0]), np.empty(q.shape[0])
+    for k in range(q.shape[0]):
+        d.qpos[:] = q[k]
+        mujoco.mj_kinematics(m, d)
+        b = d.site_xpos[i.beam]
+        u = d.site_xmat[i.beam].reshape(3, 3)[:, 0]
+        r = points[k] - b
+        axis[k] = np.linalg.norm(r - (r @ u) * u)
+        focus[k] = np.linalg.norm(points[k] - d.site_xpos[i.focus])
+    return axis, focus
+
+
+def beam_axis_distance(m: mujoco.MjModel, q: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Distance (m) of ``points`` (N, 3) from the beam's central axis at joint angles ``q``."""
+    return beam_errors(m, q, points)[0]

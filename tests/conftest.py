@@ -6,7 +6,9 @@ Real data lives in ../shared/data beside the checkout; tests that need it use th
 """
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from experiments.xla_flags import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
 
 from pathlib import Path  # noqa: E402
 

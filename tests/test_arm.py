@@ -204,3 +204,42 @@ def test_table1_config_is_validated(tmp_path):
     bad.write_text("[paper]\nrms_mm = [0.9]\n")
     with pytest.raises(ConfigError, match="one value per speed"):
         load_config(bad)
+
+
+# ---- differentiability, beam-axis error, the resp_tracking study -------------------------------
+
+def test_grad_through_rollout_matches_central_difference(plain):
+    """d/dT of the squared tracking error of a 25-step (0.1 s) rollout, batch 1, float64:
+    reverse mode through lax.scan of control + mjx.step against a central difference of the same
+    compiled function (one compilation; ~30 s on 2 shared CPU cores)."""
+    q0 = arm.home_qpos(plain)
+    x0, _ = arm.focus_pose(plain, q0)
+    t = np.arange(25) * DT
+    with jax.enable_x64(True):
+        a = arm.make_arm(jnp.float64)
+        tg = jnp.asarray(x0 + np.stack([0.01 * t + 0.002, 0.02 * t, 0.0 * t], 1), jnp.float64)
+        qj = jnp.asarray(q0, jnp.float64)
+
+        def loss(tau):
+            g = arm.default_gains(0.0, 0.0, jnp.float64)._replace(tau_s=tau)
+            x, _, _ = arm.rollout(a, tg, qj, g)
+            return 1e6 * jnp.sum((x - tg) ** 2)  # mm^2
+
+        vg = jax.jit(jax.value_and_grad(loss))
+        tau0, eps = 0.05, 1e-4
+        _, grad = vg(jnp.float64(tau0))
+        fd = (float(vg(jnp.float64(tau0 + eps))[0]) - float(vg(jnp.float64(tau0 - eps))[0])) / (2 * eps)
+    assert abs(float(grad)) > 10.0  # the filter matters (not a vacuous zero gradient)
+    # central difference error O(eps^2 f''') + round-off 1e-16 f / eps: measured agreement ~1e-7
+    assert float(grad) == pytest.approx(fd, rel=1e-5)
+
+
+def test_beam_axis_distance_ignores_depth(plain):
+    q0 = arm.home_qpos(plain)
+    x0, r = arm.focus_pose(plain, q0)
+    u = r[:, 0]  # beam direction (straight down at the treatment pose)
+    perp = np.cross(u, [1.0, 0.0, 0.0])
+    perp /= np.linalg.norm(perp)
+    pts = np.stack([x0, x0 + 0.02 * u, x0 - 0.03 * u, x0 + 0.004 * perp, x0 + 0.004 * perp + 0.01 * u])
+    d = arm.beam_axis_distance(plain, np.repeat(q0[None], 5, 0), pts)
+    np.testing.assert_allclose(d, [0.0, 0.0, 0.0, 0.004, 0.004], atol=1e-9)

@@ -80,7 +80,7 @@ order = 10
 
 
 def _mocomp(args, **kw):
-    env = dict(os.environ, XLA_FLAGS="--xla_cpu_use_fusion_emitters=false")
+    env = dict(os.environ)  # conftest set XLA_FLAGS where this jaxlib supports it
     return subprocess.Popen([sys.executable, "-m", "experiments.cli", *args], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **kw)
 
