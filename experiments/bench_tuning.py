@@ -19,7 +19,6 @@ not run.  ``forward`` is the loss alone, for reference.  Prints a table and writ
 """
 from __future__ import annotations
 
-import os
 
 from experiments.xla_flags import configure_cpu_flags  # noqa: E402
 

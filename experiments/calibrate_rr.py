@@ -16,7 +16,6 @@ The printed ``Population(...)`` literal is what ``mocap/rr_synth.py`` holds as i
 """
 from __future__ import annotations
 
-import os
 
 from experiments.xla_flags import configure_cpu_flags  # noqa: E402
 

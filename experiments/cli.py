@@ -4,7 +4,6 @@ Exit codes: 0 success, 2 bad input (config, trace file, option out of range), 1 
 """
 from __future__ import annotations
 
-import os
 
 # Must be set before JAX initialises (measured: large CPU speed-ups for scans, see README).
 from experiments.xla_flags import configure_cpu_flags  # noqa: E402
@@ -13,7 +12,6 @@ configure_cpu_flags()
 
 import argparse  # noqa: E402
 import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 
 def _cmd_run(args) -> int:

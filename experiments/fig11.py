@@ -48,6 +48,7 @@ from models.predictors import rollout
 from .config import (ConfigError, EvalConfig, SensorConfig, StudyConfig, parse_predictor, parse_section, read_toml,
                      validate_study)
 from .checkpoint import chunk_store
+from .plots import save_figure
 from .sweep import atomic_write, environment, precision, predictor_setup
 
 # Paper's parameters (Section 4.2): the third study follows the second, so the EKF uses
@@ -375,12 +376,7 @@ def plot_fig11(table: pd.DataFrame, out: str | Path, title: str = "") -> Path:
     fig.suptitle(f"{title or table['study'].iloc[0]}\n{n} trials per subject; error bars ±1 s.d. over trials; "
                  f"subjects: {', '.join(subjects)}", fontsize=9)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 def run_fig11(config_path: str | Path, out_dir: str | Path = "results") -> pd.DataFrame:

@@ -20,7 +20,6 @@ Writes ``<out>/mci_characteristics.csv`` (quantity, value, unit, paper, method),
 """
 from __future__ import annotations
 
-import os
 
 from experiments.xla_flags import configure_cpu_flags  # noqa: E402
 
@@ -39,6 +38,7 @@ from mocap.template import default_template, position  # noqa: E402
 from models import mci  # noqa: E402
 
 from .sweep import atomic_write, environment  # noqa: E402
+from .plots import save_figure  # noqa: E402
 
 # Reported in Yuen et al. (2009) Section 3, shown beside the measurement (not used to compute it).
 PAPER = {"f_3db_hz": 20.6, "rolloff_db_per_decade": -40.0, "step_overshoot_pct": 0.0,
@@ -174,12 +174,7 @@ def plot_bode(freqs, g, h_lin, f3, out: Path) -> Path:
     a2.grid(alpha=0.3, which="both")
     fig.suptitle("Simulated MCI closed loop (command latency included)", fontsize=10)
     fig.tight_layout()
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 if __name__ == "__main__":

@@ -46,9 +46,15 @@ def plot_sweep(table: pd.DataFrame, out: str | Path, title: str = "") -> Path:
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
+    return save_figure(fig, out)
+
+
+def save_figure(fig, out: str | Path, dpi: int = 120) -> Path:
+    """Save ``fig`` to ``out`` through a temporary file (never a half-written PNG); close it."""
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
+    fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
     tmp.replace(out)
     return out

@@ -10,6 +10,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from .plots import save_figure  # noqa: E402
+
 LABELS = {"deformation": "Deformation model\n(Schweikard 2000)", "deformation_segment": "Deformation,\nper segment",
           "linear": "Linear", "quadratic": "Quadratic", "dual_linear": "Dual linear",
           "dual_quadratic": "Dual quadratic", "gating": "Gating", "none": "No compensation"}
@@ -24,12 +26,7 @@ def _short(name: str) -> str:
 
 
 def _save(fig, out: Path) -> Path:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 def plot_synthetic(table: pd.DataFrame, per_patient: dict, out: str | Path, title: str = "") -> Path:

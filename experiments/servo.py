@@ -49,7 +49,6 @@ if the tool were held on its path however hard the pad pushed (a stage that neve
 """
 from __future__ import annotations
 
-import os
 
 from experiments.xla_flags import configure_cpu_flags  # noqa: E402
 
@@ -77,6 +76,7 @@ from models import interp, mci  # noqa: E402
 from models.predictors import make_predictor  # noqa: E402
 
 from .config import ConfigError, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
+from .plots import save_figure  # noqa: E402
 from .sweep import atomic_write, environment  # noqa: E402
 
 # Yuen et al. (2009), printed beside the simulation (never used to compute it).  Section 6 / Figs.
@@ -546,13 +546,7 @@ def _plt():
 
 
 def _save(fig, out: Path) -> Path:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    fig.clf()
-    _plt().close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 def plot_fig8(ex: dict, out: Path) -> Path:

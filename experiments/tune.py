@@ -55,6 +55,7 @@ from models import tuning  # noqa: E402
 from models.predictors import PREDICTORS, make_predictor  # noqa: E402
 
 from .config import ConfigError, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
+from .plots import save_figure  # noqa: E402
 from .sweep import atomic_write, batch_checked_fn, environment, precision  # noqa: E402
 
 
@@ -411,12 +412,7 @@ def plot_curves(curves: pd.DataFrame, out: Path, title: str) -> Path:
         ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out, dpi=110)
 
 
 # ---- the servo (end-to-end) study ---------------------------------------------------------------

@@ -56,6 +56,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from . import mjx_util
+
 XML_PATH = Path(__file__).resolve().parent / "mjcf" / "arm6.xml"
 MM = 1e-3
 ENVELOPE_M = 0.05  # Discussion: "the compensating motions are limited to 5 cm"
@@ -65,18 +67,10 @@ ENVELOPE_M = 0.05  # Discussion: "the compensating motions are limited to 5 cm"
 
 def load_model(differentiable: bool = True, xml_path: str | Path = XML_PATH) -> mujoco.MjModel:
     """The arm's MjModel.  ``differentiable`` removes every constraint row (module docstring)."""
-    m = mujoco.MjModel.from_xml_path(str(xml_path))
-    if differentiable:
-        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
-        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        m.jnt_limited[:] = 0
-        m.dof_frictionloss[:] = 0.0
-    return m
+    return mjx_util.load_model(xml_path, differentiable)
 
 
-def put_model(m: mujoco.MjModel) -> mjx.Model:
-    """MJX model on the default device (pure-JAX implementation)."""
-    return mjx.put_model(m, impl="jax")
+put_model = mjx_util.put_model
 
 
 class Ids(NamedTuple):

@@ -58,6 +58,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from . import mjx_util
+
 XML_PATH = Path(__file__).resolve().parent / "mjcf" / "mci.xml"
 MM = 1e-3
 
@@ -66,18 +68,10 @@ MM = 1e-3
 
 def load_model(differentiable: bool = True, xml_path: str | Path = XML_PATH) -> mujoco.MjModel:
     """The MCI MjModel.  ``differentiable`` removes every constraint row (see module docstring)."""
-    m = mujoco.MjModel.from_xml_path(str(xml_path))
-    if differentiable:
-        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
-        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
-        m.jnt_limited[:] = 0
-        m.dof_frictionloss[:] = 0.0
-    return m
+    return mjx_util.load_model(xml_path, differentiable)
 
 
-def put_model(m: mujoco.MjModel) -> mjx.Model:
-    """MJX model on the default device (pure-JAX implementation)."""
-    return mjx.put_model(m, impl="jax")
+put_model = mjx_util.put_model
 
 
 def moving_mass(m: mujoco.MjModel) -> float:

@@ -1,0 +1,28 @@
+"""Loading MJCF models for differentiable MJX rollouts (shared by the MCI and the robot arm).
+
+``jax.grad`` through ``mjx.step`` fails in the constraint solver's while-loop whenever a model has
+constraint rows (any limited joint, contact, equality or frictionloss, active or not), so the
+differentiable variant removes them all; the models put limits and friction back as smooth forces.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+from mujoco import mjx
+
+
+def load_model(xml_path: str | Path, differentiable: bool = True) -> mujoco.MjModel:
+    """The MjModel of ``xml_path``; ``differentiable`` removes every constraint row."""
+    m = mujoco.MjModel.from_xml_path(str(xml_path))
+    if differentiable:
+        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        m.jnt_limited[:] = 0
+        m.dof_frictionloss[:] = 0.0
+    return m
+
+
+def put_model(m: mujoco.MjModel) -> mjx.Model:
+    """MJX model on the default device (pure-JAX implementation: the one with autodiff)."""
+    return mjx.put_model(m, impl="jax")
