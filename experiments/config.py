@@ -287,17 +287,21 @@ def set_path(cfg: StudyConfig, path: str, value) -> StudyConfig:
     return dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **{key: value})})
 
 
+def parse_override(item: str) -> tuple[str, float]:
+    """``"section.key=value"`` from ``--set`` -> (dotted path, number)."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: use section.key=value")
+    path, text = (x.strip() for x in item.split("=", 1))
+    try:
+        return path, float(text)
+    except ValueError:
+        raise ConfigError(f"--set {path}={text!r}: not a number") from None
+
+
 def apply_overrides(cfg: StudyConfig, items: list[str]) -> StudyConfig:
     """``key.path=value`` overrides from the command line, validated like the file itself."""
     for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: use section.key=value")
-        path, text = (s.strip() for s in item.split("=", 1))
-        try:
-            value = float(text)
-        except ValueError:
-            raise ConfigError(f"--set {path}={text!r}: not a number") from None
-        cfg = set_path(cfg, path, value)
+        cfg = set_path(cfg, *parse_override(item))
     validate_study(cfg)
     return cfg
 

@@ -45,7 +45,7 @@ from mocap.sensor import sample_times
 from mocap.template import default_template
 from models.predictors import rollout
 
-from .config import (ConfigError, EvalConfig, SensorConfig, StudyConfig, parse_predictor, parse_section, read_toml,
+from .config import (ConfigError, EvalConfig, SensorConfig, StudyConfig, parse_override, parse_predictor, parse_section, read_toml,
                      validate_study)
 from .checkpoint import chunk_store
 from .plots import save_figure
@@ -154,13 +154,7 @@ def apply_fig11_overrides(cfg: Fig11Config, items: list[str]) -> Fig11Config:
     """
     raw = cfg.to_dict()
     for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: use section.key=value")
-        path, text = (x.strip() for x in item.split("=", 1))
-        try:
-            value = float(text)
-        except ValueError:
-            raise ConfigError(f"--set {path}={text!r}: not a number") from None
+        path, value = parse_override(item)
         parts = path.split(".")
         node = raw
         if parts[0] not in ("sensor", "eval", "subjects", "predictors") or len(parts) != (3 if parts[0] == "predictors"
