@@ -123,19 +123,25 @@ _SECTIONS = {"motion_table": MotionTableConfig, "paper": PaperConfig, "breathing
              "controller": ControllerConfig}
 
 
-def load_config(path: str | Path) -> Table1Config:
-    """Validated ``Table1Config`` from TOML; unknown keys and bad values raise ``ConfigError``."""
+def _parse_tables(path, sections: dict, string_keys: tuple) -> dict:
+    """Keyword arguments of a study dataclass from TOML: typed sections plus top-level strings;
+    unknown keys and bad values raise ``ConfigError``."""
     data = read_toml(path)
-    unknown = sorted(set(data) - set(_SECTIONS) - {"name", "title", "dtype"})
+    unknown = sorted(set(data) - set(sections) - set(string_keys))
     if unknown:
         raise ConfigError(f"{path}: unknown key(s) {unknown}")
-    kw = {k: parse_section(c, data.get(k, {}), k) for k, c in _SECTIONS.items()}
-    for k in ("name", "title", "dtype"):
+    kw = {k: parse_section(c, data.get(k, {}), k) for k, c in sections.items()}
+    for k in string_keys:
         if k in data:
             if not isinstance(data[k], str):
                 raise ConfigError(f"{k} = {data[k]!r} must be a string")
             kw[k] = data[k]
-    cfg = Table1Config(**kw)
+    return kw
+
+
+def load_config(path: str | Path) -> Table1Config:
+    """Validated ``Table1Config`` from TOML; unknown keys and bad values raise ``ConfigError``."""
+    cfg = Table1Config(**_parse_tables(path, _SECTIONS, ("name", "title", "dtype")))
     n = len(cfg.motion_table.speeds_mm_s)
     if not (len(cfg.paper.rms_mm) == len(cfg.paper.lag_s) == len(cfg.paper.phase_deg) == n):
         raise ConfigError("paper.rms_mm, paper.lag_s, paper.phase_deg need one value per speed")
@@ -454,17 +460,7 @@ _RESP_SECTIONS = {"sensor": RespSensorConfig, "correlation": RespCorrelationConf
 
 
 def load_resp_config(path: str | Path) -> RespTrackingConfig:
-    data = read_toml(path)
-    unknown = sorted(set(data) - set(_RESP_SECTIONS) - {"name", "title", "table1_config"})
-    if unknown:
-        raise ConfigError(f"{path}: unknown key(s) {unknown}")
-    kw = {k: parse_section(c, data.get(k, {}), k) for k, c in _RESP_SECTIONS.items()}
-    for k in ("name", "title", "table1_config"):
-        if k in data:
-            if not isinstance(data[k], str):
-                raise ConfigError(f"{k} = {data[k]!r} must be a string")
-            kw[k] = data[k]
-    cfg = RespTrackingConfig(**kw)
+    cfg = RespTrackingConfig(**_parse_tables(path, _RESP_SECTIONS, ("name", "title", "table1_config")))
     for key in ("lr_axis", "si_axis", "ap_axis"):
         v = getattr(cfg.internal, key)
         if len(v) != 3 or not any(v):

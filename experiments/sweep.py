@@ -89,6 +89,10 @@ class TraceSource:
 
     def __init__(self, cfg: StudyConfig, dtype):
         self.cfg, self.dtype = cfg, dtype
+        conds = conditions(cfg)
+        # static bound on the beat rate over every condition (fixes the number of beats drawn)
+        self.max_bpm = float(max(c.motion.bpm + max(0.0, c.motion.delta_bpm) for c in conds)
+                             + 6 * max(c.motion.sigma_hr_bpm for c in conds) + 10)
         m = cfg.motion
         if m.source == "trace_csv":
             cols = read_columns(m.csv, ("t", "position"), min_rows=4)
@@ -111,9 +115,7 @@ class TraceSource:
         cond = make_condition(m.bpm, m.delta_bpm, m.step_time_s, m.sigma_hr_bpm, s.sigma_mm,
                               m.amplitude_scale, dtype=self.dtype)
         duration = float(t.shape[0]) / s.rate_hz
-        max_bpm = max(c.motion.bpm + max(0.0, c.motion.delta_bpm) for c in conditions(self.cfg))
-        max_bpm += 6 * max(c.motion.sigma_hr_bpm for c in conditions(self.cfg)) + 10
-        fn = _template_batch_fn(duration, float(max_bpm), m.random_phase)
+        fn = _template_batch_fn(duration, self.max_bpm, m.random_phase)
         return fn(keys, t, self.tpl, cond)
 
 
