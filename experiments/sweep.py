@@ -33,6 +33,7 @@ from models.predictors import make_predictor, rmse, rmse_checked
 
 from .checkpoint import atomic_write, chunk_store, save_npz
 from .config import ConfigError, StudyConfig, conditions
+from .sharding import gather_trials, is_writer, shard_trials, trial_mesh
 
 RESULT_COLUMNS = [
     "study", "predictor", "param", "value", "bpm", "delta_bpm", "sigma_hr_bpm", "sigma_mm",
@@ -163,28 +164,47 @@ def _summarise(cfg: StudyConfig, cond: StudyConfig, value, name: str, r: np.ndar
     }
 
 
+class _NoStore:
+    """What processes other than 0 use in a multi-process run: compute, keep nothing."""
+
+    @staticmethod
+    def load_or_compute(key, compute):
+        return {k: np.asarray(v) for k, v in compute().items()}, False
+
+
 def run_study(cfg: StudyConfig, out_dir: str | Path = "results", resume: bool = False,
-              log: Callable[[str], None] | None = None) -> pd.DataFrame:
+              log: Callable[[str], None] | None = None, n_devices: int | None = None) -> pd.DataFrame:
     """Run every condition x predictor of ``cfg``; write ``<out_dir>/<name>.csv`` and metadata.
 
     Returns the tidy result table (one row per predictor and condition).  Per-trial RMSEs are
     kept in ``<name>_trials.npz``.  Finished chunks live in ``<out_dir>/_work/<name>/`` until the
     table is written (``experiments.checkpoint``); ``resume=True`` reuses them, refusing if the
-    config changed.
+    config changed.  Trials are sharded over ``n_devices`` devices (default: all, across every
+    process of a ``jax.distributed`` run; see ``experiments.sharding``); the numbers do not
+    depend on it.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out_dir = Path(out_dir)
+    if n_devices is not None and not 1 <= n_devices <= jax.device_count():
+        raise ConfigError(f"--devices = {n_devices} is outside [1, {jax.device_count()}] "
+                          f"(the devices JAX sees)")
+    if resume and jax.process_count() > 1:
+        raise ConfigError("--resume is not supported with several processes; resume the pieces "
+                          "written by process 0 with a single-process run (same numbers)")
+    mesh = trial_mesh(n_devices)
     with precision(cfg.dtype):  # read and check any motion file before writing anything
         source = TraceSource(cfg, jnp.float64 if cfg.dtype == "float64" else jnp.float32)
+    if not is_writer():
+        return _run_conditions(cfg, source, _NoStore(), log, mesh)[0]
     manifest = {"keys": key_record(cfg), "config": cfg.to_dict(), "environment": environment()}
     with chunk_store(out_dir, cfg.name, cfg.digest(), manifest, resume) as store:
-        table, trials = _run_conditions(cfg, source, store, log)
+        table, trials = _run_conditions(cfg, source, store, log, mesh)
         write_results(cfg, table, trials, out_dir)
         store.finish()
     return table
 
 
-def _run_conditions(cfg: StudyConfig, source: TraceSource, store, log):
+def _run_conditions(cfg: StudyConfig, source: TraceSource, store, log, mesh):
     conds = conditions(cfg)
     ev = cfg.eval
     with precision(cfg.dtype):
@@ -201,12 +221,13 @@ def _run_conditions(cfg: StudyConfig, source: TraceSource, store, log):
             per_pred = {p.name: [] for p in cfg.predictors}
 
             def compute(lo, hi):
-                y, z = source(keys[lo:hi], cond, t)
+                chunk_keys, n = shard_trials(keys[lo:hi], mesh)
+                y, z = source(chunk_keys, cond, t)
                 chunk = {}
                 for (pred, params), pc in zip(setups, cfg.predictors):
                     r, sound = batch_checked_fn(pred, n_init, cond.total_horizon)(params, z, y)
                     # a diverged trace is stored as NaN: counted, never averaged in
-                    chunk[pc.name] = np.where(np.asarray(sound), np.asarray(r), np.nan)
+                    chunk[pc.name] = np.where(gather_trials(sound, n), gather_trials(r, n), np.nan)
                 return chunk
 
             for k in range(n_chunks):

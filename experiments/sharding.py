@@ -1,0 +1,66 @@
+"""Spread the Monte Carlo axis over every device (``jax.sharding``), one host or several.
+
+Every trial of a study is independent, so the batch axis is the one to split: the trial keys of
+a chunk are placed on a one-axis mesh over all devices (``NamedSharding(mesh, P("trials"))``) and
+the jitted trace generator and predictors, which are ``vmap``\\ s over that axis, are partitioned
+by XLA with no communication.  A chunk whose size is not a multiple of the device count is padded
+with copies of its last key and the padding is cut off the results, so results do not depend on
+the number of devices (tested with forced host devices: ``tests/test_sharding.py``).
+
+Several machines: start one process per machine with the same config and call
+``jax.distributed.initialize()`` first (``mocomp run --distributed``; on SLURM or Cloud TPU the
+coordinator is found from the environment, else set ``JAX_COORDINATOR_ADDRESS``,
+``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``).  The mesh then spans every process's devices,
+every process derives the same keys from the config, results are gathered with
+``multihost_utils.process_allgather``, and only process 0 writes files.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+AXIS = "trials"
+
+
+@functools.lru_cache(maxsize=None)
+def trial_mesh(n_devices: int | None = None) -> jax.sharding.Mesh:
+    """A one-axis mesh named ``trials`` over the first ``n_devices`` devices (default: all)."""
+    devices = jax.devices()
+    n = len(devices) if n_devices is None else n_devices
+    if not 1 <= n <= len(devices):
+        raise ValueError(f"n_devices must be in [1, {len(devices)}], got {n}")
+    return jax.make_mesh((n,), (AXIS,), axis_types=(AxisType.Auto,), devices=devices[:n])
+
+
+def padded_size(n: int, mesh: jax.sharding.Mesh) -> int:
+    d = mesh.devices.size
+    return -(-n // d) * d
+
+
+def shard_trials(x, mesh: jax.sharding.Mesh):
+    """Pad ``x`` (leading axis = trials) to a multiple of the device count with copies of its
+    last row, and lay it out over ``mesh``; returns (sharded array, original length)."""
+    n = x.shape[0]
+    pad = padded_size(n, mesh) - n
+    if pad:
+        x = jax.numpy.concatenate([x, jax.numpy.repeat(x[-1:], pad, axis=0)])
+    if mesh.devices.size == 1 and jax.process_count() == 1:
+        return x, n
+    return jax.device_put(x, NamedSharding(mesh, PartitionSpec(AXIS))), n
+
+
+def gather_trials(x, n: int) -> np.ndarray:
+    """The first ``n`` rows of a trial-sharded result as one host array (every process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        x = multihost_utils.process_allgather(x, tiled=True)
+    return np.asarray(x)[:n]
+
+
+def is_writer() -> bool:
+    """Only process 0 writes result files when several processes share a study."""
+    return jax.process_index() == 0

@@ -1,0 +1,67 @@
+"""Sharded sweeps equal unsharded ones (issue 8).
+
+The device count must be fixed before JAX starts, so the sweep runs in a subprocess with
+``--xla_force_host_platform_device_count=4``: once over 4 CPU devices, once over 1 (the unsharded
+path), with a chunk (7 trials) that is not a multiple of the device count, so padding is exercised.
+
+Tolerance: every trial is computed by the same program, but XLA's CPU code vectorises over the
+batch and a trace that lands in a vector loop's remainder takes the scalar sin/cos path, which
+rounds differently (measured: <= 5e-6 relative in float32 for the AR/EKF, 3.3e-5 for the WFLC,
+whose adaptive gains amplify last-bit differences).  So per-trial RMSEs must agree to 1e-4
+relative in float32 and 1e-12 in float64, and every trial must be present exactly once.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments.xla_flags import cpu_flags
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = r"""
+import json, sys
+from pathlib import Path
+import jax, numpy as np
+from experiments.config import apply_overrides, load_config
+from experiments.sharding import shard_trials, trial_mesh
+from experiments.sweep import run_study
+
+out = Path(sys.argv[1])
+for dt in ("float32", "float64"):
+  cfg = apply_overrides(load_config(sys.argv[2].replace("float32", dt)), ["eval.trials=10", "eval.chunk=7", "eval.eval_s=3",
+                                                 "eval.init_s=12"])
+  for name, nd in (("d4", None), ("d1", 1)):
+    run_study(cfg, out / f"{name}_{dt}", log=lambda msg: None, n_devices=nd)
+x, n = shard_trials(jax.random.split(jax.random.PRNGKey(0), 7), trial_mesh())
+info = {"devices": jax.device_count(), "shards": len(x.sharding.device_set), "padded": x.shape[0], "n": n}
+print(json.dumps(info))
+"""
+
+
+def test_sharded_sweep_equals_unsharded(tmp_path):
+    text = (ROOT / "configs" / "fig9a_noise.toml").read_text()
+    # two noise levels, 10 trials, 15 s traces keep the subprocess to seconds
+    text = text.replace("values = [0.3, 0.6, 0.9, 1.2, 1.5, 1.8, 2.1, 2.4, 2.7, 3.0]", "values = [0.6, 2.1]")
+    (tmp_path / "small_float64.toml").write_text(text.replace('dtype = "float32"', 'dtype = "float64"'))
+    cfg = tmp_path / "small_float32.toml"
+    cfg.write_text(text)
+    env = dict(os.environ, XLA_FLAGS=f"{cpu_flags()} --xla_force_host_platform_device_count=4".strip(),
+               PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), str(cfg)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info == {"devices": 4, "shards": 4, "padded": 8, "n": 7}
+    for dt, rtol in (("float32", 1e-4), ("float64", 1e-12)):
+        a = np.load(tmp_path / f"d4_{dt}" / "fig9a_noise_trials.npz")
+        b = np.load(tmp_path / f"d1_{dt}" / "fig9a_noise_trials.npz")
+        assert sorted(a.files) == sorted(b.files) and len(a.files) == 10  # 5 predictors x 2 conditions
+        for k in a.files:
+            assert a[k].shape == (10,) and np.all(np.isfinite(a[k]))
+            np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=0, err_msg=f"{dt} {k}")
