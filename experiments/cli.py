@@ -15,9 +15,14 @@ import sys  # noqa: E402
 
 
 def _cmd_run(args) -> int:
+    if args.distributed:
+        import jax
+
+        jax.distributed.initialize()  # one process per machine; see experiments/sharding.py
     from .studies import run_config
 
-    kind, table = run_config(args.config, args.out, resume=args.resume, overrides=args.set)
+    kind, table = run_config(args.config, args.out, resume=args.resume, overrides=args.set,
+                             n_devices=args.devices)
     if kind == "sweep":
         table = table[["predictor", "value", "rmse_mean_mm", "rmse_std_mm", "n", "n_diverged"]]
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
@@ -92,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", action="store_true", help="continue an interrupted run")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a numeric config key, e.g. --set eval.trials=10000")
+    r.add_argument("--devices", type=int, default=None,
+                   help="shard a sweep's trials over this many devices (default: all)")
+    r.add_argument("--distributed", action="store_true",
+                   help="jax.distributed.initialize() first: one process per machine, trials sharded "
+                        "over all of them, files written by process 0")
     r.set_defaults(func=_cmd_run)
     v = sub.add_parser("validate-rr", help="HRV statistics of RR records beside the synthetic generator")
     v.add_argument("folder", help="folder (or file) of RR/NN interval records")

@@ -32,8 +32,10 @@ def config_kind(raw: dict) -> str:
 
 
 def run_config(path: str | Path, out_dir: str | Path = "results", resume: bool = False,
-               overrides: list[str] | None = None) -> tuple[str, pd.DataFrame]:
-    """Validate and run the study in ``path``; returns (kind, result table)."""
+               overrides: list[str] | None = None,
+               n_devices: int | None = None) -> tuple[str, pd.DataFrame]:
+    """Validate and run the study in ``path``; returns (kind, result table).  ``n_devices``
+    limits the devices a sweep's trials are sharded over (default: all)."""
     overrides = overrides or []
     kind = config_kind(read_toml(path))
     if kind == "sweep":
@@ -42,7 +44,7 @@ def run_config(path: str | Path, out_dir: str | Path = "results", resume: bool =
         from .sweep import run_study
 
         cfg = apply_overrides(load_config(path), overrides)
-        table = run_study(cfg, out_dir=out_dir, resume=resume)
+        table = run_study(cfg, out_dir=out_dir, resume=resume, n_devices=n_devices)
         plot_sweep(table, Path(out_dir) / f"{cfg.name}.png", title=cfg.title)
         return kind, table
     if kind == "fig11":
