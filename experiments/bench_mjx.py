@@ -1,0 +1,378 @@
+"""Benchmark: throughput of the MJX rollouts (issue 8), batched over traces, compile separately.
+
+    python -m experiments.bench_mjx [--systems mci servo arm] [--batch 1 16 256] [--seconds 2]
+                                    [--dtype float32] [--repeat 3] [--out results/bench]
+
+Systems, each timed as the batched jitted function the library / study code builds:
+
+* ``mci``   -- the MCI instrument under its 1 kHz PID in MJX following a given command (the
+  noiseless mitral target, random phase per trace): ``models.mci.batch_rollout`` jitted exactly as
+  ``experiments/servo.py`` jits its free-space rollout (fitted command latency, platform target);
+* ``servo`` -- the closed 3DUS loop of ``experiments/servo.py`` for one condition (configs/
+  servo_3dus.toml, first sigma_R, the EKF by default; free space): 28 Hz measurements ->
+  predictor (init on ``init_s`` of history, then one step per arrival) -> freshest-prediction
+  Whittaker-Shannon command at 1 kHz -> PID + MJX instrument, all in one jitted function built
+  from ``servo.predictor_command`` and ``mci.batch_rollout``.  The predictive part alone (the
+  jitted function servo.py builds for it) is timed too: ``predictor_s`` / ``predictor_frac``;
+* ``arm``   -- the 6-DOF gantry tracking a 3-D breathing-like target at 250 Hz
+  (``models.arm.batch_rollout``: latency, envelope, command filter, DLS IK, computed torque).
+
+Metric: ``steps_per_s`` = batch x physics steps per trace / run seconds, i.e. instrument-steps
+(1 kHz ``mjx.step`` calls) for mci and servo -- the predictor's 28 Hz steps are not counted --
+and arm-steps (250 Hz ``mjx.step`` calls) for the arm.  ``compile_plus_first_s`` is lowering +
+XLA compilation + the first call; ``run_s`` is the best of ``--repeat`` further calls, each
+ended by ``block_until_ready``.  ``xla_mem_mb`` is XLA's estimate of the executable's arguments +
+outputs + temporaries (NaN where the backend gives none).  ``tracking_rmse_mm`` is a sanity
+check of the simulated motion (RMS of instrument / focus minus true target over the trace; for
+the servo over the evaluated span, the study's ``mci_rmse_mm``).
+
+Prints a table naming the device and machine, and writes ``<out>/mjx_<platform>_<dtype>.csv``.
+"""
+from __future__ import annotations
+
+import os
+
+from experiments.xla_flags import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import dataclasses  # noqa: E402
+import math  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, Callable  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from mocap.sensor import sample_times  # noqa: E402
+from mocap.template import default_template  # noqa: E402
+from mocap.traces import cardiac_batch, make_condition  # noqa: E402
+from models import arm, mci  # noqa: E402
+from models.predictors import PREDICTORS, make_predictor  # noqa: E402
+
+from . import servo as servo_study  # noqa: E402
+from .config import PredictorConfig  # noqa: E402
+
+SYSTEMS = ("mci", "servo", "arm")
+SERVO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "servo_3dus.toml"
+COLUMNS = ["system", "batch", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
+           "steps_per_s", "xla_mem_mb", "tracking_rmse_mm", "predictor_s", "predictor_frac",
+           "device", "machine"]
+
+
+@dataclass
+class Case:
+    """One benchmark: the jitted function, its arguments and how to read its outputs."""
+
+    system: str
+    fn: Callable                    # jitted; fn(*args) -> outputs
+    args: tuple
+    batch: int
+    steps_per_trace: int            # physics (mjx.step) steps per trace
+    dtype: Any
+    error_mm: Callable[[Any], float]  # tracking RMSE (mm) from fn's outputs
+    stages: dict = field(default_factory=dict)  # name -> (jitted fn, args): parts timed alone
+    info: dict = field(default_factory=dict)
+
+
+def _f(dtype):
+    return lambda v: jnp.asarray(v, dtype)
+
+
+def _check_dtype(dtype) -> None:
+    if jnp.dtype(dtype) == jnp.float64 and jnp.asarray(0.0).dtype != jnp.float64:  # x64 off
+        raise ValueError("float64 needs x64: call inside `with jax.enable_x64(True):` (bench_* do)")
+
+
+def _x64(dtype):
+    return jax.enable_x64(True) if jnp.dtype(dtype) == jnp.float64 else contextlib.nullcontext()
+
+
+def _rms(x) -> float:
+    x = np.asarray(x, float)
+    return float(np.sqrt(np.mean(x * x)))
+
+
+# ---- the three systems ---------------------------------------------------------------------------
+
+def mci_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, bpm: float = 60.0) -> Case:
+    """The calibrated MCI (servo.py's calibration: fitted gains, command latency, pot noise)
+    following the noiseless mitral target at ``bpm`` (random phase per trace) for ``seconds``."""
+    _check_dtype(dtype)
+    inst = servo_study.ServoInstrument()
+    tpl = default_template(dtype)
+    servo, info = mci.make_servo(dtype, f3db_hz=inst.f3db_hz, stationary_mm=inst.stationary_error_mm)
+    fh, wh = mci.motion_spectrum(tpl, bpm)
+    latency = mci.fit_command_latency(info["mass_kg"], servo.gains, info["dt_s"],
+                                      inst.effective_delay_ms * 1e-3, fh, wh)
+    dt = info["dt_s"]
+    n = int(round(seconds / dt))
+    t = jnp.asarray(dt * np.arange(n), dtype)
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    y = cardiac_batch(keys, t, tpl, make_condition(bpm, sigma_mm=0.0, dtype=dtype), seconds + 1.0,
+                      bpm + 10.0)[0] * mci.MM  # (batch, n) m
+    pot = servo.phys.pot_noise * jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(seed), 1),
+                                                   (batch, n), jnp.float32).astype(dtype)
+    # exactly servo.py's free-space rollout: jit(batch_rollout(servo, r, noise, q0, latency, target))
+    fn = jax.jit(lambda s, r, nn, q0, yy: mci.batch_rollout(s, r, nn, q0, latency, yy))
+    args = (servo, y, pot, y[:, 0], y)
+    return Case("mci", fn, args, batch, n, dtype,
+                error_mm=lambda out: _rms((out[0] - y) / mci.MM),
+                info={"latency": latency, "servo": servo, "target_m": y, "noise_m": pot})
+
+
+def servo_config(batch: int, seconds: float, predictor: str = "ekf", sigma_mm: float | None = None,
+                 config: servo_study.ServoConfig | None = None) -> servo_study.ServoConfig:
+    """servo.py's study config reduced to one condition with a 1 kHz span of ``seconds``.
+
+    From ``config`` (default: configs/servo_3dus.toml): the first sigma_HR and (unless given)
+    the first sigma_R, predictor ``predictor`` with its configured options, free space only,
+    ``batch`` trials, the configured ``init_s``; the simulated span starts at the first tick with
+    a command and lasts ``seconds``: ``lead_s`` (at most the configured one, at least the 0.2 s of
+    settling servo.py requires) then the evaluated ``eval_s``."""
+    if config is None:
+        config = (servo_study.load_servo_config(SERVO_CONFIG) if SERVO_CONFIG.is_file()
+                  else servo_study.ServoConfig())
+    pcs = {p.name: p for p in config.predictors}
+    if predictor not in PREDICTORS:
+        raise ValueError(f"unknown predictor {predictor!r}; choose one of {sorted(PREDICTORS)}")
+    pc = pcs.get(predictor, PredictorConfig(name=predictor))
+    sigma = config.sensor.sigma_mm[0] if sigma_mm is None else float(sigma_mm)
+    t_sim0 = servo_study._timing(config)["t_sim0"]  # depends on init_s, rates, delays, W only
+    init_s = config.eval.init_s
+    head = t_sim0 - init_s  # from the end of initialisation to the first command
+    lead = max(math.ceil((head + 0.2) * 1000 + 1e-6) / 1000, min(config.eval.lead_s, seconds / 2))
+    eval_s = round(seconds - (init_s + lead - t_sim0), 9)
+    if eval_s <= 0:
+        raise ValueError(f"seconds = {seconds}: the servo needs more than {init_s + lead - t_sim0:.3f} s "
+                         f"(settling before the evaluated span)")
+    cfg = dataclasses.replace(
+        config, motion=dataclasses.replace(config.motion, sigma_hr_bpm=config.motion.sigma_hr_bpm[:1]),
+        sensor=dataclasses.replace(config.sensor, sigma_mm=(sigma,)),
+        eval=dataclasses.replace(config.eval, lead_s=lead, eval_s=eval_s, trials=int(batch)),
+        contact=dataclasses.replace(config.contact, enabled=False), predictors=(pc,))
+    servo_study.validate_servo(cfg)
+    return cfg
+
+
+def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "ekf",
+               sigma_mm: float | None = None, config: servo_study.ServoConfig | None = None) -> Case:
+    """The closed loop of ``experiments/servo.py`` (``run_servo_config``, compensated free-space
+    row) for one condition (``servo_config``), set up as that function does."""
+    _check_dtype(dtype)
+    cfg = servo_config(batch, seconds, predictor, sigma_mm, config)
+    pc, sigma = cfg.predictors[0], cfg.sensor.sigma_mm[0]
+    tm = servo_study._timing(cfg)
+    fs = tm["fs"]
+    tpl = default_template(dtype)
+    servo, info = mci.make_servo(dtype, f3db_hz=cfg.instrument.f3db_hz,
+                                 stationary_mm=cfg.instrument.stationary_error_mm)
+    fh, wh = mci.motion_spectrum(tpl, cfg.motion.bpm)
+    latency = mci.fit_command_latency(info["mass_kg"], servo.gains, info["dt_s"],
+                                      cfg.instrument.effective_delay_ms * 1e-3, fh, wh)
+    dt = info["dt_s"]
+    n_sim = int(round((tm["t_end"] - tm["t_sim0"]) / dt))
+    t_sim = jnp.asarray(tm["t_sim0"] + dt * np.arange(n_sim), dtype)
+    eval_mask = np.asarray(t_sim) >= tm["t_eval0"]
+    t_samp = sample_times(tm["t_end"] + 1.0, fs, dtype)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.eval.trials)
+    k_pot = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1)
+    pot = servo.phys.pot_noise * jax.random.normal(k_pot, (cfg.eval.trials, n_sim), jnp.float32).astype(dtype)
+    duration, max_bpm = float(t_samp.shape[0]) / fs, servo_study._max_bpm(cfg)
+    rp, shr = cfg.motion.random_phase, cfg.motion.sigma_hr_bpm[0]
+    y_sim = cardiac_batch(keys, t_sim, tpl, make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=0.0,
+                                                           dtype=dtype), duration, max_bpm, rp)[0]
+    _, z_s = cardiac_batch(keys, t_samp, tpl, make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=sigma,
+                                                             dtype=dtype), duration, max_bpm, rp)
+    pred = make_predictor(pc.name, fs, **dict(pc.static))
+    params = servo_study.predictor_params(pred, pc, sigma, dtype)
+    hw, win = cfg.interp.half_width, cfg.interp.window
+
+    def one_cmd(p, z):
+        return servo_study.predictor_command(pred, p, z, t_sim, tm, hw, win)
+
+    # servo.py's predictive stage (its `chain` entry) ...
+    chain = jax.jit(jax.vmap(one_cmd, in_axes=(None, 0)))
+
+    # ... and the whole loop in one program: that stage, then servo.py's `free` rollout on it
+    def loop(s, p, z, noise, y):
+        cmd = jax.vmap(one_cmd, in_axes=(None, 0))(p, z)
+        q, _ = mci.batch_rollout(s, cmd * mci.MM, noise, cmd[:, 0] * mci.MM, latency, y * mci.MM)
+        return cmd, q / mci.MM
+
+    fn = jax.jit(loop)
+    args = (servo, params, z_s, pot, y_sim)
+    err = lambda out: float(np.mean(np.sqrt(np.mean(  # noqa: E731  (servo.py's mci_rmse_mm)
+        (np.asarray(out[1], float) - np.asarray(y_sim, float))[:, eval_mask] ** 2, axis=-1))))
+    return Case("servo", fn, args, batch, n_sim, dtype, error_mm=err,
+                stages={"predictor": (chain, (params, z_s))},
+                info={"config": cfg, "latency": latency, "servo": servo, "params": params, "z": z_s,
+                      "noise_m": pot, "y_sim_mm": y_sim, "eval_mask": eval_mask, "t_sim": t_sim,
+                      "timing": tm, "predictor": pred})
+
+
+def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, amplitude_mm: float = 10.0,
+             period_s: float = 4.0, latency_s: float = 0.104, tau_s: float = 0.212) -> Case:
+    """The 6-DOF gantry from its treatment pose tracking a breathing-like target: the focus
+    moved sinusoidally (``period_s``, amplitude up to ``amplitude_mm``, random 3-D direction and
+    phase per trace, zero displacement at t = 0) at the 250 Hz control rate for ``seconds``.
+    L and T default to the Table 1 calibration (results/table1_robot_lag.json); the cost does not
+    depend on them."""
+    _check_dtype(dtype)
+    mj = arm.load_model(differentiable=False)
+    a = arm.make_arm(dtype)
+    dt = float(mj.opt.timestep)
+    n = int(round(seconds / dt))
+    q_home = arm.home_qpos(mj)
+    x0 = arm.focus_pose(mj, q_home)[0]
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(batch, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    amp = amplitude_mm * rng.uniform(0.5, 1.0, size=(batch, 1))
+    phase = rng.uniform(0.0, 2 * np.pi, size=(batch, 1))
+    t = np.arange(n) * dt
+    s = amp * (np.sin(2 * np.pi * t / period_s + phase) - np.sin(phase))  # (batch, n) mm
+    target = jnp.asarray(x0 + s[:, :, None] * u[:, None, :] * arm.MM, dtype)
+    g = arm.default_gains(latency_s, tau_s, dtype)
+    q0 = jnp.asarray(q_home, dtype)
+    center = jnp.asarray(x0, dtype)
+    fn = jax.jit(arm.batch_rollout)  # the library function as it is, jitted
+    args = (a, target, q0, g, center)
+    return Case("arm", fn, args, batch, n, dtype,
+                error_mm=lambda out: _rms(np.linalg.norm(np.asarray(out[0], float) - np.asarray(target, float),
+                                                         axis=-1) / arm.MM),
+                info={"arm": a, "target_m": target, "q0": q0, "gains": g, "center": center})
+
+
+CASES = {"mci": mci_case, "servo": servo_case, "arm": arm_case}
+
+
+# ---- timing --------------------------------------------------------------------------------------
+
+def device_name() -> str:
+    dev = jax.devices()[0]
+    return f"{dev.platform}:{dev.device_kind}"
+
+
+def machine_name() -> str:
+    return f"{platform.machine()} {os.cpu_count()} cores"
+
+
+def xla_mem_mb(compiled) -> float:
+    """Arguments + outputs + temporaries of a compiled executable (MB); NaN if unknown."""
+    try:
+        m = compiled.memory_analysis()
+        if m is None:
+            return float("nan")
+        return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 1e6
+    except Exception:  # noqa: BLE001  (some backends raise instead of returning None)
+        return float("nan")
+
+
+def time_fn(fn, args, repeat: int):
+    """(compile + first call s, best run s, outputs, compiled): AOT-compile ``fn`` for ``args``,
+    call once, then the best of ``repeat`` calls, each until the outputs are ready."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    out = jax.block_until_ready(compiled(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best, out, compiled
+
+
+def run_case(case: Case, repeat: int = 3) -> dict:
+    """Time ``case``; the row of the table (also keeps the outputs under the key '_out')."""
+    first, best, out, compiled = time_fn(case.fn, case.args, repeat)
+    row = {"system": case.system, "batch": case.batch, "sim_steps_per_trace": case.steps_per_trace,
+           "dtype": jnp.dtype(case.dtype).name, "compile_plus_first_s": first, "run_s": best,
+           "steps_per_s": case.batch * case.steps_per_trace / best, "xla_mem_mb": xla_mem_mb(compiled),
+           "tracking_rmse_mm": case.error_mm(out), "predictor_s": float("nan"),
+           "predictor_frac": float("nan"), "device": device_name(), "machine": machine_name()}
+    if "predictor" in case.stages:
+        sfn, sargs = case.stages["predictor"]
+        _, s_best, _, _ = time_fn(sfn, sargs, repeat)
+        row["predictor_s"] = s_best
+        row["predictor_frac"] = s_best / best
+    row["_out"] = out
+    return row
+
+
+def _bench(system: str, batch: int, seconds: float, dtype, repeat: int, **kw) -> dict:
+    with _x64(dtype):
+        row = run_case(CASES[system](batch, seconds, dtype, **kw), repeat)
+    row.pop("_out")
+    return row
+
+
+def bench_mci(batch: int, seconds: float = 2.0, dtype=jnp.float32, repeat: int = 3, **kw) -> dict:
+    """Instrument-steps/s of the MCI rollout (``mci_case``)."""
+    return _bench("mci", batch, seconds, dtype, repeat, **kw)
+
+
+def bench_servo(batch: int, seconds: float = 2.0, dtype=jnp.float32, repeat: int = 3, **kw) -> dict:
+    """Instrument-steps/s of the closed servo loop (``servo_case``), and its predictor share."""
+    return _bench("servo", batch, seconds, dtype, repeat, **kw)
+
+
+def bench_arm(batch: int, seconds: float = 2.0, dtype=jnp.float32, repeat: int = 3, **kw) -> dict:
+    """Arm-steps/s of the 6-DOF tracking rollout (``arm_case``)."""
+    return _bench("arm", batch, seconds, dtype, repeat, **kw)
+
+
+BENCHES = {"mci": bench_mci, "servo": bench_servo, "arm": bench_arm}
+
+
+def write_table(rows: list[dict], out: str | Path, dtype_name: str) -> Path:
+    table = pd.DataFrame(rows).reindex(columns=COLUMNS)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"mjx_{jax.devices()[0].platform}_{dtype_name}.csv"
+    table.to_csv(path, index=False, float_format="%.6g")
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=SYSTEMS)
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 16, 256],
+                    help="traces per batch (GPU: e.g. 1 100 1000 10000 32768 100000)")
+    ap.add_argument("--seconds", type=float, default=2.0,
+                    help="simulated seconds per trace (servo: the 1 kHz span after the predictor's init)")
+    ap.add_argument("--predictor", default="ekf", choices=sorted(PREDICTORS), help="servo's predictor")
+    ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--out", default="results/bench")
+    args = ap.parse_args(argv)
+    if any(b < 1 for b in args.batch) or args.seconds <= 0 or args.repeat < 1:
+        ap.error("--batch, --seconds and --repeat must be positive")
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    print(f"device {device_name()}; {platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}",
+          flush=True)
+    rows = []
+    for system in args.systems:
+        kw = {"predictor": args.predictor} if system == "servo" else {}
+        for b in args.batch:
+            rows.append(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw))
+            r = rows[-1]
+            print(f"  {system} batch {b}: {r['steps_per_s']:.3g} steps/s "
+                  f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
+    table = pd.DataFrame(rows).reindex(columns=COLUMNS)
+    print(table.drop(columns=["device", "machine"]).to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    path = write_table(rows, args.out, args.dtype)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,95 @@
+"""MJX throughput benchmark (experiments/bench_mjx.py): not a timing test.  Each system's benchmarked
+jitted function computes what the library / study code computes on the same inputs, the rows
+count the physics steps right and have a positive finite rate, and the CLI writes its CSV."""
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from experiments import bench_mjx
+from experiments.servo import ServoBaseline, run_servo_config
+from models import arm, mci
+
+B = 2
+
+
+def _check_row(row, system, steps):
+    assert row["system"] == system and row["batch"] == B and row["dtype"] == "float32"
+    assert row["sim_steps_per_trace"] == steps
+    assert math.isfinite(row["steps_per_s"]) and row["steps_per_s"] > 0
+    assert row["run_s"] > 0 and row["compile_plus_first_s"] >= row["run_s"]
+    assert row["steps_per_s"] == pytest.approx(B * steps / row["run_s"])
+    assert math.isfinite(row["tracking_rmse_mm"])
+
+
+def test_mci_bench_equals_library_rollout():
+    case = bench_mjx.mci_case(B, 0.2)
+    row = bench_mjx.run_case(case, repeat=1)
+    _check_row(row, "mci", 200)
+    q, f = row["_out"]
+    assert q.shape == (B, 200)
+    inf = case.info
+    y = inf["target_m"]
+    q_ref, f_ref = jax.jit(mci.batch_rollout, static_argnums=4)(inf["servo"], y, inf["noise_m"], y[:, 0],
+                                                                inf["latency"], y)
+    np.testing.assert_allclose(np.asarray(q), np.asarray(q_ref), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(f), np.asarray(f_ref), rtol=1e-5, atol=1e-6)
+    assert row["tracking_rmse_mm"] == pytest.approx(
+        float(np.sqrt(np.mean((np.asarray(q_ref) - np.asarray(y)) ** 2))) / mci.MM, rel=1e-5)
+
+
+def test_servo_bench_equals_servo_study(tmp_path):
+    """The fused loop's tracking error is the study's mci_rmse_mm for the same (reduced) config,
+    computed by experiments/servo.py's own code path (run_servo_config)."""
+    case = bench_mjx.servo_case(B, 0.5)
+    row = bench_mjx.run_case(case, repeat=1)
+    _check_row(row, "servo", 500)
+    assert 0 < row["predictor_s"] and 0 < row["predictor_frac"] < 1
+    cmd, q = row["_out"]
+    assert cmd.shape == q.shape == (B, 500)
+    cfg = dataclasses.replace(case.info["config"], baseline=ServoBaseline((75.0,)))
+    assert cfg.eval.trials == B and not cfg.contact.enabled and [p.name for p in cfg.predictors] == ["ekf"]
+    df = run_servo_config(cfg, tmp_path, log=lambda msg: None)
+    comp = df[df["condition"] == "compensated"]
+    assert len(comp) == 1
+    assert row["tracking_rmse_mm"] == pytest.approx(float(comp["mci_rmse_mm"].iloc[0]), rel=1e-4)
+
+
+def test_arm_bench_equals_library_rollout():
+    case = bench_mjx.arm_case(B, 0.2)
+    row = bench_mjx.run_case(case, repeat=1)
+    _check_row(row, "arm", 50)
+    inf = case.info
+    # the library's call (jitted as is, which JAX's compilation cache shares with the benchmark)
+    ref = jax.jit(arm.batch_rollout)(inf["arm"], inf["target_m"], inf["q0"], inf["gains"], inf["center"])
+    for got, want, width in zip(row["_out"], ref, (3, 6, 6)):
+        assert got.shape == (B, 50, width)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    err = np.linalg.norm(np.asarray(ref[0]) - np.asarray(inf["target_m"]), axis=-1) / arm.MM
+    assert row["tracking_rmse_mm"] == pytest.approx(float(np.sqrt(np.mean(err ** 2))), rel=1e-5)
+    assert row["tracking_rmse_mm"] < 20.0  # the focus follows a <= 10 mm motion
+
+
+def test_cli_writes_csv(tmp_path, capsys):
+    """One float64 run of the CLI (the x64 context is entered and left again)."""
+    assert bench_mjx.main(["--systems", "mci", "--batch", str(B), "--seconds", "0.1", "--repeat", "1",
+                           "--dtype", "float64", "--out", str(tmp_path)]) == 0
+    path = tmp_path / f"mjx_{jax.devices()[0].platform}_float64.csv"
+    df = pd.read_csv(path)
+    assert list(df.columns) == bench_mjx.COLUMNS
+    assert df["system"].tolist() == ["mci"] and df["batch"].tolist() == [B]
+    assert df["sim_steps_per_trace"].tolist() == [100] and (df["dtype"] == "float64").all()
+    assert (df["steps_per_s"] > 0).all() and np.isfinite(df["steps_per_s"]).all()
+    assert df["device"].iloc[0].startswith(jax.devices()[0].platform)
+    out = capsys.readouterr().out
+    assert "steps_per_s" in out and f"wrote {path}" in out
+    assert jnp.asarray(0.0).dtype == jnp.float32  # x64 is off again
+
+
+def test_servo_rejects_too_short_span():
+    with pytest.raises(ValueError, match="seconds"):
+        bench_mjx.servo_config(B, 0.1)
