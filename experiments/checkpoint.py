@@ -13,14 +13,22 @@ commit, device).  ``resume=True`` reuses the pieces of the same digest and refus
 different configuration; without it, old pieces are discarded.  A second concurrent run of the
 same study into the same folder is refused (``flock``, released by the kernel if the process is
 killed, so a ``kill -9`` leaves no stale lock).
+
+``store.piece(key, compute)`` is ``load_or_compute`` for the progress line every study prints per
+piece (``reused`` or the seconds it took).  A long piece (an optimisation) may also keep its own
+state every few steps with ``save_partial`` / ``load_partial``; it is dropped when the piece is
+saved.  ``digest`` and ``file_digests`` make the configuration digest a manifest is keyed by, and
+``pack_rows`` / ``unpack_rows`` store table rows (dicts of str, bool, int, float) in a piece.
 """
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -47,22 +55,106 @@ def save_npz(path: Path, arrays: dict) -> None:
         np.savez(fh, **arrays)
 
 
+def digest(obj) -> str:
+    """16 hex digits of the sha256 of the canonical JSON of ``obj`` (sorted keys)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def file_digests(paths) -> dict:
+    """{path: sha256 of its bytes} of input files whose content a study's result depends on."""
+    return {str(p): hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths}
+
+
+_ROW_TYPES = {bool: bool, int: np.int64, float: np.float64, str: str}
+
+
+def _row_value(v):
+    if isinstance(v, np.generic):
+        v = v.item()
+    if type(v) not in _ROW_TYPES:
+        raise TypeError(f"a table cell of type {type(v).__name__} ({v!r}) cannot be stored in a piece")
+    return v
+
+
+def pack_rows(rows: list[dict], prefix: str = "rows") -> dict:
+    """Table rows as arrays: one array per column (``<prefix>/<column>``) when every row has the
+    column with one type, else one 0-d array per cell (``<prefix>/<column>/<row>``).  Column and row
+    order are kept; ``unpack_rows`` gives the rows back with the same Python types."""
+    out = {f"{prefix}#": np.asarray(len(rows), np.int64)}
+    for col in dict.fromkeys(k for r in rows for k in r):
+        vals = [_row_value(r[col]) for r in rows if col in r]
+        kinds = {type(v) for v in vals}
+        if len(vals) == len(rows) and len(kinds) == 1:
+            out[f"{prefix}/{col}"] = np.asarray(vals, dtype=_ROW_TYPES[kinds.pop()])
+        else:
+            for i, r in enumerate(rows):
+                if col in r:
+                    out[f"{prefix}/{col}/{i}"] = np.asarray(_row_value(r[col]))
+    return out
+
+
+def unpack_rows(arrays: dict, prefix: str = "rows") -> list[dict]:
+    rows = [{} for _ in range(int(arrays[f"{prefix}#"]))]
+    head = f"{prefix}/"
+    for key, a in arrays.items():
+        if not key.startswith(head):
+            continue
+        col, _, i = key[len(head):].partition("/")
+        if i:
+            rows[int(i)][col] = a.item()
+        else:
+            for r, v in zip(rows, a.tolist()):
+                r[col] = v
+    return rows
+
+
 class ChunkStore:
-    def __init__(self, work: Path):
+    """The pieces of one study in the folder ``work``; ``ChunkStore(None)`` keeps nothing (every
+    piece is computed, nothing saved), for a study function called outside ``chunk_store``."""
+
+    def __init__(self, work: Path | None):
         self.work = work
 
     def load_or_compute(self, key: str, compute: Callable[[], dict]) -> tuple[dict, bool]:
         """(arrays, reused): the saved piece ``key`` if there is one, else ``compute()`` saved."""
+        if self.work is None:
+            return {k: np.asarray(v) for k, v in compute().items()}, False
         path = self.work / f"{key}.npz"
         if path.exists():
             with np.load(path) as f:
                 return {k: f[k] for k in f.files}, True
         arrays = {k: np.asarray(v) for k, v in compute().items()}
         atomic_write(path, lambda p: save_npz(p, arrays))
+        partial = self.work / f"{key}.partial.npz"
+        if partial.exists():
+            partial.unlink()
         return arrays, False
 
+    def piece(self, key: str, compute: Callable[[], dict]) -> tuple[dict, str]:
+        """``load_or_compute`` for a progress line: (arrays, ``'reused'`` or ``'1.23 s'``)."""
+        t0 = time.perf_counter()
+        arrays, reused = self.load_or_compute(key, compute)
+        return arrays, "reused" if reused else f"{time.perf_counter() - t0:.2f} s"
+
+    def save_partial(self, key: str, arrays: dict) -> None:
+        """Keep the state of the unfinished piece ``key`` (replaced by each call)."""
+        if self.work is None:
+            return
+        arrays = {k: np.asarray(v) for k, v in arrays.items()}
+        atomic_write(self.work / f"{key}.partial.npz", lambda p: save_npz(p, arrays))
+
+    def load_partial(self, key: str) -> dict | None:
+        if self.work is None:
+            return None
+        path = self.work / f"{key}.partial.npz"
+        if not path.exists():
+            return None
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+
     def finish(self) -> None:
-        shutil.rmtree(self.work, ignore_errors=True)
+        if self.work is not None:
+            shutil.rmtree(self.work, ignore_errors=True)
 
 
 @contextlib.contextmanager

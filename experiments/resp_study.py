@@ -23,7 +23,9 @@ Three further studies, each told by the one table only it has (``RespConfig.stud
 training points; ``run_training_size``), ``[correlation_study]`` (correlation error over time with FIFO
 updates per model and FIFO size, the regression-line test and the recommended model;
 ``run_correlation``) and ``[patient_motion]`` (ROC-style sweep of delta and shift size;
-``run_patient_motion``).  Each computes everything first, then writes ``<name>.csv`` (tidy),
+``run_patient_motion``).  Each computes everything first -- in pieces (chunks of synthetic patients,
+real traces) saved under ``<out_dir>/_work/<name>/``, so that ``resume=True`` continues an
+interrupted run -- then writes ``<name>.csv`` (tidy),
 ``<name>.json`` (config, environment, the paper's statement, summaries) and ``<name>.png``; the
 correlation study also ``<name>_series.csv`` and ``<name>_regression.csv``.
 """
@@ -50,6 +52,7 @@ from mocap.resp_io import extmarker_sessions, interact_pairs, read_extmarker, re
 from models.correlation import External, Snapshot, beam_on_rmse, calibrate_delta, default_monitor_params, track
 from models.resp_comparators import METHODS, make_estimator
 
+from .checkpoint import ChunkStore, chunk_store, digest, file_digests, pack_rows, unpack_rows
 from .config import ConfigError, check_value, parse_section, read_toml
 from .sweep import atomic_write, environment, precision
 
@@ -413,28 +416,39 @@ def _detection_stats(det: np.ndarray, t_x: np.ndarray, event_t: np.ndarray, wind
     return int(has.sum()), int(detected.sum()), float(delays.mean()) if delays.size else float("nan"), hit
 
 
-def synthetic_raw(cfg: RespConfig, log: Callable[[str], None]):
+def synthetic_raw(cfg: RespConfig, log: Callable[[str], None], store: ChunkStore | None = None,
+                  prefix: str = ""):
     """Per-method arrays over all patients: (rmse, beam_on, detected (P, X), delta,
-    per-interval rmse (P, X), deviation (P, X), calibrated delta), events and X-ray times."""
+    per-interval rmse (P, X), deviation (P, X), calibrated delta), events and X-ray times.
+    Each chunk of patients is a piece ``<prefix>p<first patient>`` of ``store``."""
+    store = store or ChunkStore(None)
     fn, t_x = _synthetic_fn(cfg)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.eval.patients)
     acc: dict[str, list] = {n: [] for n in cfg.methods}
     ev_acc = []
     for lo in range(0, cfg.eval.patients, cfg.eval.chunk):
         hi = min(cfg.eval.patients, lo + cfg.eval.chunk)
-        res, events = fn(keys[lo:hi])
+
+        def compute(lo=lo, hi=hi):
+            res, events = fn(keys[lo:hi])
+            out = {f"{n}/{i}": a for n in cfg.methods for i, a in enumerate(res[n])}
+            out.update({f"events/{i}": a for i, a in enumerate(events)})
+            return out
+
+        got, what = store.piece(f"{prefix}p{lo:09d}", compute)
         for n in cfg.methods:
-            acc[n].append(tuple(np.asarray(a) for a in res[n]))
-        ev_acc.append(tuple(np.asarray(a) for a in events))
-        log(f"[{cfg.name}] patients {lo}-{hi - 1} done")
+            acc[n].append(tuple(got[f"{n}/{i}"] for i in range(sum(k.startswith(f"{n}/") for k in got))))
+        ev_acc.append(tuple(got[f"events/{i}"] for i in range(3)))
+        log(f"[{cfg.name}] {prefix.replace('_', ' ')}patients {lo}-{hi - 1}: {what}")
     events = tuple(np.concatenate([e[i] for e in ev_acc]) for i in range(3))
     raw = {n: tuple(np.concatenate([a[i] for a in acc[n]]) for i in range(len(acc[n][0])))
            for n in cfg.methods}
     return raw, events, t_x
 
 
-def run_synthetic(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataFrame, dict]:
-    raw, (shift_t, shift_mm, relax_t), t_x = synthetic_raw(cfg, log)
+def run_synthetic(cfg: RespConfig, log: Callable[[str], None],
+                  store: ChunkStore | None = None) -> tuple[pd.DataFrame, dict]:
+    raw, (shift_t, shift_mm, relax_t), t_x = synthetic_raw(cfg, log, store)
     duration_min = (t_x[-1] - t_x[0] + cfg.sensor.xray_interval_s) / 60.0
     rows, per_patient = [], {}
     win = cfg.eval.detect_window_s
@@ -501,24 +515,35 @@ def real_snapshots(t: np.ndarray, internal: np.ndarray, external: np.ndarray, cf
 
 
 def _run_trace(cfg: RespConfig, methods, mparams, name: str, t, internal, external, key, dtype,
-               rows: list, traces: dict) -> None:
-    init, treat, e, v, y = real_snapshots(t, internal, external, cfg, key, dtype)
-    traces[name] = {"t": t, "y": np.asarray(y).reshape(-1, 3)}
-    y_np = np.asarray(y)
-    for mname, est, params in methods:
-        o = _track_jit(est, **_track_kwargs(mname, cfg))(params, mparams, init, treat, e, v, y)
-        beam, pred = np.asarray(o.beam), np.asarray(o.pred)
-        traces[name][mname] = pred.reshape(-1, 3)
-        traces[name][mname + "_beam"] = beam.reshape(-1)
-        rows.append({
-            "study": cfg.name, "method": mname, "trace": name, "n": int(beam.size),
-            "rmse_mm": float(np.asarray(beam_on_rmse(o.err, o.beam))),
-            "rmse_si_mm": float(np.sqrt(np.mean((pred[..., 1] - y_np[..., 1])[beam] ** 2)))
-            if beam.any() else float("nan"),
-            "beam_on_fraction": float(beam.mean()), "detections": int(np.asarray(o.detected).sum()),
-            "delta_mm": float(o.delta), "motion_std_mm": float(np.sqrt(np.sum(np.var(internal, 0)))),
-            "seed": cfg.seed, "dtype": cfg.dtype,
-        })
+               rows: list, traces: dict, store: ChunkStore, piece: str) -> str:
+    """One real trace, every method: a piece of ``store``; appends to ``rows`` and ``traces``."""
+    def compute():
+        init, treat, e, v, y = real_snapshots(t, internal, external, cfg, key, dtype)
+        y_np = np.asarray(y)
+        out, trows = {"y": y_np.reshape(-1, 3)}, []
+        for mname, est, params in methods:
+            o = _track_jit(est, **_track_kwargs(mname, cfg))(params, mparams, init, treat, e, v, y)
+            beam, pred = np.asarray(o.beam), np.asarray(o.pred)
+            out[f"pred/{mname}"] = pred.reshape(-1, 3)
+            out[f"beam/{mname}"] = beam.reshape(-1)
+            trows.append({
+                "study": cfg.name, "method": mname, "trace": name, "n": int(beam.size),
+                "rmse_mm": float(np.asarray(beam_on_rmse(o.err, o.beam))),
+                "rmse_si_mm": float(np.sqrt(np.mean((pred[..., 1] - y_np[..., 1])[beam] ** 2)))
+                if beam.any() else float("nan"),
+                "beam_on_fraction": float(beam.mean()), "detections": int(np.asarray(o.detected).sum()),
+                "delta_mm": float(o.delta), "motion_std_mm": float(np.sqrt(np.sum(np.var(internal, 0)))),
+                "seed": cfg.seed, "dtype": cfg.dtype,
+            })
+        return {**out, **pack_rows(trows)}
+
+    got, what = store.piece(piece, compute)
+    traces[name] = {"t": t, "y": got["y"]}
+    for mname, _, _ in methods:
+        traces[name][mname] = got[f"pred/{mname}"]
+        traces[name][mname + "_beam"] = got[f"beam/{mname}"]
+    rows.extend(unpack_rows(got))
+    return what
 
 
 def default_extmarker_folder() -> Path:
@@ -547,8 +572,11 @@ def extmarker_pairs(folder: Path, input_marker: str, rate_hz: float):
     return out
 
 
-def run_real(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataFrame, dict]:
-    """The IntERAct paired traces (and, with ``real.extmarker``, the ExtMarker sessions)."""
+def run_real(cfg: RespConfig, log: Callable[[str], None],
+             store: ChunkStore | None = None) -> tuple[pd.DataFrame, dict]:
+    """The IntERAct paired traces (and, with ``real.extmarker``, the ExtMarker sessions); one
+    piece of ``store`` per trace."""
+    store = store or ChunkStore(None)
     dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
     tr = cfg.treatment
     mparams = jax.tree.map(lambda v: jnp.asarray(v, dtype),
@@ -573,9 +601,9 @@ def run_real(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataFrame,
             paths = [by_name[n] for n in cfg.real.traces]
         for i, p in enumerate(paths):
             pair = read_interact(p)
-            _run_trace(cfg, methods, mparams, pair.name, pair.t, pair.internal, pair.external,
-                       jax.random.fold_in(key, i), dtype, rows, traces)
-            log(f"[{cfg.name}] {pair.name}: done")
+            what = _run_trace(cfg, methods, mparams, pair.name, pair.t, pair.internal, pair.external,
+                              jax.random.fold_in(key, i), dtype, rows, traces, store, f"interact{i:03d}")
+            log(f"[{cfg.name}] {pair.name}: {what}")
     if cfg.real.extmarker:
         em = Path(cfg.real.extmarker_folder) if cfg.real.extmarker_folder else default_extmarker_folder()
         if not em.is_dir():
@@ -583,9 +611,9 @@ def run_real(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataFrame,
         else:
             for j, (name, t, target, inp) in enumerate(extmarker_pairs(em, cfg.real.extmarker_input,
                                                                       cfg.real.extmarker_rate_hz)):
-                _run_trace(cfg, methods, mparams, name, t, target, inp,
-                           jax.random.fold_in(key, 1000 + j), dtype, rows, traces)
-                log(f"[{cfg.name}] {name}: done")
+                what = _run_trace(cfg, methods, mparams, name, t, target, inp,
+                                  jax.random.fold_in(key, 1000 + j), dtype, rows, traces, store, f"extmarker{j:03d}")
+                log(f"[{cfg.name}] {name}: {what}")
     return pd.DataFrame(rows, columns=REAL_COLUMNS), traces
 
 
@@ -627,10 +655,13 @@ def training_indices(n_points, spacing_s: float, rate_hz: float, n_samples: int)
     return idx, start
 
 
-def run_training_size(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.DataFrame, dict]:
+def run_training_size(cfg: RespConfig, log: Callable[[str], None],
+                      store: ChunkStore | None = None) -> tuple[pd.DataFrame, dict]:
+    """Pieces of ``store``: one per method on the synthetic vests, one per ExtMarker trace."""
     from mocap.breathing import draw_patient, marker_motion, n_breaths_needed
     from mocap.sensor import add_noise
 
+    store = store or ChunkStore(None)
     tc = cfg.training_size
     dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
     rate = tc.rate_hz
@@ -657,48 +688,70 @@ def run_training_size(cfg: RespConfig, log: Callable[[str], None]) -> tuple[pd.D
             return jax.vmap(one)(keys)
 
         keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.eval.patients)
-        m = vests(keys)                                          # (P, N, 6, 3)
-        vel = jax.vmap(lambda x: backward_velocity(x, lag, rate))(m)
+        memo: dict = {}
+
+        def markers():
+            """(markers (P, N, 6, 3), velocities), made once and only if a piece is computed."""
+            if not memo:
+                m = vests(keys)
+                memo["mv"] = m, jax.vmap(lambda x: backward_velocity(x, lag, rate))(m)
+            return memo["mv"]
+
         a = tc.input_marker
         for name in tc.methods:
-            for n in tc.n_points:
-                est, params = setup(name, n)
-                f = _fit_predict_jit(est, True)
-                ii = idx[:n]
-                for c in range(3):
-                    pred = f(params, t[ii], m[:, ii, a], vel[:, ii, a], m[:, ii, c],
-                             m[:, start:, a], vel[:, start:, a])
-                    err = np.asarray(jnp.linalg.norm(pred - m[:, start:, c], axis=-1))
-                    r = np.sqrt(np.mean(err ** 2, axis=1))
-                    rows.append(_train_row(cfg, "synthetic", f"vest_marker{a}", f"chest{c}", name, n, r))
-            log(f"[{cfg.name}] synthetic {name} done")
+            def compute(name=name):
+                m, vel = markers()
+                out = []
+                for n in tc.n_points:
+                    est, params = setup(name, n)
+                    f = _fit_predict_jit(est, True)
+                    ii = idx[:n]
+                    for c in range(3):
+                        pred = f(params, t[ii], m[:, ii, a], vel[:, ii, a], m[:, ii, c],
+                                 m[:, start:, a], vel[:, start:, a])
+                        err = np.asarray(jnp.linalg.norm(pred - m[:, start:, c], axis=-1))
+                        r = np.sqrt(np.mean(err ** 2, axis=1))
+                        out.append(_train_row(cfg, "synthetic", f"vest_marker{a}", f"chest{c}", name, n, r))
+                return pack_rows(out)
+
+            got, what = store.piece(f"synthetic_{name}", compute)
+            rows.extend(unpack_rows(got))
+            log(f"[{cfg.name}] synthetic {name}: {what}")
     if tc.real:
         em = Path(cfg.real.extmarker_folder) if cfg.real.extmarker_folder else default_extmarker_folder()
         if not em.is_dir():
             log(f"[{cfg.name}] ExtMarker part skipped: the folder {em} is absent (set real.extmarker_folder)")
         else:
-            for name_tr, t_r, target, inp in extmarker_pairs(em, cfg.real.extmarker_input, rate):
+            for j, (name_tr, t_r, target, inp) in enumerate(extmarker_pairs(em, cfg.real.extmarker_input, rate)):
                 idx, start = training_indices(tc.n_points, tc.spacing_s, rate, t_r.size)
-                e = jnp.asarray(inp, dtype)
-                v = backward_velocity(e, lag, rate)
-                y = jnp.asarray(target, dtype)
-                tt = jnp.asarray(t_r, dtype)
-                for name in tc.methods:
-                    for n in tc.n_points:
-                        est, params = setup(name, n)
-                        ii = idx[:n]
-                        n_ev = t_r.size - start
-                        pad = -(-n_ev // 512) * 512 - n_ev      # shape buckets: fewer compilations
-                        e_ev = jnp.concatenate([e[start:], jnp.repeat(e[-1:], pad, 0)])
-                        v_ev = jnp.concatenate([v[start:], jnp.repeat(v[-1:], pad, 0)])
-                        pred = _fit_predict_jit(est, False)(params, tt[ii], e[ii], v[ii], y[ii], e_ev, v_ev)[:n_ev]
-                        err = np.asarray(jnp.linalg.norm(pred - y[start:], axis=-1))
-                        rows.append(_train_row(cfg, "extmarker", name_tr.split("_from_")[0],
-                                               name_tr.split("_")[2], name, n, np.sqrt([np.mean(err ** 2)])))
-                        if name == "deformation" and n == 7:
-                            curves.setdefault(name_tr, {"t": t_r[start:], "y": target[start:],
-                                                        "pred": np.asarray(pred)})
-                log(f"[{cfg.name}] {name_tr} done")
+
+                def compute(name_tr=name_tr, t_r=t_r, target=target, inp=inp, idx=idx, start=start):
+                    e = jnp.asarray(inp, dtype)
+                    v = backward_velocity(e, lag, rate)
+                    y = jnp.asarray(target, dtype)
+                    tt = jnp.asarray(t_r, dtype)
+                    out, trows = {}, []
+                    for name in tc.methods:
+                        for n in tc.n_points:
+                            est, params = setup(name, n)
+                            ii = idx[:n]
+                            n_ev = t_r.size - start
+                            pad = -(-n_ev // 512) * 512 - n_ev      # shape buckets: fewer compilations
+                            e_ev = jnp.concatenate([e[start:], jnp.repeat(e[-1:], pad, 0)])
+                            v_ev = jnp.concatenate([v[start:], jnp.repeat(v[-1:], pad, 0)])
+                            pred = _fit_predict_jit(est, False)(params, tt[ii], e[ii], v[ii], y[ii], e_ev, v_ev)[:n_ev]
+                            err = np.asarray(jnp.linalg.norm(pred - y[start:], axis=-1))
+                            trows.append(_train_row(cfg, "extmarker", name_tr.split("_from_")[0],
+                                                    name_tr.split("_")[2], name, n, np.sqrt([np.mean(err ** 2)])))
+                            if name == "deformation" and n == 7 and "curve_pred" not in out:
+                                out["curve_pred"] = np.asarray(pred)
+                    return {**out, **pack_rows(trows)}
+
+                got, what = store.piece(f"extmarker{j:03d}", compute)
+                rows.extend(unpack_rows(got))
+                if "curve_pred" in got:
+                    curves.setdefault(name_tr, {"t": t_r[start:], "y": target[start:], "pred": got["curve_pred"]})
+                log(f"[{cfg.name}] {name_tr}: {what}")
     return pd.DataFrame(rows, columns=TRAIN_COLUMNS), curves
 
 
@@ -748,7 +801,10 @@ def _regression_row(cfg, source, trace, internal, external, n_snap):
 PAPER_REGRESSION_RMS_MM = 0.61
 
 
-def run_correlation(cfg: RespConfig, log: Callable[[str], None]):
+def run_correlation(cfg: RespConfig, log: Callable[[str], None], store: ChunkStore | None = None):
+    """Pieces of ``store``: the chunks of synthetic patients per FIFO size, the synthetic
+    regression-line test, and one per real trace (every FIFO size and model)."""
+    store = store or ChunkStore(None)
     cc = cfg.correlation_study
     specs = parse_model_specs(cc.models)
     by_fifo: dict[int, list[str]] = {}
@@ -759,7 +815,7 @@ def run_correlation(cfg: RespConfig, log: Callable[[str], None]):
     if cc.synthetic:
         for k, names in by_fifo.items():
             ck = _fifo_cfg(cfg, names, k)
-            raw, _, t_x = synthetic_raw(ck, log)
+            raw, _, t_x = synthetic_raw(ck, log, store, f"fifo{k:03d}_")
             t_rel = t_x - t_x[0]
             for n in names:
                 rmse, frac, per_int = raw[n][0], raw[n][1], raw[n][4]
@@ -770,15 +826,20 @@ def run_correlation(cfg: RespConfig, log: Callable[[str], None]):
                                    "t_s": float(t_rel[j]), "rmse_mean_mm": float(np.nanmean(col)),
                                    "rmse_median_mm": float(np.nanmedian(col)), "n": int(np.isfinite(col).sum())})
         # The regression-line test on the same synthetic patients (IR rate, no X-ray noise).
-        spec = make_spec(dtype, **dataclasses.asdict(cfg.patients))
-        rate = cfg.sensor.ir_rate_hz
-        dur = cc.regression_snapshots * cfg.sensor.xray_interval_s / 4
-        tt = jnp.arange(int(dur * rate), dtype=dtype) / rate
-        keys = jax.random.split(jax.random.PRNGKey(cfg.seed), min(cfg.eval.patients, 200))
-        _, trs = jax.jit(lambda kk: simulate_batch(kk, tt, spec, cfg.sensor.ir_sigma_mm, dur))(keys)
-        tg, ex = np.asarray(trs.target, float), np.asarray(trs.ext, float)
-        for i in range(tg.shape[0]):
-            reg.append(_regression_row(cfg, "synthetic", f"patient{i}", tg[i], ex[i], cc.regression_snapshots))
+        def regression():
+            spec = make_spec(dtype, **dataclasses.asdict(cfg.patients))
+            rate = cfg.sensor.ir_rate_hz
+            dur = cc.regression_snapshots * cfg.sensor.xray_interval_s / 4
+            tt = jnp.arange(int(dur * rate), dtype=dtype) / rate
+            keys = jax.random.split(jax.random.PRNGKey(cfg.seed), min(cfg.eval.patients, 200))
+            _, trs = jax.jit(lambda kk: simulate_batch(kk, tt, spec, cfg.sensor.ir_sigma_mm, dur))(keys)
+            tg, ex = np.asarray(trs.target, float), np.asarray(trs.ext, float)
+            return pack_rows([_regression_row(cfg, "synthetic", f"patient{i}", tg[i], ex[i], cc.regression_snapshots)
+                              for i in range(tg.shape[0])])
+
+        got, what = store.piece("regression_synthetic", regression)
+        reg.extend(unpack_rows(got))
+        log(f"[{cfg.name}] synthetic regression-line test: {what}")
     if cc.real:
         folder = Path(cfg.real.folder) if cfg.real.folder else default_real_folder()
         if not folder.is_dir():
@@ -788,29 +849,38 @@ def run_correlation(cfg: RespConfig, log: Callable[[str], None]):
             key = jax.random.PRNGKey(cfg.seed)
             for i, p in enumerate(paths):
                 pair = read_interact(p)
-                ext3 = np.stack([pair.external, 0 * pair.external, 0 * pair.external], 1)
-                reg.append(_regression_row(cfg, "interact", pair.name, pair.internal, ext3,
-                                           cc.regression_snapshots))
-                for k, names in by_fifo.items():
-                    ck = _fifo_cfg(cfg, names, k)
-                    mp = jax.tree.map(lambda v: jnp.asarray(v, dtype), default_monitor_params(
-                        ck.treatment.delta_scale, ck.treatment.delta_floor_mm))
-                    init, treat, e, v, y = real_snapshots(pair.t, pair.internal, pair.external, ck,
-                                                          jax.random.fold_in(key, i), dtype)
-                    for mname, est, params in _method_setup(ck, dtype):
-                        o = _track_jit(est, **_track_kwargs(mname, ck))(params, mp, init, treat, e, v, y)
-                        err, beam = np.asarray(o.err, float), np.asarray(o.beam)
-                        r = float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan")
-                        rows.append(_corr_row(cfg, "interact", pair.name, mname, k, np.asarray([r]),
-                                              np.asarray([beam.mean()])))
-                        L = err.shape[1] / float(1.0 / np.median(np.diff(pair.t)))
-                        for j in range(err.shape[0]):
-                            bj = beam[j]
-                            series.append({"source": "interact", "trace": pair.name, "method": mname, "fifo": k,
-                                           "t_s": j * L,
-                                           "rmse_mean_mm": float(np.sqrt(np.mean(err[j][bj] ** 2))) if bj.any() else float("nan"),
-                                           "rmse_median_mm": float("nan"), "n": int(bj.sum())})
-                log(f"[{cfg.name}] {pair.name}: done")
+
+                def compute(i=i, pair=pair):
+                    t_rows, t_series = [], []
+                    ext3 = np.stack([pair.external, 0 * pair.external, 0 * pair.external], 1)
+                    t_reg = _regression_row(cfg, "interact", pair.name, pair.internal, ext3, cc.regression_snapshots)
+                    for k, names in by_fifo.items():
+                        ck = _fifo_cfg(cfg, names, k)
+                        mp = jax.tree.map(lambda v: jnp.asarray(v, dtype), default_monitor_params(
+                            ck.treatment.delta_scale, ck.treatment.delta_floor_mm))
+                        init, treat, e, v, y = real_snapshots(pair.t, pair.internal, pair.external, ck,
+                                                              jax.random.fold_in(key, i), dtype)
+                        for mname, est, params in _method_setup(ck, dtype):
+                            o = _track_jit(est, **_track_kwargs(mname, ck))(params, mp, init, treat, e, v, y)
+                            err, beam = np.asarray(o.err, float), np.asarray(o.beam)
+                            r = float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan")
+                            t_rows.append(_corr_row(cfg, "interact", pair.name, mname, k, np.asarray([r]),
+                                                    np.asarray([beam.mean()])))
+                            L = err.shape[1] / float(1.0 / np.median(np.diff(pair.t)))
+                            for j in range(err.shape[0]):
+                                bj = beam[j]
+                                t_series.append({
+                                    "source": "interact", "trace": pair.name, "method": mname, "fifo": k,
+                                    "t_s": j * L,
+                                    "rmse_mean_mm": float(np.sqrt(np.mean(err[j][bj] ** 2))) if bj.any() else float("nan"),
+                                    "rmse_median_mm": float("nan"), "n": int(bj.sum())})
+                    return {**pack_rows([t_reg], "reg"), **pack_rows(t_rows), **pack_rows(t_series, "series")}
+
+                got, what = store.piece(f"interact{i:03d}", compute)
+                reg.extend(unpack_rows(got, "reg"))
+                rows.extend(unpack_rows(got))
+                series.extend(unpack_rows(got, "series"))
+                log(f"[{cfg.name}] {pair.name}: {what}")
     table = pd.DataFrame(rows, columns=CORR_COLUMNS)
     return table, {"series": pd.DataFrame(series), "regression": pd.DataFrame(reg)}
 
@@ -844,20 +914,21 @@ def recommend(table: pd.DataFrame) -> dict:
 
 # ---- patient-motion detection: ROC over delta and shift size ---------------------------------
 
-def run_patient_motion(cfg: RespConfig, log: Callable[[str], None]):
+def run_patient_motion(cfg: RespConfig, log: Callable[[str], None], store: ChunkStore | None = None):
     """Every synthetic patient shifts once (rigidly, random direction) at a time drawn in
     [event_t_lo_s, event_t_hi_s]; per shift size the same patients (same seed).  Detection is
     judged on the deviations of a run without detection: before the first detection, a run with
     detection is identical, so the first exceedance of delta IS the first detection (``track``)."""
     mc = cfg.patient_motion
+    store = store or ChunkStore(None)
     rows = []
     win = cfg.eval.detect_window_s
-    for s_mm in mc.shift_mm:
+    for si, s_mm in enumerate(mc.shift_mm):
         pat = dataclasses.replace(cfg.patients, shift_prob=1.0, shift_lo_mm=s_mm, shift_hi_mm=s_mm,
                                   relax_prob=0.0)
         tr = dataclasses.replace(cfg.treatment, detect=False)
         cs = dataclasses.replace(cfg, methods=tuple(mc.methods), patients=pat, treatment=tr, patient_motion=None)
-        raw, (shift_t, _, _), t_x = synthetic_raw(cs, log)
+        raw, (shift_t, _, _), t_x = synthetic_raw(cs, log, store, f"shift{si:02d}_")
         after = t_x[None, :] >= shift_t[:, None]
         nxt = np.argmax(after, axis=1)
         has_next = after.any(axis=1)
@@ -888,22 +959,57 @@ def run_patient_motion(cfg: RespConfig, log: Callable[[str], None]):
 
 # ---- entry point -----------------------------------------------------------------------------
 
+def input_files(cfg: RespConfig) -> list[Path]:
+    """The data files the study reads (present folders only): their contents key the digest."""
+    study, real = cfg.study, cfg.mode == "real"
+    files: list[Path] = []
+    if (study == "tracking" and real) or (study == "correlation_study" and cfg.correlation_study.real):
+        folder = Path(cfg.real.folder) if cfg.real.folder else default_real_folder()
+        if folder.is_dir():
+            for p in interact_pairs(folder, dedupe=cfg.real.dedupe):
+                files += [p, p.with_name(p.stem + "_resp.txt")]
+    if (study == "tracking" and real and cfg.real.extmarker) or (study == "training_size" and cfg.training_size.real):
+        em = Path(cfg.real.extmarker_folder) if cfg.real.extmarker_folder else default_extmarker_folder()
+        if em.is_dir():
+            files += [p for paths in extmarker_sessions(em).values() for p in paths]
+    return files
+
+
+def resp_digest(cfg: RespConfig) -> tuple[str, dict]:
+    """(digest, inputs): sha256 of the config and of the contents of the data files it reads."""
+    inputs = file_digests(input_files(cfg))
+    return digest({"config": cfg.to_dict(), "inputs": inputs}), inputs
+
+
 def run_resp(config_path: str | Path, out_dir: str | Path = "results",
-             log: Callable[[str], None] | None = None) -> pd.DataFrame:
+             log: Callable[[str], None] | None = None, resume: bool = False) -> pd.DataFrame:
     """Run the respiratory study of ``config_path``; writes ``<out_dir>/<name>.csv/.json/.png``.
 
     A real-data config whose data folder is absent logs a clear message and returns an empty
-    table (nothing is written)."""
+    table (nothing is written).  Finished pieces (chunks of synthetic patients, real traces) are
+    kept under ``<out_dir>/_work/<name>/`` until the outputs are written; ``resume=True`` reuses
+    those of an interrupted run of the same config and data (``experiments.checkpoint``)."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     cfg = load_resp_config(config_path)
     out_dir = Path(out_dir)
-    if cfg.study != "tracking":
-        return _run_study_table(cfg, out_dir, log)
+    dig, inputs = resp_digest(cfg)
+    manifest = {"keys": {"seed": cfg.seed, "derivation": (
+        "synthetic patients: jax.random.split(jax.random.PRNGKey(seed), patients), patient i uses key i; "
+        "real trace i: jax.random.fold_in(jax.random.PRNGKey(seed), i) (ExtMarker: 1000 + i)")},
+                "config": cfg.to_dict(), "inputs": inputs, "environment": environment()}
+    with chunk_store(out_dir, cfg.name, dig, manifest, resume) as store:
+        table = _run_tracking(cfg, out_dir, log, store) if cfg.study == "tracking" else \
+            _run_study_table(cfg, out_dir, log, store)
+        store.finish()
+    return table
+
+
+def _run_tracking(cfg: RespConfig, out_dir: Path, log, store) -> pd.DataFrame:
     with precision(cfg.dtype):
         if cfg.mode == "synthetic":
-            table, extra = run_synthetic(cfg, log)
+            table, extra = run_synthetic(cfg, log, store)
         else:
-            table, extra = run_real(cfg, log)
+            table, extra = run_real(cfg, log, store)
     if table.empty:
         log(f"[{cfg.name}] no data: nothing written")
         return table
@@ -927,14 +1033,14 @@ STUDY_RUNNERS = {"training_size": "run_training_size", "correlation_study": "run
                  "patient_motion": "run_patient_motion"}
 
 
-def _run_study_table(cfg: RespConfig, out_dir: Path, log) -> pd.DataFrame:
+def _run_study_table(cfg: RespConfig, out_dir: Path, log, store) -> pd.DataFrame:
     """The studies of the [training_size], [correlation_study] and [patient_motion] tables: compute everything,
     then write <name>.csv (+ side tables), <name>.json and <name>.png."""
     from . import resp_plots
 
     runner = globals()[STUDY_RUNNERS[cfg.study]]
     with precision(cfg.dtype):
-        table, extra = runner(cfg, log)
+        table, extra = runner(cfg, log, store)
     if table.empty:
         log(f"[{cfg.name}] no data: nothing written")
         return table

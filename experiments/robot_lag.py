@@ -42,8 +42,10 @@ from experiments.xla_flags import configure_cpu_flags  # noqa: E402
 
 configure_cpu_flags()
 
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
+import sys  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import NamedTuple  # noqa: E402
@@ -55,6 +57,7 @@ import pandas as pd  # noqa: E402
 
 from models import arm  # noqa: E402
 
+from .checkpoint import chunk_store, digest, file_digests  # noqa: E402
 from .config import ConfigError, parse_section, read_toml  # noqa: E402
 from .sweep import atomic_write, environment  # noqa: E402
 
@@ -117,6 +120,16 @@ class Table1Config:
     paper: PaperConfig = PaperConfig()
     breathing: BreathingConfig = BreathingConfig()
     controller: ControllerConfig = ControllerConfig()
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def digest(self) -> str:
+        return digest(self.to_dict())
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
 
 
 _SECTIONS = {"motion_table": MotionTableConfig, "paper": PaperConfig, "breathing": BreathingConfig,
@@ -202,10 +215,24 @@ def stack_gains(g: arm.TrackGains, b: int) -> arm.TrackGains:
     return jax.tree.map(lambda v: jnp.broadcast_to(v, (b,) + jnp.shape(v)), g)
 
 
-def run_table1(config_path: str | Path, out_dir: str | Path = "results") -> pd.DataFrame:
-    """Regenerate Table 1 beside the paper's values (module docstring); returns the table."""
+def run_table1(config_path: str | Path, out_dir: str | Path = "results", resume: bool = False,
+               log=None) -> pd.DataFrame:
+    """Regenerate Table 1 beside the paper's values (module docstring); returns the table.
+
+    The two MJX rollouts (the arm's own lag, then the calibrated arm) are pieces saved under
+    ``<out_dir>/_work/<name>/`` until the outputs are written; ``resume=True`` reuses them
+    (``experiments.checkpoint``)."""
+    log = log or _stderr
     cfg = load_config(config_path)
     out_dir = Path(out_dir)
+    manifest = {"config": cfg.to_dict(), "environment": environment()}
+    with chunk_store(out_dir, cfg.name, cfg.digest(), manifest, resume) as store:
+        table = _table1(cfg, config_path, out_dir, store, log)
+        store.finish()
+    return table
+
+
+def _table1(cfg: Table1Config, config_path, out_dir: Path, store, log) -> pd.DataFrame:
     dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
     mt, br, pp, cc = cfg.motion_table, cfg.breathing, cfg.paper, cfg.controller
     with jax.enable_x64(cfg.dtype == "float64"):
@@ -252,8 +279,9 @@ def run_table1(config_path: str | Path, out_dir: str | Path = "results") -> pd.D
             damping_dls=jnp.asarray(cc.damping_dls, dtype))
 
         # 2b. the arm's own lag delta (L = T = 0) on the motion-table curves
-        y0, _, _ = run(targets, stack_gains(base, b), q_start)
-        y0 = np.asarray(y0, float)
+        got, what = store.piece("arm_own_lag", lambda: {"y": run(targets, stack_gains(base, b), q_start)[0]})
+        log(f"[{cfg.name}] rollouts with L = T = 0 (the arm's own lag): {what}")
+        y0 = np.asarray(got["y"], float)
         keep = t >= mt.settle_s
         proj = lambda y, k: (y[k] - x0) @ u_mt / arm.MM  # noqa: E731  (mm along the motion)
         delta = float(np.mean([arm.lag_s(proj(y0, k)[keep], s_mt[k][keep], dt)
@@ -262,8 +290,9 @@ def run_table1(config_path: str | Path, out_dir: str | Path = "results") -> pd.D
         gains = base._replace(latency_s=jnp.asarray(latency_cmd, dtype), tau_s=jnp.asarray(fit.tau_s, dtype))
 
         # 3./4. the calibrated arm
-        y, q, tau = run(targets, stack_gains(gains, b), q_start)
-        y, q, tau = (np.asarray(v, float) for v in (y, q, tau))
+        got, what = store.piece("calibrated", lambda: dict(zip("yqt", run(targets, stack_gains(gains, b), q_start))))
+        log(f"[{cfg.name}] rollouts of the calibrated arm: {what}")
+        y, q, tau = (np.asarray(got[k], float) for k in "yqt")
     model_stats = arm.table1_statistics(mt.speeds_mm_s, mt.stroke_mm, mt.duration_s, mt.settle_s, dt,
                                         fit.latency_s, fit.tau_s)
     rows = []
@@ -685,7 +714,8 @@ def real_traces(cfg: RespTrackingConfig, log=print) -> list[RespTrace]:
     return out
 
 
-def run_resp_tracking(config_path: str | Path, out_dir: str | Path = "results", log=print) -> pd.DataFrame:
+def run_resp_tracking(config_path: str | Path, out_dir: str | Path = "results", log=print,
+                      resume: bool = False) -> pd.DataFrame:
     """The calibrated arm (Table 1 lag) follows the internal target predicted by the correlation
     model (deformation model; linear comparator) from the external signal, on synthetic patients
     and on the real IntERAct pairs, with and without patient-motion beam-off, and with the
@@ -694,10 +724,40 @@ def run_resp_tracking(config_path: str | Path, out_dir: str | Path = "results", 
     at the IR samples after ``eval.warmup_s`` of treatment while the beam is on.  Writes
     ``<out>/arm_resp_tracking.csv`` (summary), ``arm_resp_tracking_runs.csv`` (per trace),
     ``arm_resp_latency_prediction.csv`` (lag error removed), ``arm_resp_tracking_series.csv``,
-    ``.json`` and ``.png``."""
+    ``.json`` and ``.png``.
+
+    Pieces (``experiments.checkpoint``, under ``<out>/_work/<name>/`` until the outputs are
+    written; ``resume=True`` reuses them): per trace, the correlation model and latency prediction
+    of every run; per batch of ``eval.chunk`` runs, the arm rollouts."""
     cfg = load_resp_config(config_path)
     t1 = load_config(cfg.table1_config)
     out_dir = Path(out_dir)
+    traces = synthetic_traces(cfg) + real_traces(cfg, log)
+    if not traces:
+        raise ConfigError("no trace to run: synthetic.patients = 0 and no real data")
+    inputs = file_digests(_interact_files(cfg))
+    d = {"config": dataclasses.asdict(cfg), "table1_config": t1.to_dict(), "inputs": inputs}
+    manifest = {"keys": {"seed": cfg.eval.seed, "derivation": (
+        "k_sim, k_x = jax.random.split(jax.random.PRNGKey(seed)); patient i: jax.random.split(k_sim, "
+        "patients)[i], X-ray noise jax.random.fold_in(k_x, i)")}, **d, "environment": environment()}
+    with chunk_store(out_dir, cfg.name, digest(d), manifest, resume) as store:
+        summary_df = _resp_tracking(cfg, t1, traces, config_path, out_dir, log, store)
+        store.finish()
+    return summary_df
+
+
+def _interact_files(cfg: RespTrackingConfig) -> list[Path]:
+    """The IntERAct files the study reads (their contents key the digest)."""
+    from mocap.resp_io import interact_pairs
+
+    folder = Path(cfg.real.folder) if cfg.real.folder else default_interact_folder()
+    if not cfg.real.enabled or not folder.is_dir():
+        return []
+    return [f for p in interact_pairs(folder, dedupe=cfg.real.dedupe) for f in (p, p.with_name(p.stem + "_resp.txt"))]
+
+
+def _resp_tracking(cfg: RespTrackingConfig, t1: Table1Config, traces, config_path, out_dir: Path, log,
+                   store) -> pd.DataFrame:
     mj = arm.load_model(differentiable=False)
     dt = float(mj.opt.timestep)
     q_home = arm.home_qpos(mj)
@@ -713,15 +773,12 @@ def run_resp_tracking(config_path: str | Path, out_dir: str | Path = "results", 
         methods.remove("ekf")
         notes.append(EKF_SKIP)
         log(f"[{cfg.name}] {EKF_SKIP}")
-    traces = synthetic_traces(cfg) + real_traces(cfg, log)
-    if not traces:
-        raise ConfigError("no trace to run: synthetic.patients = 0 and no real data")
     c = cfg.correlation
 
     # 1. correlation model (per trace, model, detection) and latency prediction -> IR-rate commands
     runs = []   # dicts: meta + command (n, 3) patient mm + truth + beam
     n_clipped: dict = {}
-    for tr in traces:
+    for ti, tr in enumerate(traces):
         rate = tr.rate_hz
         step = int(round(1.0 / (rate * dt)))
         t0 = c.init_xrays * int(round(c.init_interval_s * rate))
@@ -729,26 +786,43 @@ def run_resp_tracking(config_path: str | Path, out_dir: str | Path = "results", 
         # horizon: identified lag L + T plus half an IR sample (zero-order hold onto 250 Hz)
         h = max(1, int(round(lag_total * rate + 0.5)))
         nom = tr.target[:t0].mean(axis=0)   # nominal target: mean over the initialisation
-        # the latency predictors run on the external (IR) signal from the first sample on
-        ext_cmd = {}
+
+        def compute(tr=tr, rate=rate, h=h, n_treat=n_treat):
+            # the latency predictors run on the external (IR) signal from the first sample on
+            ext_cmd, out = {}, {}
+            for meth in methods:
+                if meth == "none":
+                    ext_cmd[meth] = tr.ext
+                elif meth == "future":   # non-causal ideal: the measured signal h samples later
+                    ext_cmd[meth] = np.concatenate([tr.ext[h:], np.repeat(tr.ext[-1:], h, 0)])
+                else:
+                    p, params, n_init = _predictor(meth, cfg, rate, h)
+                    raw = predict_stream(p, params, n_init, tr.ext, h)
+                    # an iterated AR can blow up after a sudden shift (seen: 1e6 mm once): limit the
+                    # predicted increment to a plausible breathing speed, and count the clips
+                    lim = cfg.prediction.max_speed_mm_s * h / rate
+                    ext_cmd[meth] = tr.ext + np.clip(raw - tr.ext, -lim, lim)
+                    out[f"clipped/{meth}"] = int(np.sum(np.abs(raw - tr.ext) > lim))
+            for model in c.models:
+                for detect in (False, True):
+                    out[f"{model}/{detect:d}/corr"] = correlation_stream(tr, model, detect, cfg, n_treat)[0]
+                    for meth in methods:
+                        pred, beam, n_det, delta = correlation_stream(tr, model, detect, cfg, n_treat, ext_cmd[meth])
+                        out.update({f"{model}/{detect:d}/{meth}/cmd": pred, f"{model}/{detect:d}/{meth}/beam": beam,
+                                    f"{model}/{detect:d}/{meth}/detections": n_det,
+                                    f"{model}/{detect:d}/{meth}/delta": delta})
+            return out
+
+        got, what = store.piece(f"trace{ti:04d}", compute)
         for meth in methods:
-            if meth == "none":
-                ext_cmd[meth] = tr.ext
-            elif meth == "future":   # non-causal ideal: the measured signal h samples later
-                ext_cmd[meth] = np.concatenate([tr.ext[h:], np.repeat(tr.ext[-1:], h, 0)])
-            else:
-                p, params, n_init = _predictor(meth, cfg, rate, h)
-                raw = predict_stream(p, params, n_init, tr.ext, h)
-                # an iterated AR can blow up after a sudden shift (seen: 1e6 mm once): limit the
-                # predicted increment to a plausible breathing speed, and count the clips
-                lim = cfg.prediction.max_speed_mm_s * h / rate
-                ext_cmd[meth] = tr.ext + np.clip(raw - tr.ext, -lim, lim)
-                n_clipped[(tr.name, meth)] = int(np.sum(np.abs(raw - tr.ext) > lim))
+            if f"clipped/{meth}" in got:
+                n_clipped[(tr.name, meth)] = int(got[f"clipped/{meth}"])
         for model in c.models:
             for detect in (False, True):
-                base = correlation_stream(tr, model, detect, cfg, n_treat)[0]   # the model's own error
+                base = got[f"{model}/{detect:d}/corr"]   # the model's own error
                 for meth in methods:
-                    pred, beam, n_det, delta = correlation_stream(tr, model, detect, cfg, n_treat, ext_cmd[meth])
+                    k = f"{model}/{detect:d}/{meth}"
+                    pred, beam = got[f"{k}/cmd"], got[f"{k}/beam"]
                     n = pred.shape[0]
                     truth = tr.target[t0:t0 + n]
                     ahead = np.concatenate([tr.target[t0 + h:t0 + n + h],
@@ -756,10 +830,11 @@ def run_resp_tracking(config_path: str | Path, out_dir: str | Path = "results", 
                     runs.append({"source": tr.source, "trace": tr.name, "model": model, "detect": detect,
                                  "method": meth, "rate_hz": rate, "step": step, "horizon": h,
                                  "cmd": pred, "corr": base, "truth": truth, "truth_ahead": ahead,
-                                 "beam": beam, "nom": nom, "detections": n_det, "delta_mm": delta,
+                                 "beam": beam, "nom": nom, "detections": int(got[f"{k}/detections"]),
+                                 "delta_mm": float(got[f"{k}/delta"]),
                                  "t": tr.t[t0:t0 + n] - tr.t[t0], "events": tr.events_s,
                                  "t_treat0": float(tr.t[t0])})
-        log(f"[{cfg.name}] {tr.source} {tr.name}: correlation + prediction done")
+        log(f"[{cfg.name}] {tr.source} {tr.name}: correlation + prediction: {what}")
 
     # 2. the arm: ZOH onto the 250 Hz grid, one compiled batch shape for all runs
     n_ctrl = max(r["cmd"].shape[0] * r["step"] for r in runs)
@@ -769,25 +844,31 @@ def run_resp_tracking(config_path: str | Path, out_dir: str | Path = "results", 
     a = arm.make_arm(jnp.float32)
     run = make_runner(a, jnp.asarray(x0, jnp.float32))
     world = lambda p, nom: x0 + ((p - nom) @ rot.T) * arm.MM  # noqa: E731  (patient mm -> world m)
-    tg_all, q0_all = [], []
-    for r in runs:
+
+    def arm_target(r):
+        """(250 Hz world target (n_ctrl, 3), IK start pose) of one run."""
         zoh = np.repeat(r["cmd"], r["step"], axis=0)
         zoh = np.concatenate([zoh, np.repeat(zoh[-1:], n_ctrl - zoh.shape[0], 0)])
         tg = world(zoh, r["nom"])
-        tg_all.append(tg)
-        q0_all.append(arm.ik(mj, tg[0], r_home, q_home)[0])
+        return tg, arm.ik(mj, tg[0], r_home, q_home)[0]
+
     B = cfg.eval.chunk
     q_ir = []
     for lo in range(0, len(runs), B):
         idx = list(range(lo, min(lo + B, len(runs))))
-        pad = idx + [idx[-1]] * (B - len(idx)) if len(runs) > B else idx
-        tg = jnp.asarray(np.stack([tg_all[i] for i in pad]), jnp.float32)
-        q0 = jnp.asarray(np.stack([q0_all[i] for i in pad]), jnp.float32)
-        _, q, _ = run(tg, stack_gains(g, len(pad)), q0)
-        q = np.asarray(q, float)
-        for j, i in enumerate(idx):
-            q_ir.append(q[j, ::runs[i]["step"]][:runs[i]["cmd"].shape[0]])
-        log(f"[{cfg.name}] arm rollouts {lo}-{idx[-1]} of {len(runs)} done")
+
+        def compute(idx=idx):
+            pad = idx + [idx[-1]] * (B - len(idx)) if len(runs) > B else idx
+            start = {i: arm_target(runs[i]) for i in idx}
+            tg = jnp.asarray(np.stack([start[i][0] for i in pad]), jnp.float32)
+            q0 = jnp.asarray(np.stack([start[i][1] for i in pad]), jnp.float32)
+            _, q, _ = run(tg, stack_gains(g, len(pad)), q0)
+            q = np.asarray(q, float)
+            return {f"q/{i}": q[j, ::runs[i]["step"]][:runs[i]["cmd"].shape[0]] for j, i in enumerate(idx)}
+
+        got, what = store.piece(f"arm{lo:05d}", compute)
+        q_ir += [got[f"q/{i}"] for i in idx]
+        log(f"[{cfg.name}] arm rollouts {lo}-{idx[-1]} of {len(runs)}: {what}")
 
     # 3. scoring at the IR samples: beam-axis distance of the true target, focus distance
     rows, series = [], []

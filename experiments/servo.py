@@ -75,6 +75,7 @@ from mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from models import interp, mci  # noqa: E402
 from models.predictors import make_predictor  # noqa: E402
 
+from .checkpoint import chunk_store, pack_rows, unpack_rows  # noqa: E402
 from .config import ConfigError, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
 from .plots import save_figure  # noqa: E402
 from .sweep import atomic_write, environment  # noqa: E402
@@ -353,18 +354,22 @@ def _paper(key: str, name: str, sigma: float, sigma_hr: float, delay_ms: float) 
 
 
 def run_servo(config_path: str | Path, out_dir: str | Path = "results",
-              log=None) -> pd.DataFrame:
+              log=None, resume: bool = False) -> pd.DataFrame:
     """Run the servo study of ``config_path``; write ``<out>/<name>.csv`` / ``.json`` and the
     plots ``<name>.png`` (Fig. 25 style summary), ``<name>_fig8.png``, ``<name>_fig24.png`` and,
     with contact, ``<name>_force.png``.
 
     Returns one row per (sigma_HR, sigma_R, predictor) plus one per (sigma_HR, uncompensated
     delay), with the simulated metrics (mean, s.d. over trials) beside the paper's numbers.
+    Every row is a piece saved under ``<out>/_work/<name>/`` until the outputs are written;
+    ``resume=True`` reuses the pieces of an interrupted run of the same config
+    (``experiments.checkpoint``).
     """
-    return run_servo_config(load_servo_config(config_path), out_dir, log)
+    return run_servo_config(load_servo_config(config_path), out_dir, log, resume)
 
 
-def run_servo_config(cfg: ServoConfig, out_dir: str | Path = "results", log=None) -> pd.DataFrame:
+def run_servo_config(cfg: ServoConfig, out_dir: str | Path = "results", log=None,
+                     resume: bool = False) -> pd.DataFrame:
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     t_start = time.perf_counter()
     tm = _timing(cfg)
@@ -424,94 +429,154 @@ def run_servo_config(cfg: ServoConfig, out_dir: str | Path = "results", log=None
                "force_rigid_peak_n": float(rigid.max(axis=1).mean())}
         return out, fe
 
+    manifest = {"keys": {"seed": cfg.seed, "trials": cfg.eval.trials, "derivation": (
+        "jax.random.split(jax.random.PRNGKey(seed), trials): trial i uses key i in every condition; "
+        "potentiometer noise from jax.random.fold_in(jax.random.PRNGKey(seed), 1)")},
+                "config": cfg.to_dict(), "environment": environment()}
+    with chunk_store(out_dir, cfg.name, cfg.digest(), manifest, resume) as store:
+        rows, examples, forces = _servo_pieces(
+            cfg, store, log, tm, keys, tpl, dtype, duration, max_bpm, rp, t_sim, t_samp, arr, sel, idx,
+            eval_mask, n_lag, servo, pot, free, chain, force_metrics)
+        log(f"[{cfg.name}] total {time.perf_counter() - t_start:.1f} s")
+        table_df = _write_servo(cfg, Path(out_dir), rows, examples, forces, servo, info, latency, contact, tm,
+                                t_start)
+        store.finish()
+    return table_df
+
+
+def _servo_pieces(cfg, store, log, tm, keys, tpl, dtype, duration, max_bpm, rp, t_sim, t_samp, arr, sel,
+                  idx, eval_mask, n_lag, servo, pot, free, chain, force_metrics):
+    """Every baseline and every (sigma_HR, sigma_R, predictor) row, one saved piece each: the row,
+    and the force samples and example traces the plots use.  Returns (rows, examples, forces)."""
+    d_img, lag = tm["d_img"], tm["lag"]
+    cc = cfg.contact
+    first_shr, last_shr = cfg.motion.sigma_hr_bpm[0], cfg.motion.sigma_hr_bpm[-1]
+    sl = slice(int(np.argmax(eval_mask)), int(np.argmax(eval_mask)) + 3000)
+    fig24_pred = "ekf" if "ekf" in chain else cfg.predictors[0].name
+    force_msg = lambda row: f", F{cc.percentile:g} {row['force_p_n']:.2f} N" if "force_p_n" in row else ""  # noqa: E731
     rows, examples, forces = [], {}, {}
-    for shr in cfg.motion.sigma_hr_bpm:
+    for hi, shr in enumerate(cfg.motion.sigma_hr_bpm):
         def truth(t, shr=shr):
             cond = make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=0.0, dtype=dtype)
             return cardiac_batch(keys, t, tpl, cond, duration, max_bpm, rp)[0]
 
-        y_sim = truth(t_sim)  # (trials, n_sim) mm
-        y_lead = truth(t_sim + lag)  # what the command aims at
-        y_at = truth(jnp.asarray(arr[sel] + lag, dtype))  # what the arrival-instant commands aim at
+        memo: dict = {}
+
+        def targets(truth=truth, memo=memo):
+            """(y_sim, y_lead, y_at), made once per sigma_HR and only if a piece is computed."""
+            if not memo:
+                memo["y"] = (truth(t_sim),  # (trials, n_sim) mm
+                             truth(t_sim + lag),  # what the command aims at
+                             truth(jnp.asarray(arr[sel] + lag, dtype)))  # ... at the arrival instants
+            return memo["y"]
 
         # Baselines (Fig. 8): the noiseless target delayed, no prediction.
-        for delay_ms in cfg.baseline.uncompensated_delay_ms:
-            cmd_b = truth(t_sim - delay_ms * 1e-3)
-            q_b, _ = free(servo, cmd_b * mci.MM, pot, cmd_b[:, 0] * mci.MM, y_sim * mci.MM)
-            q_b = q_b / mci.MM
-            err_b = (q_b - y_sim)[:, eval_mask]
-            b_rmse, b_max = np.asarray(_rms(err_b)), np.asarray(jnp.max(jnp.abs(err_b), axis=-1))
+        for bi, delay_ms in enumerate(cfg.baseline.uncompensated_delay_ms):
             fig8 = abs(delay_ms - 75.0) < 1e-9 and shr == 0.0
-            row = {"study": cfg.name, "predictor": "none", "condition": "uncompensated_noiseless",
-                   "sigma_hr_bpm": shr, "sigma_mm": 0.0, "measurement_delay_ms": delay_ms,
-                   "effective_delay_ms": delay_ms + cfg.instrument.effective_delay_ms, "horizon": 0,
-                   "n": cfg.eval.trials, "mci_rmse_mm": float(b_rmse.mean()), "mci_rmse_std_mm": _std(b_rmse),
-                   "paper_mci_rmse_mm": PAPER["baseline_rmse_mm"] if fig8 else float("nan"),
-                   "max_error_mm": float(b_max.mean()), "max_error_std_mm": _std(b_max),
-                   "paper_max_error_mm": PAPER["baseline_max_error_mm"] if fig8 else float("nan")}
-            fm, fe = force_metrics(cmd_b, y_sim, q_b)
-            row.update(fm)
-            rows.append(row)
-            if fe is not None and shr == cfg.motion.sigma_hr_bpm[0]:
-                forces[f"delayed {delay_ms:g} ms + MCI = {row['effective_delay_ms']:g} ms, no noise"] = fe.ravel()
-            if fig8 or ("fig8" not in examples and shr == cfg.motion.sigma_hr_bpm[0]):
-                sl = slice(int(np.argmax(eval_mask)), int(np.argmax(eval_mask)) + 3000)
-                examples["fig8"] = {"t": np.asarray(t_sim[sl]), "y": np.asarray(y_sim[0, sl]),
-                                    "q": np.asarray(q_b[0, sl]), "delay_ms": delay_ms, "sigma_hr": shr,
-                                    "rmse": float(b_rmse[0]), "max": float(b_max[0])}
-            log(f"[{cfg.name}] sigma_HR={shr:g}: baseline {delay_ms:g} ms: RMS {b_rmse.mean():.2f}, "
-                f"max {b_max.mean():.2f} mm" + (f", F{cc.percentile:g} {fm['force_p_n']:.2f} N" if fm else ""))
 
-        for sigma in cfg.sensor.sigma_mm:
-            cond = make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=sigma, dtype=dtype)
-            y_s, z_s = cardiac_batch(keys, t_samp, tpl, cond, duration, max_bpm, rp)
-            meas_rmse = np.asarray(_rms(z_s - y_s))
-            for pc in cfg.predictors:
-                pred, run_cmd = chain[pc.name]
-                t0 = time.perf_counter()
-                cmd = run_cmd(predictor_params(pred, pc, sigma, dtype), z_s)
-                q, _ = free(servo, cmd * mci.MM, pot, cmd[:, 0] * mci.MM, y_sim * mci.MM)
-                q = q / mci.MM
-                pred_rmse = np.asarray(_rms(cmd[:, idx] - y_at))
-                cmd_rmse = np.asarray(_rms((cmd - y_lead)[:, eval_mask]))
-                mci_rmse = np.asarray(_rms((q - y_sim)[:, eval_mask]))
-                added = mci_rmse - pred_rmse
-                follow = (q[:, n_lag:] - cmd[:, :q.shape[1] - n_lag])[:, eval_mask[n_lag:]]
-                follow_rmse = np.asarray(_rms(follow))
-                err_max = np.asarray(jnp.max(jnp.abs((q - y_sim)[:, eval_mask]), axis=-1))
-                delay_ms = (d_img + lag) * 1e3
-                row = {"study": cfg.name, "predictor": pc.name, "condition": "compensated",
-                       "sigma_hr_bpm": shr, "sigma_mm": sigma, "measurement_delay_ms": d_img * 1e3,
-                       "effective_delay_ms": d_img * 1e3 + cfg.instrument.effective_delay_ms,
-                       "horizon": cfg.horizon, "n": cfg.eval.trials}
-                for key, v in (("meas_rmse_mm", meas_rmse), ("pred_rmse_mm", pred_rmse),
-                               ("command_rmse_mm", cmd_rmse), ("mci_rmse_mm", mci_rmse),
-                               ("added_by_mci_mm", added), ("mci_follow_rmse_mm", follow_rmse),
-                               ("max_error_mm", err_max)):
-                    row[key] = float(v.mean())
-                    row[key.replace("_mm", "_std_mm")] = _std(v)
-                    row[f"paper_{key}"] = _paper(key, pc.name, sigma, shr, delay_ms)
-                fm, fe = force_metrics(cmd, y_sim, q)
+            def baseline(delay_ms=delay_ms, fig8=fig8, truth=truth, targets=targets):
+                y_sim = targets()[0]
+                cmd_b = truth(t_sim - delay_ms * 1e-3)
+                q_b, _ = free(servo, cmd_b * mci.MM, pot, cmd_b[:, 0] * mci.MM, y_sim * mci.MM)
+                q_b = q_b / mci.MM
+                err_b = (q_b - y_sim)[:, eval_mask]
+                b_rmse, b_max = np.asarray(_rms(err_b)), np.asarray(jnp.max(jnp.abs(err_b), axis=-1))
+                row = {"study": cfg.name, "predictor": "none", "condition": "uncompensated_noiseless",
+                       "sigma_hr_bpm": shr, "sigma_mm": 0.0, "measurement_delay_ms": delay_ms,
+                       "effective_delay_ms": delay_ms + cfg.instrument.effective_delay_ms, "horizon": 0,
+                       "n": cfg.eval.trials, "mci_rmse_mm": float(b_rmse.mean()), "mci_rmse_std_mm": _std(b_rmse),
+                       "paper_mci_rmse_mm": PAPER["baseline_rmse_mm"] if fig8 else float("nan"),
+                       "max_error_mm": float(b_max.mean()), "max_error_std_mm": _std(b_max),
+                       "paper_max_error_mm": PAPER["baseline_max_error_mm"] if fig8 else float("nan")}
+                fm, fe = force_metrics(cmd_b, y_sim, q_b)
                 row.update(fm)
+                out = pack_rows([row])
+                if fe is not None and shr == first_shr:
+                    out["force"] = fe.ravel()
+                if fig8 or shr == first_shr:
+                    out.update({"ex/t": np.asarray(t_sim[sl]), "ex/y": np.asarray(y_sim[0, sl]),
+                                "ex/q": np.asarray(q_b[0, sl]), "ex/rmse": b_rmse[0], "ex/max": b_max[0]})
+                return out
+
+            got, what = store.piece(f"h{hi:02d}_b{bi:02d}", baseline)
+            row = unpack_rows(got)[0]
+            rows.append(row)
+            if "force" in got:
+                forces[f"delayed {delay_ms:g} ms + MCI = {row['effective_delay_ms']:g} ms, no noise"] = got["force"]
+            if fig8 or ("fig8" not in examples and shr == first_shr):
+                examples["fig8"] = {"t": got["ex/t"], "y": got["ex/y"], "q": got["ex/q"], "delay_ms": delay_ms,
+                                    "sigma_hr": shr, "rmse": float(got["ex/rmse"]), "max": float(got["ex/max"])}
+            log(f"[{cfg.name}] sigma_HR={shr:g}: baseline {delay_ms:g} ms: RMS {row['mci_rmse_mm']:.2f}, "
+                f"max {row['max_error_mm']:.2f} mm" + force_msg(row) + f" ({what})")
+
+        for ri, sigma in enumerate(cfg.sensor.sigma_mm):
+            samples: dict = {}
+
+            def measured(sigma=sigma, samples=samples):
+                if not samples:
+                    cond = make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=sigma, dtype=dtype)
+                    samples["yz"] = cardiac_batch(keys, t_samp, tpl, cond, duration, max_bpm, rp)
+                return samples["yz"]
+
+            for pc in cfg.predictors:
+                def compensated(pc=pc, sigma=sigma, targets=targets, measured=measured):
+                    y_sim, y_lead, y_at = targets()
+                    y_s, z_s = measured()
+                    meas_rmse = np.asarray(_rms(z_s - y_s))
+                    pred, run_cmd = chain[pc.name]
+                    cmd = run_cmd(predictor_params(pred, pc, sigma, dtype), z_s)
+                    q, _ = free(servo, cmd * mci.MM, pot, cmd[:, 0] * mci.MM, y_sim * mci.MM)
+                    q = q / mci.MM
+                    pred_rmse = np.asarray(_rms(cmd[:, idx] - y_at))
+                    cmd_rmse = np.asarray(_rms((cmd - y_lead)[:, eval_mask]))
+                    mci_rmse = np.asarray(_rms((q - y_sim)[:, eval_mask]))
+                    added = mci_rmse - pred_rmse
+                    follow = (q[:, n_lag:] - cmd[:, :q.shape[1] - n_lag])[:, eval_mask[n_lag:]]
+                    follow_rmse = np.asarray(_rms(follow))
+                    err_max = np.asarray(jnp.max(jnp.abs((q - y_sim)[:, eval_mask]), axis=-1))
+                    delay_ms = (d_img + lag) * 1e3
+                    row = {"study": cfg.name, "predictor": pc.name, "condition": "compensated",
+                           "sigma_hr_bpm": shr, "sigma_mm": sigma, "measurement_delay_ms": d_img * 1e3,
+                           "effective_delay_ms": d_img * 1e3 + cfg.instrument.effective_delay_ms,
+                           "horizon": cfg.horizon, "n": cfg.eval.trials}
+                    for key, v in (("meas_rmse_mm", meas_rmse), ("pred_rmse_mm", pred_rmse),
+                                   ("command_rmse_mm", cmd_rmse), ("mci_rmse_mm", mci_rmse),
+                                   ("added_by_mci_mm", added), ("mci_follow_rmse_mm", follow_rmse),
+                                   ("max_error_mm", err_max)):
+                        row[key] = float(v.mean())
+                        row[key.replace("_mm", "_std_mm")] = _std(v)
+                        row[f"paper_{key}"] = _paper(key, pc.name, sigma, shr, delay_ms)
+                    fm, fe = force_metrics(cmd, y_sim, q)
+                    row.update(fm)
+                    out = pack_rows([row])
+                    if fe is not None and pc.name == "ekf" and sigma == cfg.sensor.sigma_mm[0] and shr == first_shr:
+                        out["force"] = fe.ravel()
+                    if pc.name == fig24_pred and shr == last_shr:
+                        ts = np.asarray(t_samp)
+                        zsel = (ts >= float(t_sim[sl][0])) & (ts <= float(t_sim[sl][-1]))
+                        out.update({"ex/t": np.asarray(t_sim[sl]), "ex/y": np.asarray(y_sim[0, sl]),
+                                    "ex/cmd": np.asarray(cmd[0, sl]), "ex/q": np.asarray(q[0, sl]),
+                                    "ex/tz": ts[zsel], "ex/z": np.asarray(z_s[0])[zsel]})
+                    return out
+
+                got, what = store.piece(f"h{hi:02d}_s{ri:02d}_{pc.name}", compensated)
+                row = unpack_rows(got)[0]
                 rows.append(row)
-                if fe is not None and pc.name == "ekf" and sigma == cfg.sensor.sigma_mm[0] \
-                        and shr == cfg.motion.sigma_hr_bpm[0]:
-                    forces[f"EKF-compensated, sigma_R {sigma:g} mm"] = fe.ravel()
-                log(f"[{cfg.name}] sigma_HR={shr:g} sigma_R={sigma:g} {pc.name}: pred {pred_rmse.mean():.3f}, "
-                    f"MCI {mci_rmse.mean():.3f} mm" + (f", F{cc.percentile:g} {fm['force_p_n']:.2f} N" if fm else "")
-                    + f" ({time.perf_counter() - t0:.1f} s)")
-                fig24_pred = "ekf" if "ekf" in chain else cfg.predictors[0].name
-                if pc.name == fig24_pred and shr == cfg.motion.sigma_hr_bpm[-1]:
-                    sl = slice(int(np.argmax(eval_mask)), int(np.argmax(eval_mask)) + 3000)
-                    ts = np.asarray(t_samp)
-                    zsel = (ts >= float(t_sim[sl][0])) & (ts <= float(t_sim[sl][-1]))
+                if "force" in got:
+                    forces[f"EKF-compensated, sigma_R {sigma:g} mm"] = got["force"]
+                log(f"[{cfg.name}] sigma_HR={shr:g} sigma_R={sigma:g} {pc.name}: pred {row['pred_rmse_mm']:.3f}, "
+                    f"MCI {row['mci_rmse_mm']:.3f} mm" + force_msg(row) + f" ({what})")
+                if "ex/cmd" in got:
                     examples.setdefault("fig24", []).append(
-                        {"t": np.asarray(t_sim[sl]), "y": np.asarray(y_sim[0, sl]), "cmd": np.asarray(cmd[0, sl]),
-                         "q": np.asarray(q[0, sl]), "tz": ts[zsel], "z": np.asarray(z_s[0])[zsel],
-                         "sigma": sigma, "sigma_hr": shr, "predictor": pc.name, "lag": lag, "d_img": d_img})
-    log(f"[{cfg.name}] total {time.perf_counter() - t_start:.1f} s")
+                        {"t": got["ex/t"], "y": got["ex/y"], "cmd": got["ex/cmd"], "q": got["ex/q"],
+                         "tz": got["ex/tz"], "z": got["ex/z"], "sigma": sigma, "sigma_hr": shr,
+                         "predictor": pc.name, "lag": lag, "d_img": d_img})
+    return rows, examples, forces
+
+
+def _write_servo(cfg, out_dir: Path, rows, examples, forces, servo, info, latency, contact, tm, t_start):
+    cc = cfg.contact
     table_df = pd.DataFrame(rows)
-    out_dir = Path(out_dir)
     meta = {"config": cfg.to_dict(), "digest": cfg.digest(), "environment": environment(),
             "servo": {"gains": {k: float(v) for k, v in servo.gains._asdict().items()},
                       "pot_noise_mm": float(servo.phys.pot_noise) / mci.MM, "command_latency_steps": latency,

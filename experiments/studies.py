@@ -4,7 +4,8 @@ A config's kind is told by the table only it has: ``[subjects]`` (Fig. 11, RR-mo
 ``[instrument]`` (Section 6 servo through the MJX instrument), ``[treatment]``,
 ``[training_size]``, ``[correlation_study]`` or ``[patient_motion]`` (respiratory studies), ``[motion_table]`` (Schweikard Table 1: robot-arm lag), ``[internal]``
 (robot arm following a predicted internal target); anything else is a predictor sweep (Fig. 9).
-Each runner returns a table.
+Each runner returns a table.  Every kind is resumable (``resume=True``, ``mocomp run --resume``):
+its finished pieces are kept under ``<out>/_work/<name>/`` (``experiments.checkpoint``).
 """
 from __future__ import annotations
 
@@ -53,22 +54,20 @@ def run_config(path: str | Path, out_dir: str | Path = "results", resume: bool =
         cfg = apply_fig11_overrides(load_fig11_config(path), overrides)
         table, _ = run_fig11_config(cfg, out_dir, resume=resume)
         return kind, table
-    if resume:
-        raise ConfigError(f"--resume: {kind} studies run in one piece and cannot be resumed")
     if overrides:
         raise ConfigError(f"--set is not supported for {kind} studies; edit the config file")
     if kind == "servo":
         from .servo import run_servo
 
-        return kind, run_servo(path, out_dir)
+        return kind, run_servo(path, out_dir, resume=resume)
     if kind == "table1":
         from .robot_lag import run_table1
 
-        return kind, run_table1(path, out_dir)
+        return kind, run_table1(path, out_dir, resume=resume)
     if kind == "arm_tracking":
         from .robot_lag import run_resp_tracking
 
-        return kind, run_resp_tracking(path, out_dir)
+        return kind, run_resp_tracking(path, out_dir, resume=resume)
     from .resp_study import run_resp
 
-    return kind, run_resp(path, out_dir)
+    return kind, run_resp(path, out_dir, resume=resume)
