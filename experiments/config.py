@@ -170,7 +170,7 @@ class StudyConfig:
 
 
 _TOP = {"name": str, "title": str, "seed": int, "dtype": str}
-BOOL_OPTIONS = {"last_cycle": ("adaptive",), "ekf": ("structured",)}
+BOOL_OPTIONS = {"last_cycle": ("adaptive",), "ekf": ("structured", "fused")}
 _SECTIONS = {"motion": MotionConfig, "sensor": SensorConfig, "eval": EvalConfig, "sweep": SweepConfig}
 
 

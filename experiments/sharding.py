@@ -52,6 +52,19 @@ def shard_trials(x, mesh: jax.sharding.Mesh):
     return jax.device_put(x, NamedSharding(mesh, PartitionSpec(AXIS))), n
 
 
+def shard_over_trials(f, mesh: jax.sharding.Mesh):
+    """``f(params, *batched)`` run per device on its block of trials (``jax.shard_map``):
+    params replicated, every other argument and every output split on its leading axis.  Used
+    around predictor rollouts, which may be custom kernels XLA cannot partition by itself."""
+    spec = PartitionSpec(AXIS)
+
+    def wrapped(params, *batched):
+        return jax.shard_map(f, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(batched),
+                             out_specs=spec, check_vma=False)(params, *batched)
+
+    return wrapped
+
+
 def gather_trials(x, n: int) -> np.ndarray:
     """The first ``n`` rows of a trial-sharded result as one host array (every process)."""
     if jax.process_count() > 1:

@@ -29,11 +29,11 @@ from mocap.io import read_columns
 from mocap.sensor import sample_times
 from mocap.template import default_template, fit_cycle
 from mocap.traces import cardiac_batch, make_condition, recorded_batch
-from models.predictors import make_predictor, rmse, rmse_checked
+from models.predictors import batch_rmse_checked, make_predictor, rmse
 
 from .checkpoint import atomic_write, chunk_store, save_npz
 from .config import ConfigError, StudyConfig, conditions
-from .sharding import gather_trials, is_writer, shard_trials, trial_mesh
+from .sharding import gather_trials, is_writer, shard_over_trials, shard_trials, trial_mesh
 
 RESULT_COLUMNS = [
     "study", "predictor", "param", "value", "bpm", "delta_bpm", "sigma_hr_bpm", "sigma_mm",
@@ -68,11 +68,16 @@ def batch_rmse_fn(pred, n_init: int, horizon: int):
 
 
 @functools.lru_cache(maxsize=None)
-def batch_checked_fn(pred, n_init: int, horizon: int):
-    """Jitted per-trace (RMSE, sound) over a batch: see ``models.predictors.rmse_checked``."""
+def batch_checked_fn(pred, n_init: int, horizon: int, mesh=None):
+    """Jitted per-trace (RMSE, sound) over a batch (z, y: (n, T)): see
+    ``models.predictors.batch_rmse_checked``.  With a ``mesh`` of several devices each device
+    runs its share of the trials (``shard_map``: trials are independent, nothing is exchanged);
+    ``n`` must then be a multiple of the device count (``shard_trials`` pads)."""
     def f(params, z, y):
-        return jax.vmap(lambda zz, yy: rmse_checked(pred, params, zz, yy, n_init, horizon))(z, y)
+        return batch_rmse_checked(pred, params, z, y, n_init, horizon)
 
+    if mesh is not None and mesh.devices.size > 1:
+        f = shard_over_trials(f, mesh)
     return jax.jit(f)
 
 
@@ -225,7 +230,7 @@ def _run_conditions(cfg: StudyConfig, source: TraceSource, store, log, mesh):
                 y, z = source(chunk_keys, cond, t)
                 chunk = {}
                 for (pred, params), pc in zip(setups, cfg.predictors):
-                    r, sound = batch_checked_fn(pred, n_init, cond.total_horizon)(params, z, y)
+                    r, sound = batch_checked_fn(pred, n_init, cond.total_horizon, mesh)(params, z, y)
                     # a diverged trace is stored as NaN: counted, never averaged in
                     chunk[pc.name] = np.where(gather_trials(sound, n), gather_trials(r, n), np.nan)
                 return chunk

@@ -9,7 +9,8 @@ from __future__ import annotations
 from dataclasses import fields
 
 from .ar import ARParams, ARPredictor, ARState
-from .base import Predictor, rmse, rmse_checked, rollout, rollout_state, scan_steps, state_is_sound
+from .base import (Predictor, batch_rmse_checked, rmse, rmse_checked, rollout, rollout_state, scan_steps,
+                   state_is_sound)
 from .ekf import EKFParams, EKFState, FourierEKF
 from .last_cycle import LastCycle, LastCycleParams, LastCycleState
 from .wflc import WFLC, WFLCParams, WFLCState
@@ -62,7 +63,7 @@ def make_predictor(name: str, rate_hz: float, **static) -> Predictor:
 __all__ = [
     "ARParams", "ARPredictor", "ARState", "EKFParams", "EKFState", "FourierEKF", "LastCycle",
     "LastCycleParams", "LastCycleState", "PARAM_RANGES", "PREDICTORS", "Predictor",
-    "STATIC_RANGES", "WFLC", "WFLCParams", "WFLCState", "make_predictor", "rmse", "rmse_checked",
+    "STATIC_RANGES", "WFLC", "batch_rmse_checked", "WFLCParams", "WFLCState", "make_predictor", "rmse", "rmse_checked",
     "rollout_state", "state_is_sound",
     "rollout", "scan_steps",
 ]

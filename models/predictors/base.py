@@ -107,3 +107,18 @@ def rmse_checked(predictor: Predictor, params, z: jax.Array, y: jax.Array, n_ini
     err = preds - y[n_init:]
     r = jnp.sqrt(jnp.mean(err * err))
     return r, jnp.isfinite(r) & state_is_sound(state)
+
+
+def batch_rmse_checked(predictor: Predictor, params, z: jax.Array, y: jax.Array, n_init: int,
+                       horizon: int):
+    """``rmse_checked`` for every trace of ``z``, ``y`` (B, T).
+
+    A predictor may carry a faster batched implementation of the same numbers,
+    ``predictor.rmse_checked_batch(params, z, y, n_init, horizon)`` (returning None where it
+    does not apply); otherwise this is ``jax.vmap`` of ``rmse_checked``.
+    """
+    fused = getattr(predictor, "rmse_checked_batch", None)
+    out = fused(params, z, y, n_init, horizon) if fused is not None else None
+    if out is not None:
+        return out
+    return jax.vmap(lambda zz, yy: rmse_checked(predictor, params, zz, yy, n_init, horizon))(z, y)

@@ -58,6 +58,7 @@ class FourierEKF:
     rate_hz: float = 28.0
     nfft: int = 4096  # zero-padded FFT length of the rate search (0: bare N-point FFT)
     structured: bool = True  # O(n^2) predict exploiting F = I + dt e_theta e_omega^T (else dense)
+    fused: bool = True  # batched rollouts on a GPU run as one fused kernel (``ekf_kernel``)
     name: str = "ekf"
 
     def default_params(self) -> EKFParams:
@@ -155,6 +156,16 @@ class FourierEKF:
         m = self.harmonics
         x = x.at[m + 2:].set(wrap_angle(x[m + 2:]))
         return EKFState(x=x, cov=cov)
+
+    def rmse_checked_batch(self, params: EKFParams, z: jax.Array, y: jax.Array, n_init: int,
+                           horizon: int):
+        """Per-trace (RMSE, sound) of a batch through the fused GPU kernel (``ekf_kernel``),
+        or None where it does not apply (not on a GPU, ``fused=False``, dense reference)."""
+        if not (self.fused and self.structured and jax.default_backend() == "gpu"):
+            return None
+        from .ekf_kernel import rmse_checked_batch
+
+        return rmse_checked_batch(self, params, z, y, n_init, horizon)
 
     def predict(self, params: EKFParams, state: EKFState, k: int) -> jax.Array:
         """y(t + k dt) = h(F^k x): every theta_i advances by i * omega * k * dt."""

@@ -1,0 +1,60 @@
+"""The fused EKF kernel (``models.predictors.ekf_kernel``) equals the XLA EKF.
+
+On the CPU the kernel runs through Pallas' interpreter (the same kernel body, executed by JAX);
+on a GPU it is compiled by Triton (measured there by ``experiments/bench.py``).  Reference: the
+vmapped ``rmse_checked`` of ``FourierEKF`` (itself tested against the NumPy loop of the paper's
+equations in test_predictors.py).  Tolerances: 1e-12 mm in float64, 2e-5 mm in float32 (the
+kernel sums P H^T in another order).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mocap.sensor import sample_times
+from mocap.template import default_template
+from mocap.traces import cardiac_batch, make_condition
+from models.predictors import batch_rmse_checked, make_predictor, rmse_checked
+from models.predictors.ekf_kernel import rmse_checked_batch
+
+RATE = 28.0
+
+
+def _batch(dtype, n=5, steps=380):
+    t = sample_times(steps / RATE, RATE, dtype)
+    tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
+    return cardiac_batch(jax.random.split(jax.random.PRNGKey(3), n), t, tpl,
+                         make_condition(bpm=75.0, sigma_mm=0.9, dtype=dtype), steps / RATE, 90.0)
+
+
+@pytest.mark.parametrize("dtype,tol", [("float64", 1e-12), ("float32", 2e-5)])
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_fused_kernel_equals_xla_ekf(dtype, tol, horizon):
+    with jax.enable_x64(dtype == "float64"):
+        dt = jnp.dtype(dtype)
+        ekf = make_predictor("ekf", RATE, harmonics=4, n_init=252)
+        params = jax.tree.map(lambda v: jnp.asarray(v, dt), ekf.default_params()._replace(sigma_r=jnp.asarray(0.9)))
+        y, z = _batch(dt)
+        z = z.at[4, 300].set(jnp.nan)  # a diverged trace must be flagged by both
+        n_init = 280
+        ref_r, ref_ok = jax.jit(jax.vmap(lambda zz, yy: rmse_checked(ekf, params, zz, yy, n_init, horizon)))(z, y)
+        r, ok = rmse_checked_batch(ekf, params, z, y, n_init, horizon, block=4, interpret=True)
+        assert r.dtype == dt
+        np.testing.assert_array_equal(np.asarray(ok), np.asarray(ref_ok))
+        assert list(np.asarray(ok)) == [True, True, True, True, False]
+        np.testing.assert_allclose(np.asarray(r[:4]), np.asarray(ref_r[:4]), rtol=0, atol=tol)
+
+
+def test_batch_rmse_checked_uses_xla_off_gpu():
+    """Off a GPU (and with fused=False) the batched call is the vmapped rmse_checked, exactly."""
+    ekf = make_predictor("ekf", RATE, harmonics=4, n_init=252)
+    params = ekf.default_params()
+    y, z = _batch(jnp.float32, n=3)
+    assert ekf.rmse_checked_batch(params, z, y, 280, 1) is None or jax.default_backend() == "gpu"
+    off = make_predictor("ekf", RATE, harmonics=4, n_init=252, fused=False)
+    assert off.rmse_checked_batch(params, z, y, 280, 1) is None
+    a = batch_rmse_checked(off, params, z, y, 280, 1)
+    b = jax.vmap(lambda zz, yy: rmse_checked(off, params, zz, yy, 280, 1))(z, y)
+    np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[0]))
