@@ -40,7 +40,7 @@ def _cmd_validate_rr(args) -> int:
 def _cmd_tune(args) -> int:
     from .tune import run_tune
 
-    table = run_tune(args.config, out_dir=args.out)
+    table = run_tune(args.config, out_dir=args.out, resume=args.resume)
     print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     print(f"wrote results under {args.out}/")
     return 0
@@ -112,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="tune predictor noise terms / PID gains by gradient (optax)")
     t.add_argument("config")
     t.add_argument("--out", default="results")
+    t.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run (finished pieces and saved optimizer states)")
     t.set_defaults(func=_cmd_tune)
     k = sub.add_parser("correlate", help="run a respiratory correlation model on a paired recording")
     k.add_argument("internal", help="internal trace (IntERAct text, or one CSV with t, ext_*, int_*)")

@@ -211,6 +211,19 @@ def make_runner(a: arm.Arm, center):
     return jax.jit(jax.vmap(lambda tt, gg, qq: arm.rollout(a, tt, qq, gg, center)))
 
 
+_RUNNERS: dict = {}
+
+
+def arm_runner(dtype, center) -> tuple[arm.Arm, object]:
+    """(arm, ``make_runner``) for ``dtype`` and the nominal target ``center``, made once per
+    process: a later study (or a resumed one) in the same process reuses the compilation."""
+    key = (jnp.dtype(dtype).name, tuple(np.asarray(center, float).tolist()))
+    if key not in _RUNNERS:
+        a = arm.make_arm(dtype)
+        _RUNNERS[key] = a, make_runner(a, jnp.asarray(center, dtype))
+    return _RUNNERS[key]
+
+
 def stack_gains(g: arm.TrackGains, b: int) -> arm.TrackGains:
     return jax.tree.map(lambda v: jnp.broadcast_to(v, (b,) + jnp.shape(v)), g)
 
@@ -266,13 +279,12 @@ def _table1(cfg: Table1Config, config_path, out_dir: Path, store, log) -> pd.Dat
         disp = np.concatenate([s_mt[:, :, None] * u_mt, (s_br[:, None] * u_br)[None]], 0) * arm.MM
         targets = jnp.asarray(x0 + disp, dtype)
         b = targets.shape[0]
-        a = arm.make_arm(dtype)
+        a, run = arm_runner(dtype, x0)
         # start on the motion: the arm rests with its focus at the first target point
         q_start = []
         r_home = arm.focus_pose(mj, q_home)[1]
         for k in range(b):
             q_start.append(arm.ik(mj, np.asarray(targets[k, 0], float), r_home, q_home)[0])
-        run = make_runner(a, jnp.asarray(x0, dtype))
         q_start = jnp.asarray(np.array(q_start), dtype)
         base = arm.default_gains(0.0, 0.0, dtype)._replace(
             k_task=jnp.asarray(cc.k_task, dtype), omega_joint=jnp.asarray(cc.omega_joint, dtype),
@@ -841,8 +853,7 @@ def _resp_tracking(cfg: RespTrackingConfig, t1: Table1Config, traces, config_pat
     g = arm.default_gains(fit.latency_s, fit.tau_s)._replace(
         k_task=jnp.float32(t1.controller.k_task), omega_joint=jnp.float32(t1.controller.omega_joint),
         damping_dls=jnp.float32(t1.controller.damping_dls))
-    a = arm.make_arm(jnp.float32)
-    run = make_runner(a, jnp.asarray(x0, jnp.float32))
+    _, run = arm_runner(jnp.float32, x0)
     world = lambda p, nom: x0 + ((p - nom) @ rot.T) * arm.MM  # noqa: E731  (patient mm -> world m)
 
     def arm_target(r):

@@ -40,6 +40,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Callable  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -54,6 +55,7 @@ from mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from models import tuning  # noqa: E402
 from models.predictors import PREDICTORS, make_predictor  # noqa: E402
 
+from .checkpoint import ChunkStore, chunk_store, digest  # noqa: E402
 from .config import ConfigError, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
 from .plots import save_figure  # noqa: E402
 from .sweep import atomic_write, batch_checked_fn, environment, precision  # noqa: E402
@@ -84,6 +86,9 @@ class TuneOptim:
     trace_clip: float = field(default=3.0, metadata=_rng(
         0.0, 1e6, doc="per-trace gradient norm bound, in batch-median norms (0: none)"))
     log_every: int = field(default=10, metadata=_rng(1, 100000))
+    save_every: int = field(default=10, metadata=_rng(0, 100000, doc=(
+        "optimizer steps between saved optimizer states (0: none); a resumed run continues from "
+        "the last one; not part of the config digest (it does not change the result)")))
 
 
 @dataclass(frozen=True)
@@ -134,6 +139,58 @@ class PredictorTuneConfig:
                 "conditions": {k: dataclasses.asdict(c) for k, c in self.conditions},
                 "predictors": {p.config.name: {**dict(p.config.static), **dict(p.config.params),
                                                "tune": list(p.tune)} for p in self.predictors}}
+
+    def digest(self) -> str:
+        return _digest(self)
+
+
+def _digest(cfg) -> str:
+    """Digest of the config without ``optim.save_every`` (how often the optimizer state is saved
+    does not change the result)."""
+    d = cfg.to_dict()
+    d["optim"] = {k: v for k, v in d["optim"].items() if k != "save_every"}
+    return digest(d)
+
+
+def _flat(tree: dict, prefix: str) -> dict:
+    """{'<prefix>/<key>[/<key>]': array} of a (nested) dict of arrays."""
+    out = {}
+    for k, v in tree.items():
+        out.update(_flat(v, f"{prefix}/{k}") if isinstance(v, dict) else {f"{prefix}/{k}": np.asarray(v)})
+    return out
+
+
+def _unflat(arrays: dict, prefix: str) -> dict:
+    root: dict = {}
+    for key, a in arrays.items():
+        if key.startswith(prefix + "/"):
+            *path, leaf = key[len(prefix) + 1:].split("/")
+            node = root
+            for p in path:
+                node = node.setdefault(p, {})
+            node[leaf] = jnp.asarray(a)
+    return root
+
+
+def optimize_piece(store: ChunkStore, key: str, value_and_grad, theta0: dict, optimizer, steps: int,
+                   batch: Callable[[], tuple], opt: TuneOptim, log) -> tuple[dict, tuning.TuneResult, float, str]:
+    """One optimisation (on the data ``batch()``, made only if it runs) as a piece ``key`` of
+    ``store`` (best iterate, loss curve, seconds); its
+    optimizer state is saved every ``opt.save_every`` steps, and an interrupted run continues
+    from the last one.  Returns (theta, result, seconds, 'reused' or the time it took)."""
+    def compute():
+        t0 = time.perf_counter()
+        res = tuning.optimize(value_and_grad, theta0, optimizer, steps, batch(), log=log, log_every=opt.log_every,
+                              save=lambda st: store.save_partial(key, st), save_every=opt.save_every,
+                              state=store.load_partial(key))
+        return {**_flat(res.theta, "theta"), "losses": res.losses, "grad_norms": res.grad_norms,
+                "n_bad": res.n_bad, "best_step": res.best_step, "seconds": time.perf_counter() - t0}
+
+    got, what = store.piece(key, compute)
+    theta = _unflat(got, "theta")
+    res = tuning.TuneResult(theta=theta, losses=got["losses"], grad_norms=got["grad_norms"], n_bad=got["n_bad"],
+                            best_step=int(got["best_step"]), thetas=[])
+    return theta, res, float(got["seconds"]), what
 
 
 def _top(raw: dict, allowed: set) -> dict:
@@ -309,8 +366,22 @@ def _summary(r: np.ndarray) -> dict:
 
 # ---- the predictor study ----------------------------------------------------------------------
 
-def run_predictor_tune(cfg: PredictorTuneConfig, out_dir: str | Path = "results", log=None) -> pd.DataFrame:
+def run_predictor_tune(cfg: PredictorTuneConfig, out_dir: str | Path = "results", log=None,
+                       resume: bool = False) -> pd.DataFrame:
+    """Pieces (``experiments.checkpoint``, under ``<out_dir>/_work/<name>/``; ``resume=True``
+    reuses them): each predictor's optimisation per training set, and each held-out evaluation
+    (predictor x condition x setting)."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    manifest = {"keys": {"seed": cfg.seed, "derivation": (
+        "stream_keys(seed, stream, condition index, n): stream 0 training, 1 held-out, 2 mixed set")},
+                "config": cfg.to_dict(), "environment": environment()}
+    with chunk_store(out_dir, cfg.name, cfg.digest(), manifest, resume) as store:
+        table = _predictor_tune(cfg, out_dir, log, store)
+        store.finish()
+    return table
+
+
+def _predictor_tune(cfg: PredictorTuneConfig, out_dir, log, store: ChunkStore) -> pd.DataFrame:
     t_start = time.perf_counter()
     d, o = cfg.data, cfg.optim
     n_init = _n_init(d)
@@ -319,15 +390,20 @@ def run_predictor_tune(cfg: PredictorTuneConfig, out_dir: str | Path = "results"
         dtype = jnp.float64 if cfg.dtype == "float64" else jnp.float32
         tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
         t = sample_times(d.init_s + d.eval_s, d.rate_hz, dtype)
+        # traces are made on first use only (a resumed run may need none of them)
         train, held = {}, {}
         for i, (cname, c) in enumerate(cfg.conditions):
-            train[cname] = condition_traces(stream_keys(cfg.seed, 0, i, d.train_traces), c, t, tpl, dtype)
-            held[cname] = condition_traces(stream_keys(cfg.seed, 1, i, d.eval_traces), c, t, tpl, dtype)
+            train[cname] = functools.cache(lambda i=i, c=c: condition_traces(
+                stream_keys(cfg.seed, 0, i, d.train_traces), c, t, tpl, dtype))
+            held[cname] = functools.cache(lambda i=i, c=c: condition_traces(
+                stream_keys(cfg.seed, 1, i, d.eval_traces), c, t, tpl, dtype))
         mixed_names = [k for k, c in cfg.conditions if c.in_mixed]
-        mixed = mixed_set([condition_traces(stream_keys(cfg.seed, 2, i, d.mixed_traces), c, t, tpl, dtype)
-                           for i, (k, c) in enumerate(cfg.conditions) if c.in_mixed], d.mixed_traces)
+        mixed = functools.cache(lambda: mixed_set(
+            [condition_traces(stream_keys(cfg.seed, 2, i, d.mixed_traces), c, t, tpl, dtype)
+             for i, (k, c) in enumerate(cfg.conditions) if c.in_mixed], d.mixed_traces))
         ls = tuning.LossSpec(n_init, d.horizon, o.loss, o.checkpoint, o.chunk, o.penalty, o.trace_clip)
         sigma_mixed = float(np.mean([c.sigma_mm for _, c in cfg.conditions if c.in_mixed]))
+        optimizer = tuning.make_optimizer(o.optimizer, o.lr, o.steps, o.schedule, o.clip, o.decay)
         for tp in cfg.predictors:
             pc = tp.config
             pred = make_predictor(pc.name, d.rate_hz, **dict(pc.static))
@@ -335,13 +411,16 @@ def run_predictor_tune(cfg: PredictorTuneConfig, out_dir: str | Path = "results"
             sets = {}  # training set name -> params
             runs = [(cname, train[cname], c.sigma_mm) for cname, c in cfg.conditions]
             runs.append(("mixed", mixed, sigma_mixed))
-            for set_name, (y_tr, z_tr), sigma in runs:
+            for set_name, data, sigma in runs:
                 start = hand_params(pred, pc, sigma, dtype)
-                log(f"[{cfg.name}] tuning {pc.name} on {set_name} ({z_tr.shape[0]} traces, "
-                    f"{z_tr.shape[1] - 1} filter steps, {o.steps} steps of {o.optimizer})")
-                t0 = time.perf_counter()
-                params, res = tune_predictor(pred, start, spec, ls, o, y_tr, z_tr, log)
-                secs = time.perf_counter() - t0
+                vg = tuning.make_value_and_grad(tuning.predictor_loss_fn(pred, start, spec, ls), ls.penalty,
+                                                ls.trace_clip)
+                log(f"[{cfg.name}] tuning {pc.name} on {set_name} ({d.mixed_traces if set_name == 'mixed' else d.train_traces} "
+                    f"traces, {t.shape[0] - 1} filter steps, {o.steps} steps of {o.optimizer})")
+                theta, res, secs, what = optimize_piece(
+                    store, f"tune_{pc.name}_{set_name}", vg, tuning.to_unconstrained(start, spec), optimizer,
+                    o.steps, lambda data=data: (data()[1], data()[0]), o, log)
+                params = tuning.from_unconstrained(theta, start, spec)
                 sets[set_name] = (params, res)
                 for i, (loss, gn, nb) in enumerate(zip(res.losses, res.grad_norms, res.n_bad)):
                     curves.append({"predictor": pc.name, "train_set": set_name, "step": i, "loss": loss,
@@ -352,13 +431,17 @@ def run_predictor_tune(cfg: PredictorTuneConfig, out_dir: str | Path = "results"
                     "loss_tuned": float(res.losses[res.best_step]), "best_step": res.best_step,
                     "seconds": secs}
                 log(f"[{cfg.name}] {pc.name}/{set_name}: train loss {res.losses[0]:.4f} -> "
-                    f"{res.losses[res.best_step]:.4f} ({secs:.1f} s)")
+                    f"{res.losses[res.best_step]:.4f} ({what})")
             for cname, c in cfg.conditions:
-                y_ev, z_ev = held[cname]
                 settings = [("hand", hand_params(pred, pc, c.sigma_mm, dtype), None),
                             ("per_condition", *sets[cname]), ("mixed", *sets["mixed"])]
                 for setting, params, res in settings:
-                    r = evaluate(pred, params, y_ev, z_ev, n_init, d.horizon, d.eval_chunk)
+                    def compute(params=params, cname=cname):
+                        y_ev, z_ev = held[cname]()
+                        return {"rmse": evaluate(pred, params, y_ev, z_ev, n_init, d.horizon, d.eval_chunk)}
+
+                    got, what = store.piece(f"eval_{pc.name}_{cname}_{setting}", compute)
+                    r = got["rmse"]
                     row = {"study": cfg.name, "predictor": pc.name, "condition": cname, "setting": setting,
                            "trained_on": {"hand": "-", "per_condition": cname, "mixed": "+".join(mixed_names)}[setting],
                            "held_out_condition": setting == "mixed" and not c.in_mixed,
@@ -369,7 +452,7 @@ def run_predictor_tune(cfg: PredictorTuneConfig, out_dir: str | Path = "results"
                            "train_loss_tuned": float(res.losses[res.best_step]) if res is not None else float("nan")}
                     rows.append(row)
                     log(f"[{cfg.name}] eval {pc.name} {cname} {setting}: {row['rmse_mean_mm']:.4f} mm "
-                        f"(diverged {row['n_diverged']})")
+                        f"(diverged {row['n_diverged']}; {what})")
             # partial results after every predictor (a long study interrupted keeps what it has)
             _write(cfg.name, out_dir, pd.DataFrame(rows), pd.DataFrame(curves),
                    {"config": cfg.to_dict(), "partial": True, "params": tuned_json})
@@ -463,6 +546,9 @@ class ServoTuneConfig:
                 "predictor": {"name": self.predictor.config.name, **dict(self.predictor.config.static),
                               **dict(self.predictor.config.params), "tune": list(self.predictor.tune)}}
 
+    def digest(self) -> str:
+        return _digest(self)
+
     def servo_config(self):
         """The equivalent ``experiments.servo.ServoConfig`` (validated by that module)."""
         from .servo import parse_servo_config
@@ -498,12 +584,27 @@ def parse_servo_tune(raw: dict) -> ServoTuneConfig:
     return cfg
 
 
-def run_servo_tune(cfg: ServoTuneConfig, out_dir: str | Path = "results", log=None) -> pd.DataFrame:
+def run_servo_tune(cfg: ServoTuneConfig, out_dir: str | Path = "results", log=None,
+                   resume: bool = False) -> pd.DataFrame:
+    """Pieces (``experiments.checkpoint``, under ``<out_dir>/_work/<name>/``; ``resume=True``
+    reuses them): the three optimisations (predictor, PID, end to end) and the held-out
+    evaluation of each setting."""
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    manifest = {"keys": {"seed": cfg.seed, "derivation": (
+        "stream_keys(seed, stream, 0, n): stream 0 training, 1 held-out; potentiometer noise "
+        "jax.random.fold_in(jax.random.PRNGKey(seed), 100 + stream)")},
+                "config": cfg.to_dict(), "environment": environment()}
+    with chunk_store(out_dir, cfg.name, cfg.digest(), manifest, resume) as store:
+        table = _servo_tune(cfg, out_dir, log, store)
+        store.finish()
+    return table
+
+
+def _servo_tune(cfg: ServoTuneConfig, out_dir, log, store: ChunkStore) -> pd.DataFrame:
     from models import mci
 
     from .servo import _timing, predictor_command
 
-    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     t_start = time.perf_counter()
     scfg = cfg.servo_config()
     c, st, o = cfg.chain, cfg.stages, cfg.optim
@@ -536,7 +637,8 @@ def run_servo_tune(cfg: ServoTuneConfig, out_dir: str | Path = "results", log=No
         pot = servo.phys.pot_noise * jax.random.normal(k_pot, (n, n_sim), jnp.float32).astype(dtype)
         return y_s, z_s, y_sim, pot
 
-    train, held = data(0, c.train_traces), data(1, c.eval_traces)
+    train = functools.cache(lambda: data(0, c.train_traces))  # made on first use only
+    held = functools.cache(lambda: data(1, c.eval_traces))
     start_pred = hand_params(pred, pc, c.sigma_mm, dtype)
     pspec = tuning.spec_for(pc.name, cfg.predictor.tune)
     gspec = tuning.spec_for("pid", st.pid_tune)
@@ -555,46 +657,41 @@ def run_servo_tune(cfg: ServoTuneConfig, out_dir: str | Path = "results", log=No
 
     curves, meta_params = [], {}
 
-    def record(stage, res, secs):
+    def record(stage, key, vg, theta0, lr, steps, batch):
+        theta, res, _, what = optimize_piece(store, key, vg, theta0, opt(lr, steps), steps, batch, o, log)
         for i, (loss, gn, nb) in enumerate(zip(res.losses, res.grad_norms, res.n_bad)):
             curves.append({"predictor": stage, "train_set": "train", "step": i, "loss": loss, "grad_norm": gn,
                            "n_diverged": nb})
         log(f"[{cfg.name}] {stage}: train loss {res.losses[0]:.4f} -> {res.losses[res.best_step]:.4f} "
-            f"({secs:.1f} s)")
+            f"({what})")
+        return theta
 
     def opt(lr, steps):
         return tuning.make_optimizer(o.optimizer, lr, steps, o.schedule, o.clip, o.decay)
 
-    y_s, z_s, y_sim, pot = train
     # (1) separately: predictor on its k-step prediction RMSE ...
     ls = tuning.LossSpec(n_pred0, scfg.horizon, o.loss, o.checkpoint, o.chunk, o.penalty, o.trace_clip)
-    t0 = time.perf_counter()
     vg = tuning.make_value_and_grad(tuning.predictor_loss_fn(pred, start_pred, pspec, ls), o.penalty, o.trace_clip)
-    res_p = tuning.optimize(vg, tuning.to_unconstrained(start_pred, pspec), opt(st.predictor_lr, st.predictor_steps),
-                            st.predictor_steps, (z_s, y_s), log=log, log_every=o.log_every)
-    record("separate: predictor (prediction RMSE)", res_p, time.perf_counter() - t0)
-    sep_pred = tuning.from_unconstrained(res_p.theta, start_pred, pspec)
+    theta = record("separate: predictor (prediction RMSE)", "tune_predictor", vg,
+                   tuning.to_unconstrained(start_pred, pspec), st.predictor_lr, st.predictor_steps,
+                   lambda: (train()[1], train()[0]))
+    sep_pred = tuning.from_unconstrained(theta, start_pred, pspec)
     # ... then the PID gains on the servo error with that predictor fixed.
-    t0 = time.perf_counter()
     vg_g = tuning.make_value_and_grad(
         lambda th, z, ys, n: servo_error(sep_pred, tuning.from_unconstrained(th, servo.gains, gspec), z, ys, n),
         o.penalty, o.trace_clip)
-    res_g = tuning.optimize(vg_g, tuning.to_unconstrained(servo.gains, gspec), opt(st.pid_lr, st.pid_steps),
-                            st.pid_steps, (z_s, y_sim, pot), log=log, log_every=o.log_every)
-    record("separate: PID (servo RMSE)", res_g, time.perf_counter() - t0)
-    sep_gains = tuning.from_unconstrained(res_g.theta, servo.gains, gspec)
+    theta = record("separate: PID (servo RMSE)", "tune_pid", vg_g, tuning.to_unconstrained(servo.gains, gspec),
+                   st.pid_lr, st.pid_steps, lambda: train()[1:])
+    sep_gains = tuning.from_unconstrained(theta, servo.gains, gspec)
     # (2) end to end: both at once on the servo error, from the hand-tuned start.
-    t0 = time.perf_counter()
     vg_j = tuning.make_value_and_grad(joint_fn, o.penalty, o.trace_clip)
     theta0 = {"pred": tuning.to_unconstrained(start_pred, pspec), "pid": tuning.to_unconstrained(servo.gains, gspec)}
-    res_j = tuning.optimize(vg_j, theta0, opt(st.joint_lr, st.joint_steps), st.joint_steps, (z_s, y_sim, pot),
-                            log=log, log_every=o.log_every)
-    record("end to end: predictor + PID (servo RMSE)", res_j, time.perf_counter() - t0)
-    e2e_pred = tuning.from_unconstrained(res_j.theta["pred"], start_pred, pspec)
-    e2e_gains = tuning.from_unconstrained(res_j.theta["pid"], servo.gains, gspec)
+    theta = record("end to end: predictor + PID (servo RMSE)", "tune_end_to_end", vg_j, theta0, st.joint_lr,
+                   st.joint_steps, lambda: train()[1:])
+    e2e_pred = tuning.from_unconstrained(theta["pred"], start_pred, pspec)
+    e2e_gains = tuning.from_unconstrained(theta["pid"], servo.gains, gspec)
 
     # held-out evaluation
-    y_s, z_s, y_sim, pot = held
     ev_servo = jax.jit(jax.vmap(servo_error, in_axes=(None, None, 0, 0, 0)))
     ev_pred = batch_checked_fn(pred, n_pred0, scfg.horizon)
     train_servo = jax.jit(jax.vmap(servo_error, in_axes=(None, None, 0, 0, 0)))
@@ -602,10 +699,16 @@ def run_servo_tune(cfg: ServoTuneConfig, out_dir: str | Path = "results", log=No
     settings = [("hand", start_pred, servo.gains), ("separate", sep_pred, sep_gains),
                 ("separate_predictor_only", sep_pred, servo.gains), ("end_to_end", e2e_pred, e2e_gains)]
     for setting, pp, gg in settings:
-        r = np.asarray(ev_servo(pp, gg, z_s, y_sim, pot))
-        rp, ok = ev_pred(pp, z_s, y_s)
-        rp = np.where(np.asarray(ok), np.asarray(rp), np.nan)
-        tr = np.asarray(train_servo(pp, gg, train[1], train[2], train[3]))
+        def compute(pp=pp, gg=gg):
+            y_s, z_s, y_sim, pot = held()
+            r = np.asarray(ev_servo(pp, gg, z_s, y_sim, pot))
+            rp, ok = ev_pred(pp, z_s, y_s)
+            tr = train()
+            return {"mci_rmse": r, "pred_rmse": np.where(np.asarray(ok), np.asarray(rp), np.nan),
+                    "train_mci_rmse": np.asarray(train_servo(pp, gg, tr[1], tr[2], tr[3]))}
+
+        got, what = store.piece(f"eval_{setting}", compute)
+        r, rp, tr = got["mci_rmse"], got["pred_rmse"], got["train_mci_rmse"]
         s = _summary(r)
         rows.append({"study": cfg.name, "setting": setting, "predictor": pc.name, "bpm": c.bpm,
                      "sigma_hr_bpm": c.sigma_hr_bpm, "sigma_mm": c.sigma_mm, "horizon": scfg.horizon,
@@ -614,7 +717,8 @@ def run_servo_tune(cfg: ServoTuneConfig, out_dir: str | Path = "results", log=No
                      "pred_rmse_mm": float(np.nanmean(rp)), "train_mci_rmse_mm": float(np.nanmean(tr)),
                      **{f"gain_{k}": float(v) for k, v in gg._asdict().items()}})
         meta_params[setting] = {"predictor": tuning.params_dict(pp), "pid": tuning.params_dict(gg)}
-        log(f"[{cfg.name}] held-out {setting}: MCI {s['rmse_mean_mm']:.4f} mm, prediction {np.nanmean(rp):.4f} mm")
+        log(f"[{cfg.name}] held-out {setting}: MCI {s['rmse_mean_mm']:.4f} mm, prediction {np.nanmean(rp):.4f} mm "
+            f"({what})")
     table = pd.DataFrame(rows)
     curve_df = pd.DataFrame(curves)
     meta = {"config": cfg.to_dict(), "environment": environment(), "runtime_s": time.perf_counter() - t_start,
@@ -636,13 +740,16 @@ def load_tune_config(path: str | Path):
     raise ConfigError(f"kind = {kind!r} is not allowed; choose one of ['predictor', 'servo']")
 
 
-def run_tune(config_path: str | Path, out_dir: str | Path = "results", log=None) -> pd.DataFrame:
+def run_tune(config_path: str | Path, out_dir: str | Path = "results", log=None,
+             resume: bool = False) -> pd.DataFrame:
     """Run the tuning study of ``config_path`` (``kind = "predictor"`` or ``"servo"``); writes
-    ``<out>/<name>.csv``, ``<name>_loss.csv``, ``<name>_loss.png`` and ``<name>_params.json``."""
+    ``<out>/<name>.csv``, ``<name>_loss.csv``, ``<name>_loss.png`` and ``<name>_params.json``.
+    ``resume=True`` continues an interrupted run of the same config from its saved pieces and
+    optimizer states (``mocomp tune --resume``)."""
     cfg = load_tune_config(config_path)
     if isinstance(cfg, ServoTuneConfig):
-        return run_servo_tune(cfg, out_dir, log)
-    return run_predictor_tune(cfg, out_dir, log)
+        return run_servo_tune(cfg, out_dir, log, resume)
+    return run_predictor_tune(cfg, out_dir, log, resume)
 
 
 def summary_table(df: pd.DataFrame) -> pd.DataFrame:

@@ -301,16 +301,33 @@ class TuneResult(NamedTuple):
 
 
 def optimize(value_and_grad: Callable, theta0: dict, optimizer, steps: int, batch=(),
-             log: Callable | None = None, log_every: int = 10) -> TuneResult:
+             log: Callable | None = None, log_every: int = 10, save: Callable[[dict], None] | None = None,
+             save_every: int = 0, state: dict | None = None) -> TuneResult:
     """Run ``steps`` updates of ``optimizer`` on ``value_and_grad(theta, *batch)``.
 
     The loss is evaluated at the start and after every update (steps + 1 values); the returned
     ``theta`` is the iterate of least loss, so ``losses[best_step] <= losses[0]`` always.
+
+    With ``save`` and ``save_every`` > 0, every ``save_every`` updates ``save(arrays)`` receives
+    the loop's whole state (iterate, optimizer state, the record so far); passing those arrays
+    back as ``state`` continues from there, and the result is the one of an uninterrupted run.
     """
     theta = jax.tree.map(jnp.asarray, theta0)
     opt_state = optimizer.init(theta)
+    theta_def, opt_def = jax.tree.structure(theta), jax.tree.structure(opt_state)
     losses, norms, bad, thetas = [], [], [], []
-    for i in range(steps + 1):
+    start = 0
+    if state is not None:
+        start = int(state["step"])
+        n_t, n_o = theta_def.num_leaves, opt_def.num_leaves
+        theta = jax.tree.unflatten(theta_def, [jnp.asarray(state[f"theta/{j}"]) for j in range(n_t)])
+        opt_state = jax.tree.unflatten(opt_def, [jnp.asarray(state[f"opt/{j}"]) for j in range(n_o)])
+        losses, norms, bad = state["losses"].tolist(), state["grad_norms"].tolist(), state["n_bad"].tolist()
+        thetas = [jax.tree.unflatten(theta_def, [state[f"thetas/{i}/{j}"] for j in range(n_t)])
+                  for i in range(start)]
+        if log:
+            log(f"  continuing at step {start} from the saved optimizer state")
+    for i in range(start, steps + 1):
         loss, grad, n_bad = value_and_grad(theta, *batch)
         losses.append(float(loss))
         norms.append(float(optax.tree.norm(grad)))
@@ -322,12 +339,25 @@ def optimize(value_and_grad: Callable, theta0: dict, optimizer, steps: int, batc
             break
         updates, opt_state = optimizer.update(grad, opt_state, theta)
         theta = optax.apply_updates(theta, updates)
+        if save is not None and save_every > 0 and (i + 1) % save_every == 0 and i + 1 < steps:
+            save(_loop_state(i + 1, theta, opt_state, losses, norms, bad, thetas))
     losses = np.asarray(losses)
     finite = np.where(np.isfinite(losses), losses, np.inf)
     best = int(np.argmin(finite))
     return TuneResult(theta=jax.tree.map(jnp.asarray, thetas[best]), losses=losses,
                       grad_norms=np.asarray(norms), n_bad=np.asarray(bad), best_step=best,
                       thetas=thetas)
+
+
+def _loop_state(step: int, theta, opt_state, losses, norms, bad, thetas) -> dict:
+    """The arrays ``optimize(state=...)`` continues from, before evaluating iterate ``step``."""
+    out = {"step": np.asarray(step), "losses": np.asarray(losses, np.float64),
+           "grad_norms": np.asarray(norms, np.float64), "n_bad": np.asarray(bad, np.int64)}
+    out.update({f"theta/{j}": np.asarray(v) for j, v in enumerate(jax.tree.leaves(theta))})
+    out.update({f"opt/{j}": np.asarray(v) for j, v in enumerate(jax.tree.leaves(opt_state))})
+    for i, th in enumerate(thetas):
+        out.update({f"thetas/{i}/{j}": np.asarray(v) for j, v in enumerate(jax.tree.leaves(th))})
+    return out
 
 
 # ---- finite differences (for tests and checks) -------------------------------------------------
