@@ -1,10 +1,15 @@
-"""Benchmark: trace-steps per second of each predictor, vmapped over a batch, compile separately.
+"""Benchmark: trace-steps per second of each predictor over a batch of traces, compile separately.
 
-    python -m experiments.bench [--batch 1 100 1000] [--steps 1120] [--dtype float32] [--out results/bench]
+    python -m experiments.bench [--batch 1 100 1000] [--steps 1120] [--dtype float32] [--chunk 100000]
 
-Prints a table and writes ``<out>/predictors_<device>.csv``.  One trace-step is one measurement
-absorbed by one trace's filter (plus its prediction).  Times are the best of ``--repeat`` runs
-after a warm-up; compile time is measured on the first call.
+Prints a table and writes ``<out>/predictors_<platform>_<dtype>.csv``.  One trace-step is one
+measurement absorbed by one trace's filter (plus its prediction and error).  Each predictor runs
+as a sweep runs it (``models.predictors.batch_rmse_checked``: on a GPU the EKF is the fused
+kernel; ``ekf_xla`` is the same EKF as a plain vmapped XLA scan, ``ekf_dense`` with the dense
+F P F^T).  Times are the best of ``--repeat`` runs after the compile (lowering + compile + first
+call, reported apart); batches above ``--chunk`` run chunk by chunk (e.g. 10^6 as 10 x 10^5),
+timed over one pass.  Memory: ``xla_mem_mb`` is XLA's account of the executable (arguments +
+outputs + temporaries), ``device_peak_mb`` the GPU allocator's peak so far in the process.
 """
 from __future__ import annotations
 
@@ -26,19 +31,38 @@ import pandas as pd  # noqa: E402
 from mocap.sensor import sample_times  # noqa: E402
 from mocap.template import default_template  # noqa: E402
 from mocap.traces import cardiac_batch, make_condition  # noqa: E402
-from models.predictors import PREDICTORS, make_predictor, rmse  # noqa: E402
+from models.predictors import PREDICTORS, batch_rmse_checked, make_predictor  # noqa: E402
 
 
-VARIANTS = {"ekf_dense": ("ekf", {"structured": False})}  # the dense F P F^T reference
+# extra rows: the EKF without the fused GPU kernel (plain XLA scan), and the dense F P F^T form
+VARIANTS = {"ekf_xla": ("ekf", {"fused": False}), "ekf_dense": ("ekf", {"structured": False, "fused": False})}
 
 
-def bench_predictor(name: str, batch: int, steps: int, dtype, repeat: int = 3) -> dict:
+def xla_memory_mb(compiled) -> float:
+    """XLA's own account of an executable: arguments + outputs + temporaries (MB), NaN if none."""
+    try:
+        ma = compiled.memory_analysis()
+        return (ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes) / 1e6
+    except Exception:  # backend without memory analysis
+        return float("nan")
+
+
+def device_peak_mb() -> float:
+    """The device allocator's peak so far in this process (GPU), NaN where not reported."""
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use", float("nan")) / 1e6
+
+
+def bench_predictor(name: str, batch: int, steps: int, dtype, repeat: int = 3,
+                    chunk: int = 100_000) -> dict:
+    """Trace-steps/s of predictor ``name`` over ``batch`` traces, as a sweep runs it
+    (``batch_rmse_checked``: per-trace RMSE and divergence check).  Batches above ``chunk`` run
+    chunk by chunk (fresh traces per chunk, memory bounded by one chunk); only the predictor is
+    timed, each chunk's traces are made and waited for first."""
     rate = 28.0
     seconds = steps / rate
     t = sample_times(seconds, rate, dtype)
     tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
-    y, z = cardiac_batch(jax.random.split(jax.random.PRNGKey(0), batch), t, tpl,
-                         make_condition(sigma_mm=1.3, dtype=dtype), seconds, 80.0)
     base, static = VARIANTS.get(name, (name, {}))
     pred = make_predictor(base, rate, **static)
     params = pred.default_params()
@@ -46,19 +70,35 @@ def bench_predictor(name: str, batch: int, steps: int, dtype, repeat: int = 3) -
         params = params._replace(sigma_r=jnp.asarray(1.3))
     params = jax.tree.map(lambda v: jnp.asarray(v, dtype), params)
     n_init = pred.min_history()
-    fn = jax.jit(jax.vmap(lambda zz, yy: rmse(pred, params, zz, yy, n_init, 1)))
+    size = min(batch, chunk)
+    n_chunks = -(-batch // size)
+    keys = jax.random.split(jax.random.PRNGKey(0), n_chunks * size).reshape(n_chunks, size, -1)
+    gen = jax.jit(lambda k: cardiac_batch(k, t, tpl, make_condition(sigma_mm=1.3, dtype=dtype),
+                                          seconds, 80.0))
+    fn = jax.jit(lambda zz, yy: batch_rmse_checked(pred, params, zz, yy, n_init, 1))
+    y, z = jax.block_until_ready(gen(keys[0]))
     t0 = time.perf_counter()
-    fn(z, y).block_until_ready()
+    compiled = fn.lower(z, y).compile()
+    jax.block_until_ready(compiled(z, y))
     compile_s = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn(z, y).block_until_ready()
-        best = min(best, time.perf_counter() - t0)
-    n_steps = batch * t.shape[0]  # init (FFT/LS + filtering of the history) counted as steps too
-    return {"predictor": name, "batch": batch, "steps_per_trace": int(t.shape[0]),
-            "dtype": jnp.dtype(dtype).name, "compile_plus_first_s": compile_s, "run_s": best,
-            "trace_steps_per_s": n_steps / best}
+    if n_chunks == 1:
+        best = float("inf")
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(z, y))
+            best = min(best, time.perf_counter() - t0)
+    else:  # one pass over all chunks, each on its own traces
+        best = 0.0
+        for c in range(n_chunks):
+            y, z = jax.block_until_ready(gen(keys[c]))
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(z, y))
+            best += time.perf_counter() - t0
+    n_steps = n_chunks * size * t.shape[0]  # init (FFT/LS + filtering of the history) counted too
+    return {"predictor": name, "batch": n_chunks * size, "chunk": size,
+            "steps_per_trace": int(t.shape[0]), "dtype": jnp.dtype(dtype).name,
+            "compile_plus_first_s": compile_s, "run_s": best, "trace_steps_per_s": n_steps / best,
+            "xla_mem_mb": xla_memory_mb(compiled), "device_peak_mb": device_peak_mb()}
 
 
 def main(argv=None) -> int:
@@ -69,13 +109,15 @@ def main(argv=None) -> int:
                     choices=[*PREDICTORS, *VARIANTS])
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--chunk", type=int, default=100_000, help="largest batch run at once (default 1e5)")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
     ctx = jax.enable_x64(True) if args.dtype == "float64" else None
     if ctx:
         ctx.__enter__()
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    rows = [bench_predictor(n, b, args.steps, dtype, args.repeat) for n in args.predictors for b in args.batch]
+    rows = [bench_predictor(n, b, args.steps, dtype, args.repeat, args.chunk)
+            for n in args.predictors for b in args.batch]
     dev = jax.devices()[0]
     device = f"{dev.platform}:{dev.device_kind}"
     table = pd.DataFrame(rows)
