@@ -67,6 +67,15 @@ def _cmd_mci(args) -> int:
     return 0
 
 
+BENCH_SUITES = {"predictors": "bench", "compare": "bench_compare", "mjx": "bench_mjx"}
+
+
+def _cmd_bench(args) -> int:
+    import importlib
+
+    return importlib.import_module(f"experiments.{BENCH_SUITES[args.suite]}").main(args.args)
+
+
 def _cmd_plot(args) -> int:
     from .plots import plot_result_csv
 
@@ -133,6 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default="results")
     c.add_argument("--seed", type=int, default=0)
     c.set_defaults(func=_cmd_mci)
+    b = sub.add_parser("bench", help="benchmarks (BENCHMARKS.md): predictors (trace-steps/s), compare "
+                                     "(EKF vs NumPy loop vs dynamax), mjx (MCI, servo, arm steps/s)")
+    b.add_argument("suite", choices=sorted(BENCH_SUITES))
+    b.add_argument("args", nargs=argparse.REMAINDER, help="options of the suite (--help for them)")
+    b.set_defaults(func=_cmd_bench)
     p = sub.add_parser("plot", help="plot a sweep result CSV (Fig. 9 style)")
     p.add_argument("result")
     p.add_argument("--out", default=None, help="PNG path (default: beside the CSV)")

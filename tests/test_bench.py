@@ -1,0 +1,41 @@
+"""Benchmarks compute what they time (no timing is asserted: speed lives in results/bench/).
+
+The side-by-side EKF benchmark refuses to report a speed unless our EKF, the plain NumPy loop of
+the paper's equations and (when installed) dynamax's EKF give the same per-trace RMSE: 1e-6 mm
+in float64.  ``mocomp bench`` writes its table with the documented columns.
+"""
+from __future__ import annotations
+
+import importlib.util
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from experiments.bench_compare import compare
+from experiments.cli import main
+
+
+def test_ekf_three_ways_agree():
+    with jax.enable_x64(True):
+        table = compare(batch=4, numpy_traces=3, steps=420, dtype=jnp.float64, repeat=1)
+    names = list(table["implementation"])
+    assert names[0].startswith("mocomp") and names[-1].startswith("NumPy")
+    if importlib.util.find_spec("dynamax") is not None:
+        assert any(n.startswith("dynamax") for n in names)
+    assert (table["max_rmse_diff_vs_numpy_mm"] <= 1e-6).all()
+    assert np.all(np.isfinite(table["trace_steps_per_s"])) and (table["trace_steps_per_s"] > 0).all()
+    assert np.allclose(table["mean_rmse_mm"], table["mean_rmse_mm"].iloc[-1], atol=1e-6)
+
+
+def test_mocomp_bench_predictors_writes_table(tmp_path, capsys):
+    rc = main(["bench", "predictors", "--batch", "3", "--chunk", "2", "--steps", "420",
+               "--predictors", "ar", "ekf", "--repeat", "1", "--out", str(tmp_path)])
+    assert rc == 0
+    t = pd.read_csv(tmp_path / "predictors_cpu_float32.csv")
+    assert list(t["predictor"]) == ["ar", "ekf"]
+    assert (t["batch"] == 4).all() and (t["chunk"] == 2).all()  # 3 traces round up to 2 chunks of 2
+    assert (t["trace_steps_per_s"] > 0).all() and (t["steps_per_trace"] == 420).all()
+    assert {"compile_plus_first_s", "run_s", "xla_mem_mb", "device", "machine"} <= set(t.columns)
+    assert "trace_steps_per_s" in capsys.readouterr().out
