@@ -4,9 +4,8 @@
 
 Prints a table and writes ``<out>/predictors_<platform>_<dtype>.csv``.  One trace-step is one
 measurement absorbed by one trace's filter (plus its prediction and error).  Each predictor runs
-as a sweep runs it (``models.predictors.batch_rmse_checked``: on a GPU the EKF is the fused
-kernel; ``ekf_xla`` is the same EKF as a plain vmapped XLA scan, ``ekf_dense`` with the dense
-F P F^T).  Times are the best of ``--repeat`` runs after the compile (lowering + compile + first
+as a sweep runs it (``models.predictors.batch_rmse_checked``: a vmapped XLA scan; ``ekf_fused`` is
+the same EKF through the fused Pallas kernel on a GPU, ``ekf_dense`` with the dense F P F^T).  Times are the best of ``--repeat`` runs after the compile (lowering + compile + first
 call, reported apart); batches above ``--chunk`` run chunk by chunk (e.g. 10^6 as 10 x 10^5),
 timed over one pass.  Memory: ``xla_mem_mb`` is XLA's account of the executable (arguments +
 outputs + temporaries), ``device_peak_mb`` the GPU allocator's peak so far in the process.
@@ -26,6 +25,8 @@ from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+
+from experiments.xla_flags import configure_compile_cache  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from mocap.sensor import sample_times  # noqa: E402
@@ -34,8 +35,8 @@ from mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from models.predictors import PREDICTORS, batch_rmse_checked, make_predictor  # noqa: E402
 
 
-# extra rows: the EKF without the fused GPU kernel (plain XLA scan), and the dense F P F^T form
-VARIANTS = {"ekf_xla": ("ekf", {"fused": False}), "ekf_dense": ("ekf", {"structured": False, "fused": False})}
+# extra rows: the EKF through the fused GPU kernel (XLA scan off a GPU), and the dense F P F^T form
+VARIANTS = {"ekf_fused": ("ekf", {"fused": True}), "ekf_dense": ("ekf", {"structured": False})}
 
 
 def xla_memory_mb(compiled) -> float:
@@ -112,6 +113,7 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=100_000, help="largest batch run at once (default 1e5)")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
+    configure_compile_cache()
     ctx = jax.enable_x64(True) if args.dtype == "float64" else None
     if ctx:
         ctx.__enter__()

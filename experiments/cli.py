@@ -170,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     from .config import ConfigError
 
     args = build_parser().parse_args(argv)
+    from .xla_flags import configure_compile_cache
+
+    configure_compile_cache()
     try:
         return args.func(args)
     except (ConfigError, TraceFileError) as e:

@@ -26,3 +26,20 @@ def cpu_flags() -> str:
 def configure_cpu_flags() -> None:
     if "XLA_FLAGS" not in os.environ and cpu_flags():
         os.environ["XLA_FLAGS"] = cpu_flags()
+
+
+def configure_compile_cache(path: str | None = None) -> None:
+    """Keep compiled executables on disk (JAX's persistent compilation cache), so a second run of
+    a study skips long compiles (the fused EKF kernel's Triton compile takes ~2 min on an H100).
+    Default folder ``~/.cache/mocomp/jax``; ``JAX_COMPILATION_CACHE_DIR`` wins if set."""
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    folder = path or os.path.join(os.path.expanduser("~"), ".cache", "mocomp", "jax")
+    try:
+        os.makedirs(folder, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", folder)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+    except OSError:  # read-only home: run without the cache
+        pass

@@ -48,12 +48,13 @@ def test_fused_kernel_equals_xla_ekf(dtype, tol, horizon):
 
 
 def test_batch_rmse_checked_uses_xla_off_gpu():
-    """Off a GPU (and with fused=False) the batched call is the vmapped rmse_checked, exactly."""
-    ekf = make_predictor("ekf", RATE, harmonics=4, n_init=252)
-    params = ekf.default_params()
+    """Off a GPU (and with fused=False, the default) the batched call is the vmapped
+    rmse_checked, exactly."""
+    on = make_predictor("ekf", RATE, harmonics=4, n_init=252, fused=True)
+    params = on.default_params()
     y, z = _batch(jnp.float32, n=3)
-    assert ekf.rmse_checked_batch(params, z, y, 280, 1) is None or jax.default_backend() == "gpu"
-    off = make_predictor("ekf", RATE, harmonics=4, n_init=252, fused=False)
+    assert on.rmse_checked_batch(params, z, y, 280, 1) is None or jax.default_backend() == "gpu"
+    off = make_predictor("ekf", RATE, harmonics=4, n_init=252)
     assert off.rmse_checked_batch(params, z, y, 280, 1) is None
     a = batch_rmse_checked(off, params, z, y, 280, 1)
     b = jax.vmap(lambda zz, yy: rmse_checked(off, params, zz, yy, 280, 1))(z, y)

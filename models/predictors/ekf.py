@@ -58,7 +58,7 @@ class FourierEKF:
     rate_hz: float = 28.0
     nfft: int = 4096  # zero-padded FFT length of the rate search (0: bare N-point FFT)
     structured: bool = True  # O(n^2) predict exploiting F = I + dt e_theta e_omega^T (else dense)
-    fused: bool = True  # batched rollouts on a GPU run as one fused kernel (``ekf_kernel``)
+    fused: bool = False  # on a GPU, batched rollouts run as one fused kernel (``ekf_kernel``)
     name: str = "ekf"
 
     def default_params(self) -> EKFParams:

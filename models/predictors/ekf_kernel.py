@@ -13,6 +13,11 @@ omega unit vector), so F P F^T + Q is P plus terms only on the theta rows/column
 c and a 0 for omega; the update is the rank-one ``P- - u u^T / S``.  Covariance entries are kept
 for a <= b only, so P stays exactly symmetric.
 
+Measured on one H100 (``scratch``, 10^5 traces x 1120 steps, float32, m = 8): 5.05e9
+trace-steps/s against 3.1e8 for the XLA scan, same RMSEs to 6e-6 mm; but Triton takes ~120 s
+to compile the unrolled kernel, so it is opt-in (``fused = true`` in ``[predictors.ekf]``) and
+pays off from about 10^9 trace-steps per compile (the JAX compilation cache keeps it on disk).
+
 Layout: traces on the minor axis (``z``, ``y``: (T, B); state (n, B)), blocks of ``block``
 traces per program.  ``interpret=True`` runs the same kernel through JAX on any backend (how the
 tests check it on the CPU); compiled, it needs a CUDA GPU.
