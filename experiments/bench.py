@@ -12,20 +12,18 @@ outputs + temporaries), ``device_peak_mb`` the GPU allocator's peak so far in th
 """
 from __future__ import annotations
 
-import os
 
 from experiments.xla_flags import configure_cpu_flags  # noqa: E402
 
 configure_cpu_flags()
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from experiments.bench_io import report, xla_memory_mb  # noqa: E402
 from experiments.xla_flags import configure_compile_cache  # noqa: E402
 import pandas as pd  # noqa: E402
 
@@ -37,15 +35,6 @@ from models.predictors import PREDICTORS, batch_rmse_checked, make_predictor  # 
 
 # extra rows: the EKF through the fused GPU kernel (XLA scan off a GPU), and the dense F P F^T form
 VARIANTS = {"ekf_fused": ("ekf", {"fused": True}), "ekf_dense": ("ekf", {"structured": False})}
-
-
-def xla_memory_mb(compiled) -> float:
-    """XLA's own account of an executable: arguments + outputs + temporaries (MB), NaN if none."""
-    try:
-        ma = compiled.memory_analysis()
-        return (ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes) / 1e6
-    except Exception:  # backend without memory analysis
-        return float("nan")
 
 
 def device_peak_mb() -> float:
@@ -120,19 +109,7 @@ def main(argv=None) -> int:
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     rows = [bench_predictor(n, b, args.steps, dtype, args.repeat, args.chunk)
             for n in args.predictors for b in args.batch]
-    dev = jax.devices()[0]
-    device = f"{dev.platform}:{dev.device_kind}"
-    table = pd.DataFrame(rows)
-    table["device"] = device
-    table["machine"] = f"{platform.machine()} {os.cpu_count()} cores"
-    print(f"device {device}; {platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}")
-    print(table.drop(columns=["device", "machine"]).to_string(
-        index=False, float_format=lambda v: f"{v:.3g}"))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"predictors_{dev.platform}_{args.dtype}.csv"
-    table.to_csv(path, index=False, float_format="%.6g")
-    print(f"wrote {path}")
+    report(pd.DataFrame(rows), args.out, "predictors", args.dtype)
     return 0
 
 

@@ -23,8 +23,6 @@ configure_cpu_flags()
 
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
-import os  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -33,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from experiments.bench_io import report  # noqa: E402
 from mocap.sensor import sample_times  # noqa: E402
 from mocap.template import default_template  # noqa: E402
 from mocap.traces import cardiac_batch, make_condition  # noqa: E402
@@ -169,16 +168,7 @@ def main(argv=None) -> int:
     with jax.enable_x64(args.dtype == "float64"):
         dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
         table = compare(args.batch, args.numpy_traces, args.steps, dtype, args.repeat)
-    dev = jax.devices()[0]
-    table["device"] = f"{dev.platform}:{dev.device_kind}"
-    table["machine"] = f"{platform.machine()} {os.cpu_count()} cores"
-    print(f"device {table['device'][0]}; {table['machine'][0]}; jax {jax.__version__}")
-    print(table.drop(columns=["device", "machine"]).to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"ekf_compare_{dev.platform}_{args.dtype}.csv"
-    table.to_csv(path, index=False, float_format="%.6g")
-    print(f"wrote {path}")
+    report(table, args.out, "ekf_compare", args.dtype)
     return 0
 
 

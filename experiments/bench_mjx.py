@@ -30,7 +30,6 @@ Prints a table naming the device and machine, and writes ``<out>/mjx_<platform>_
 """
 from __future__ import annotations
 
-import os
 
 from experiments.xla_flags import configure_cpu_flags  # noqa: E402
 
@@ -40,7 +39,6 @@ import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import dataclasses  # noqa: E402
 import math  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -58,6 +56,7 @@ from models import arm, mci  # noqa: E402
 from models.predictors import PREDICTORS, make_predictor  # noqa: E402
 
 from . import servo as servo_study  # noqa: E402
+from .bench_io import device_name, header, machine_name, report, xla_memory_mb  # noqa: E402
 from .config import PredictorConfig  # noqa: E402
 
 SYSTEMS = ("mci", "servo", "arm")
@@ -256,26 +255,6 @@ CASES = {"mci": mci_case, "servo": servo_case, "arm": arm_case}
 
 # ---- timing --------------------------------------------------------------------------------------
 
-def device_name() -> str:
-    dev = jax.devices()[0]
-    return f"{dev.platform}:{dev.device_kind}"
-
-
-def machine_name() -> str:
-    return f"{platform.machine()} {os.cpu_count()} cores"
-
-
-def xla_mem_mb(compiled) -> float:
-    """Arguments + outputs + temporaries of a compiled executable (MB); NaN if unknown."""
-    try:
-        m = compiled.memory_analysis()
-        if m is None:
-            return float("nan")
-        return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 1e6
-    except Exception:  # noqa: BLE001  (some backends raise instead of returning None)
-        return float("nan")
-
-
 def time_fn(fn, args, repeat: int):
     """(compile + first call s, best run s, outputs, compiled): AOT-compile ``fn`` for ``args``,
     call once, then the best of ``repeat`` calls, each until the outputs are ready."""
@@ -296,7 +275,7 @@ def run_case(case: Case, repeat: int = 3) -> dict:
     first, best, out, compiled = time_fn(case.fn, case.args, repeat)
     row = {"system": case.system, "batch": case.batch, "sim_steps_per_trace": case.steps_per_trace,
            "dtype": jnp.dtype(case.dtype).name, "compile_plus_first_s": first, "run_s": best,
-           "steps_per_s": case.batch * case.steps_per_trace / best, "xla_mem_mb": xla_mem_mb(compiled),
+           "steps_per_s": case.batch * case.steps_per_trace / best, "xla_mem_mb": xla_memory_mb(compiled),
            "tracking_rmse_mm": case.error_mm(out), "predictor_s": float("nan"),
            "predictor_frac": float("nan"), "device": device_name(), "machine": machine_name()}
     if "predictor" in case.stages:
@@ -333,15 +312,6 @@ def bench_arm(batch: int, seconds: float = 2.0, dtype=jnp.float32, repeat: int =
 BENCHES = {"mci": bench_mci, "servo": bench_servo, "arm": bench_arm}
 
 
-def write_table(rows: list[dict], out: str | Path, dtype_name: str) -> Path:
-    table = pd.DataFrame(rows).reindex(columns=COLUMNS)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"mjx_{jax.devices()[0].platform}_{dtype_name}.csv"
-    table.to_csv(path, index=False, float_format="%.6g")
-    return path
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=SYSTEMS)
@@ -357,8 +327,7 @@ def main(argv=None) -> int:
     if any(b < 1 for b in args.batch) or args.seconds <= 0 or args.repeat < 1:
         ap.error("--batch, --seconds and --repeat must be positive")
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    print(f"device {device_name()}; {platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}",
-          flush=True)
+    print(header(), flush=True)
     rows = []
     for system in args.systems:
         kw = {"predictor": args.predictor} if system == "servo" else {}
@@ -367,10 +336,7 @@ def main(argv=None) -> int:
             r = rows[-1]
             print(f"  {system} batch {b}: {r['steps_per_s']:.3g} steps/s "
                   f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
-    table = pd.DataFrame(rows).reindex(columns=COLUMNS)
-    print(table.drop(columns=["device", "machine"]).to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-    path = write_table(rows, args.out, args.dtype)
-    print(f"wrote {path}")
+    report(pd.DataFrame(rows).reindex(columns=COLUMNS), args.out, "mjx", args.dtype)
     return 0
 
 
