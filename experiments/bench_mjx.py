@@ -49,7 +49,6 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from mocap.sensor import sample_times  # noqa: E402
 from mocap.template import default_template  # noqa: E402
 from mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from models import arm, mci  # noqa: E402
@@ -168,23 +167,10 @@ def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "
     _check_dtype(dtype)
     cfg = servo_config(batch, seconds, predictor, sigma_mm, config)
     pc, sigma = cfg.predictors[0], cfg.sensor.sigma_mm[0]
-    tm = servo_study._timing(cfg)
+    su = servo_study.servo_setup(cfg, dtype)
+    tm, tpl, servo, latency, t_sim, eval_mask = su.tm, su.tpl, su.servo, su.latency, su.t_sim, su.eval_mask
+    t_samp, keys, pot, duration, max_bpm, n_sim = su.t_samp, su.keys, su.pot, su.duration, su.max_bpm, su.t_sim.shape[0]
     fs = tm["fs"]
-    tpl = default_template(dtype)
-    servo, info = mci.make_servo(dtype, f3db_hz=cfg.instrument.f3db_hz,
-                                 stationary_mm=cfg.instrument.stationary_error_mm)
-    fh, wh = mci.motion_spectrum(tpl, cfg.motion.bpm)
-    latency = mci.fit_command_latency(info["mass_kg"], servo.gains, info["dt_s"],
-                                      cfg.instrument.effective_delay_ms * 1e-3, fh, wh)
-    dt = info["dt_s"]
-    n_sim = int(round((tm["t_end"] - tm["t_sim0"]) / dt))
-    t_sim = jnp.asarray(tm["t_sim0"] + dt * np.arange(n_sim), dtype)
-    eval_mask = np.asarray(t_sim) >= tm["t_eval0"]
-    t_samp = sample_times(tm["t_end"] + 1.0, fs, dtype)
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.eval.trials)
-    k_pot = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1)
-    pot = servo.phys.pot_noise * jax.random.normal(k_pot, (cfg.eval.trials, n_sim), jnp.float32).astype(dtype)
-    duration, max_bpm = float(t_samp.shape[0]) / fs, servo_study._max_bpm(cfg)
     rp, shr = cfg.motion.random_phase, cfg.motion.sigma_hr_bpm[0]
     y_sim = cardiac_batch(keys, t_sim, tpl, make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=0.0,
                                                            dtype=dtype), duration, max_bpm, rp)[0]

@@ -62,7 +62,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
+from typing import Any, NamedTuple  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -368,13 +368,28 @@ def run_servo(config_path: str | Path, out_dir: str | Path = "results",
     return run_servo_config(load_servo_config(config_path), out_dir, log, resume)
 
 
-def run_servo_config(cfg: ServoConfig, out_dir: str | Path = "results", log=None,
-                     resume: bool = False) -> pd.DataFrame:
-    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    t_start = time.perf_counter()
+class ServoSetup(NamedTuple):
+    """Everything one servo study shares across its conditions (``servo_setup``)."""
+    tm: dict            # timing (``_timing``)
+    tpl: object         # mitral template
+    servo: mci.Servo    # MJX instrument + fitted PID
+    info: dict          # mass, dt, fit of the PID
+    latency: int        # command latency (1 kHz samples) fitted to the effective delay
+    contact: object     # pad contact law, or None
+    t_sim: jax.Array    # 1 kHz simulation instants
+    eval_mask: np.ndarray  # which of them are evaluated
+    t_samp: jax.Array   # 28 Hz measurement instants
+    keys: jax.Array     # trial keys
+    pot: jax.Array      # potentiometer noise (trials, n_sim)
+    duration: float
+    max_bpm: float
+    dtype: object
+
+
+def servo_setup(cfg: ServoConfig, dtype=jnp.float32) -> ServoSetup:
+    """Instrument, fitted latency, time grids, keys and potentiometer noise of ``cfg`` (used by
+    ``run_servo_config`` and by the throughput benchmark ``experiments.bench_mjx``)."""
     tm = _timing(cfg)
-    fs, d_img, lag = tm["fs"], tm["d_img"], tm["lag"]
-    dtype = jnp.float32
     tpl = default_template(dtype)
     servo, info = mci.make_servo(dtype, f3db_hz=cfg.instrument.f3db_hz,
                                  stationary_mm=cfg.instrument.stationary_error_mm)
@@ -388,11 +403,25 @@ def run_servo_config(cfg: ServoConfig, out_dir: str | Path = "results", log=None
     n_sim = int(round((tm["t_end"] - tm["t_sim0"]) / dt))
     t_sim = jnp.asarray(tm["t_sim0"] + dt * np.arange(n_sim), dtype)
     eval_mask = np.asarray(t_sim) >= tm["t_eval0"]
-    t_samp = sample_times(tm["t_end"] + 1.0, fs, dtype)
+    t_samp = sample_times(tm["t_end"] + 1.0, tm["fs"], dtype)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.eval.trials)
     k_pot = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1)
     pot = servo.phys.pot_noise * jax.random.normal(k_pot, (cfg.eval.trials, n_sim), jnp.float32).astype(dtype)
-    duration, max_bpm = float(t_samp.shape[0]) / fs, _max_bpm(cfg)
+    duration = float(t_samp.shape[0]) / tm["fs"]
+    return ServoSetup(tm, tpl, servo, info, latency, contact, t_sim, eval_mask, t_samp, keys, pot,
+                      duration, _max_bpm(cfg), dtype)
+
+
+def run_servo_config(cfg: ServoConfig, out_dir: str | Path = "results", log=None,
+                     resume: bool = False) -> pd.DataFrame:
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    t_start = time.perf_counter()
+    su = servo_setup(cfg)
+    tm, tpl, servo, info, latency, contact = su.tm, su.tpl, su.servo, su.info, su.latency, su.contact
+    t_sim, eval_mask, t_samp, keys, pot = su.t_sim, su.eval_mask, su.t_samp, su.keys, su.pot
+    duration, max_bpm, dtype = su.duration, su.max_bpm, su.dtype
+    fs, d_img, lag, dt = tm["fs"], tm["d_img"], tm["lag"], info["dt_s"]
+    cc = cfg.contact
     rp = cfg.motion.random_phase
     free = jax.jit(lambda s, r, n, q0, y: mci.batch_rollout(s, r, n, q0, latency, y))
     pressed = jax.jit(lambda s, c, r, n, q0, y: mci.batch_rollout(s, r, n, q0, latency, y, contact=c))
