@@ -5,6 +5,18 @@ rollouts on the CPU by one to two orders of magnitude with jaxlib 0.10 (a 6-DOF 
 2.9e5 steps/s at batch 256, compile 98 s -> 5 s).  jaxlib 0.11 no longer knows the flag and
 aborts at start-up if it is given, so it is only set for jaxlib <= 0.10, and never over a value
 the user set.
+
+XLA's CPU thread pool gets at least ``MIN_CPU_THREADS`` threads (``PJRT_NPROC``; never over a value
+the user set, ``PJRT_NPROC`` or ``NPROC``).  jaxlib 0.10's CPU LAPACK kernels (the batched
+``solve`` / ``inv`` / ``cholesky`` of a vmapped AR predictor, for one) split their batch over that
+pool and block a pool thread until the parts are done; when as many of them run at once as the
+pool has threads -- two on a 2-core machine -- every thread waits for work no thread is left to
+run, and the process stalls for good with all threads idle (gdb: both ``tf_XLAEigen`` threads in
+``jax::ParallelBatchMap`` -> ``BlockingCounter::Wait``).  Measured on the 2-core machine, the
+sweep's checked RMSE of the fading AR (300 traces in chunks of 100, a second JAX job beside it)
+stalled in 5 of 6 45-s runs with the default pool and in none of 10 with 8 threads, at the same
+speed; the results do not depend on the pool size.  ``--xla_cpu_multi_thread_eigen=false`` does
+not help (4 of 4 stalled).
 """
 from __future__ import annotations
 
@@ -12,6 +24,7 @@ import os
 from importlib.metadata import PackageNotFoundError, version
 
 CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
+MIN_CPU_THREADS = 8
 
 
 def cpu_flags() -> str:
@@ -23,9 +36,18 @@ def cpu_flags() -> str:
     return CPU_FLAG if (major, minor) <= (0, 10) else ""
 
 
+def _cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def configure_cpu_flags() -> None:
     if "XLA_FLAGS" not in os.environ and cpu_flags():
         os.environ["XLA_FLAGS"] = cpu_flags()
+    if not ({"PJRT_NPROC", "NPROC"} & set(os.environ)) and _cpus() < MIN_CPU_THREADS:
+        os.environ["PJRT_NPROC"] = str(MIN_CPU_THREADS)
 
 
 def configure_compile_cache(path: str | None = None) -> None:

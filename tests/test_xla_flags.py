@@ -1,0 +1,35 @@
+"""experiments.xla_flags: XLA's CPU pool gets enough threads that jaxlib's batched LAPACK kernels
+cannot wedge it (see the module docstring), and a user's own setting always wins."""
+import os
+
+from experiments import xla_flags
+
+
+def test_small_machines_get_an_eight_thread_pool_unless_the_user_set_one(monkeypatch):
+    for var in ("PJRT_NPROC", "NPROC", "XLA_FLAGS"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setattr(xla_flags, "_cpus", lambda: 2)
+    xla_flags.configure_cpu_flags()
+    assert os.environ["PJRT_NPROC"] == str(xla_flags.MIN_CPU_THREADS)
+    monkeypatch.setenv("PJRT_NPROC", "3")
+    xla_flags.configure_cpu_flags()
+    assert os.environ["PJRT_NPROC"] == "3"
+    monkeypatch.delenv("PJRT_NPROC")
+    monkeypatch.setenv("NPROC", "2")
+    xla_flags.configure_cpu_flags()
+    assert "PJRT_NPROC" not in os.environ
+    monkeypatch.delenv("NPROC")
+    monkeypatch.setattr(xla_flags, "_cpus", lambda: 64)
+    xla_flags.configure_cpu_flags()
+    assert "PJRT_NPROC" not in os.environ
+
+
+def test_the_running_test_process_has_the_pool():
+    """conftest configured this process before JAX started: XLA's pool has the threads."""
+    import jax.numpy as jnp
+
+    jnp.ones(2).block_until_ready()
+    names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
+    want = int(os.environ.get("PJRT_NPROC") or os.environ.get("NPROC") or 0)
+    if want and "tf_XLAEigen" in names:  # the pool's thread name in jaxlib 0.10
+        assert names.count("tf_XLAEigen") == want
