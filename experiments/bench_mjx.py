@@ -60,7 +60,7 @@ from .config import PredictorConfig  # noqa: E402
 
 SYSTEMS = ("mci", "servo", "arm")
 SERVO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "servo_3dus.toml"
-COLUMNS = ["system", "batch", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
+COLUMNS = ["system", "batch", "unroll", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
            "steps_per_s", "xla_mem_mb", "tracking_rmse_mm", "predictor_s", "predictor_frac",
            "device", "machine"]
 
@@ -100,7 +100,8 @@ def _rms(x) -> float:
 
 # ---- the three systems ---------------------------------------------------------------------------
 
-def mci_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, bpm: float = 60.0) -> Case:
+def mci_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, bpm: float = 60.0,
+             unroll: int = 1) -> Case:
     """The calibrated MCI (servo.py's calibration: fitted gains, command latency, pot noise)
     following the noiseless mitral target at ``bpm`` (random phase per trace) for ``seconds``."""
     _check_dtype(dtype)
@@ -119,7 +120,7 @@ def mci_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, bpm: 
     pot = servo.phys.pot_noise * jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(seed), 1),
                                                    (batch, n), jnp.float32).astype(dtype)
     # exactly servo.py's free-space rollout: jit(batch_rollout(servo, r, noise, q0, latency, target))
-    fn = jax.jit(lambda s, r, nn, q0, yy: mci.batch_rollout(s, r, nn, q0, latency, yy))
+    fn = jax.jit(lambda s, r, nn, q0, yy: mci.batch_rollout(s, r, nn, q0, latency, yy, unroll=unroll))
     args = (servo, y, pot, y[:, 0], y)
     return Case("mci", fn, args, batch, n, dtype,
                 error_mm=lambda out: _rms((out[0] - y) / mci.MM),
@@ -161,7 +162,8 @@ def servo_config(batch: int, seconds: float, predictor: str = "ekf", sigma_mm: f
 
 
 def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "ekf",
-               sigma_mm: float | None = None, config: servo_study.ServoConfig | None = None) -> Case:
+               sigma_mm: float | None = None, config: servo_study.ServoConfig | None = None,
+               unroll: int = 1) -> Case:
     """The closed loop of ``experiments/servo.py`` (``run_servo_config``, compensated free-space
     row) for one condition (``servo_config``), set up as that function does."""
     _check_dtype(dtype)
@@ -189,7 +191,8 @@ def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "
     # ... and the whole loop in one program: that stage, then servo.py's `free` rollout on it
     def loop(s, p, z, noise, y):
         cmd = jax.vmap(one_cmd, in_axes=(None, 0))(p, z)
-        q, _ = mci.batch_rollout(s, cmd * mci.MM, noise, cmd[:, 0] * mci.MM, latency, y * mci.MM)
+        q, _ = mci.batch_rollout(s, cmd * mci.MM, noise, cmd[:, 0] * mci.MM, latency, y * mci.MM,
+                                 unroll=unroll)
         return cmd, q / mci.MM
 
     fn = jax.jit(loop)
@@ -308,20 +311,25 @@ def main(argv=None) -> int:
     ap.add_argument("--predictor", default="ekf", choices=sorted(PREDICTORS), help="servo's predictor")
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--unroll", type=int, nargs="+", default=[1],
+                    help="MJX steps per scan iteration of the MCI rollout (mci, servo), e.g. 1 4 10")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
-    if any(b < 1 for b in args.batch) or args.seconds <= 0 or args.repeat < 1:
-        ap.error("--batch, --seconds and --repeat must be positive")
+    if any(b < 1 for b in args.batch + args.unroll) or args.seconds <= 0 or args.repeat < 1:
+        ap.error("--batch, --unroll, --seconds and --repeat must be positive")
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     print(header(), flush=True)
     rows = []
     for system in args.systems:
-        kw = {"predictor": args.predictor} if system == "servo" else {}
-        for b in args.batch:
-            rows.append(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw))
-            r = rows[-1]
-            print(f"  {system} batch {b}: {r['steps_per_s']:.3g} steps/s "
-                  f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
+        for unroll in (args.unroll if system in ("mci", "servo") else [1]):
+            kw = {"predictor": args.predictor} if system == "servo" else {}
+            if system != "arm":
+                kw["unroll"] = unroll
+            for b in args.batch:
+                rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll))
+                r = rows[-1]
+                print(f"  {system} batch {b} unroll {unroll}: {r['steps_per_s']:.3g} steps/s "
+                      f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
     report(pd.DataFrame(rows).reindex(columns=COLUMNS), args.out, "mjx", args.dtype)
     return 0
 

@@ -447,7 +447,8 @@ def delay_command(r: jax.Array, latency: int) -> jax.Array:
 
 
 def rollout(servo: Servo, r: jax.Array, noise: jax.Array, q0: jax.Array,
-            target: jax.Array | None = None, latency: int = 0, contact: Contact | None = None):
+            target: jax.Array | None = None, latency: int = 0, contact: Contact | None = None,
+            unroll: int = 1):
     """Closed-loop MCI over the reference ``r`` (m, one value per 1 kHz step): ``lax.scan`` of
     ``mjx.step``.  ``noise`` (m, same length) is the potentiometer noise; ``target`` (m, optional,
     default the reference) drives the mocap platform.  Starts at rest at ``q0``.
@@ -459,7 +460,8 @@ def rollout(servo: Servo, r: jax.Array, noise: jax.Array, q0: jax.Array,
     (an extra ``qfrc_applied``, unknown to the PID: a disturbance it rejects through its
     integral), and the result is (q_k, force_k, F_k).  The rollout should then start where the pad
     is in equilibrium with the preload (``q0`` = target, the integral already holding F0).
-    vmap over trials; differentiable w.r.t. gains, physics and contact parameters.
+    vmap over trials; differentiable w.r.t. gains, physics and contact parameters.  ``unroll``
+    steps per scan iteration (``lax.scan(unroll=...)``) change the schedule, not the result.
     """
     model, gains, phys = servo
     dt = model.opt.timestep  # traced when the model is a jit argument
@@ -492,19 +494,20 @@ def rollout(servo: Servo, r: jax.Array, noise: jax.Array, q0: jax.Array,
         d = mjx.step(model, d)
         return (d, c), (q, f, fc)
 
-    _, (q, f, fc) = jax.lax.scan(body, (data, ctl), (r, noise, target))
+    _, (q, f, fc) = jax.lax.scan(body, (data, ctl), (r, noise, target), unroll=unroll)
     return (q, f) if contact is None else (q, f, fc)
 
 
 def batch_rollout(servo: Servo, r: jax.Array, noise: jax.Array, q0: jax.Array, latency: int = 0,
-                  target: jax.Array | None = None, contact: Contact | None = None):
+                  target: jax.Array | None = None, contact: Contact | None = None, unroll: int = 1):
     """``rollout`` vmapped over a leading trial axis of ``r``, ``noise``, ``q0`` (and ``target``;
     required with ``contact``, which is shared by all trials)."""
     if target is None:
         if contact is not None:
             raise ValueError("contact needs the target trajectory")
-        return jax.vmap(lambda rr, nn, qq: rollout(servo, rr, nn, qq, latency=latency))(r, noise, q0)
-    return jax.vmap(lambda rr, nn, qq, tt: rollout(servo, rr, nn, qq, tt, latency, contact))(
+        return jax.vmap(lambda rr, nn, qq: rollout(servo, rr, nn, qq, latency=latency, unroll=unroll))(
+            r, noise, q0)
+    return jax.vmap(lambda rr, nn, qq, tt: rollout(servo, rr, nn, qq, tt, latency, contact, unroll))(
         r, noise, q0, target)
 
 
