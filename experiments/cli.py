@@ -15,10 +15,10 @@ import sys  # noqa: E402
 
 
 def _cmd_run(args) -> int:
-    if args.distributed:
-        import jax
+    if args.distributed:  # one process per machine; see experiments/sharding.py
+        from .sharding import initialize_distributed
 
-        jax.distributed.initialize()  # one process per machine; see experiments/sharding.py
+        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     from .studies import run_config
 
     kind, table = run_config(args.config, args.out, resume=args.resume, overrides=args.set,
@@ -111,6 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--distributed", action="store_true",
                    help="jax.distributed.initialize() first: one process per machine, trials sharded "
                         "over all of them, files written by process 0")
+    r.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="with --distributed: process 0's address (default: from the cluster environment)")
+    r.add_argument("--num-processes", type=int, default=None, help="with --distributed")
+    r.add_argument("--process-id", type=int, default=None, help="with --distributed")
     r.set_defaults(func=_cmd_run)
     v = sub.add_parser("validate-rr", help="HRV statistics of RR records beside the synthetic generator")
     v.add_argument("folder", help="folder (or file) of RR/NN interval records")

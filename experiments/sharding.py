@@ -8,11 +8,12 @@ with copies of its last key and the padding is cut off the results, so results d
 the number of devices (tested with forced host devices: ``tests/test_sharding.py``).
 
 Several machines: start one process per machine with the same config and call
-``jax.distributed.initialize()`` first (``mocomp run --distributed``; on SLURM or Cloud TPU the
-coordinator is found from the environment, else set ``JAX_COORDINATOR_ADDRESS``,
-``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``).  The mesh then spans every process's devices,
-every process derives the same keys from the config, results are gathered with
-``multihost_utils.process_allgather``, and only process 0 writes files.
+``initialize_distributed`` first (``mocomp run --distributed [--coordinator HOST:PORT
+--num-processes N --process-id I]``; on SLURM and other detected clusters the three may be left
+out).  The mesh then spans every process's devices, every process derives the same keys from the
+config, results are gathered with ``multihost_utils.process_allgather``, and only process 0
+writes files.  On CPUs the processes exchange through gloo.  Tested with two CPU processes on one
+machine (``tests/test_distributed.py``); not yet on several machines.
 """
 from __future__ import annotations
 
@@ -72,6 +73,16 @@ def gather_trials(x, n: int) -> np.ndarray:
 
         x = multihost_utils.process_allgather(x, tiled=True)
     return np.asarray(x)[:n]
+
+
+def initialize_distributed(coordinator: str | None = None, num_processes: int | None = None,
+                           process_id: int | None = None) -> None:
+    """``jax.distributed.initialize`` with CPU collectives through gloo (GPUs use NCCL); call it
+    before anything touches a device.  Arguments left None are detected from the cluster
+    environment (SLURM, ...) or ``JAX_COORDINATOR_ADDRESS``."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                               process_id=process_id)
 
 
 def is_writer() -> bool:
