@@ -13,8 +13,9 @@ omega unit vector), so F P F^T + Q is P plus terms only on the theta rows/column
 c and a 0 for omega; the update is the rank-one ``P- - u u^T / S``.  Covariance entries are kept
 for a <= b only, so P stays exactly symmetric.
 
-Measured on one H100 (``scratch``, 10^5 traces x 1120 steps, float32, m = 8): 5.05e9
-trace-steps/s against 3.1e8 for the XLA scan, same RMSEs to 6e-6 mm; but Triton takes ~120 s
+Measured on one H100 (``mocomp bench predictors --predictors ekf ekf_fused --batch 100000``,
+10^5 traces x 1120 steps, float32, m = 8; BENCHMARKS.md): 5.0e9 trace-steps/s against 3.1e8 for
+the XLA scan, per-trace RMSEs equal to 6.3e-6 mm; but Triton takes ~120 s
 to compile the unrolled kernel, so it is opt-in (``fused = true`` in ``[predictors.ekf]``) and
 pays off from about 10^9 trace-steps per compile (the JAX compilation cache keeps it on disk).
 
