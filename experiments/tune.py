@@ -371,12 +371,17 @@ def run_predictor_tune(cfg: PredictorTuneConfig, out_dir: str | Path = "results"
     """Pieces (``experiments.checkpoint``, under ``<out_dir>/_work/<name>/``; ``resume=True``
     reuses them): each predictor's optimisation per training set, and each held-out evaluation
     (predictor x condition x setting)."""
+    return _in_store(cfg, out_dir, log, resume, _predictor_tune, (
+        "stream_keys(seed, stream, condition index, n): stream 0 training, 1 held-out, 2 mixed set"))
+
+
+def _in_store(cfg, out_dir, log, resume: bool, study, derivation: str) -> pd.DataFrame:
+    """Run ``study(cfg, out_dir, log, store)`` inside the study's piece store, then drop it."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    manifest = {"keys": {"seed": cfg.seed, "derivation": (
-        "stream_keys(seed, stream, condition index, n): stream 0 training, 1 held-out, 2 mixed set")},
-                "config": cfg.to_dict(), "environment": environment()}
+    manifest = {"keys": {"seed": cfg.seed, "derivation": derivation}, "config": cfg.to_dict(),
+                "environment": environment()}
     with chunk_store(out_dir, cfg.name, cfg.digest(), manifest, resume) as store:
-        table = _predictor_tune(cfg, out_dir, log, store)
+        table = study(cfg, out_dir, log, store)
         store.finish()
     return table
 
@@ -589,15 +594,9 @@ def run_servo_tune(cfg: ServoTuneConfig, out_dir: str | Path = "results", log=No
     """Pieces (``experiments.checkpoint``, under ``<out_dir>/_work/<name>/``; ``resume=True``
     reuses them): the three optimisations (predictor, PID, end to end) and the held-out
     evaluation of each setting."""
-    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    manifest = {"keys": {"seed": cfg.seed, "derivation": (
+    return _in_store(cfg, out_dir, log, resume, _servo_tune, (
         "stream_keys(seed, stream, 0, n): stream 0 training, 1 held-out; potentiometer noise "
-        "jax.random.fold_in(jax.random.PRNGKey(seed), 100 + stream)")},
-                "config": cfg.to_dict(), "environment": environment()}
-    with chunk_store(out_dir, cfg.name, cfg.digest(), manifest, resume) as store:
-        table = _servo_tune(cfg, out_dir, log, store)
-        store.finish()
-    return table
+        "jax.random.fold_in(jax.random.PRNGKey(seed), 100 + stream)"))
 
 
 def _servo_tune(cfg: ServoTuneConfig, out_dir, log, store: ChunkStore) -> pd.DataFrame:
