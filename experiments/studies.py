@@ -39,6 +39,13 @@ def run_config(path: str | Path, out_dir: str | Path = "results", resume: bool =
     limits the devices a sweep's trials are sharded over (default: all)."""
     overrides = overrides or []
     kind = config_kind(read_toml(path))
+    if kind != "sweep":
+        import jax
+
+        if n_devices is not None:
+            raise ConfigError(f"--devices applies to predictor sweeps only; {path} is a {kind} study")
+        if jax.process_count() > 1:
+            raise ConfigError(f"--distributed applies to predictor sweeps only; {path} is a {kind} study")
     if kind == "sweep":
         from .config import apply_overrides, load_config
         from .plots import plot_sweep

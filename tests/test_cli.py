@@ -134,3 +134,16 @@ def test_predict_init_too_short_exits_2(tmp_path, capsys):
                  "--out", str(out)]) == 2
     assert "--init-s = 5.0" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_devices_out_of_range_or_on_a_non_sweep_study_is_refused(tmp_path, capsys):
+    """--devices is checked against the devices JAX sees, and only sweeps take it (exit 2,
+    nothing written)."""
+    import jax
+
+    n = jax.device_count()
+    assert main(["run", "configs/fig9a_noise.toml", "--devices", str(n + 1), "--out", str(tmp_path)]) == 2
+    assert f"outside [1, {n}]" in capsys.readouterr().err
+    assert main(["run", "configs/table1_robot_lag.toml", "--devices", "1", "--out", str(tmp_path)]) == 2
+    assert "sweeps only" in capsys.readouterr().err
+    assert not any(p.is_file() for p in tmp_path.rglob("*"))
