@@ -24,11 +24,13 @@ class ConfigError(ValueError):
     """A configuration value that cannot be accepted; the message names key, value and range."""
 
 
-def _rng(lo, hi, lo_incl=True, hi_incl=True, doc=""):
+def field_range(lo, hi, lo_incl=True, hi_incl=True, doc=""):
+    """Field metadata: allowed range [lo, hi] (bounds open or closed) and a description."""
     return {"range": (lo, hi, lo_incl, hi_incl), "doc": doc}
 
 
-def _choices(*options, doc=""):
+def field_choices(*options, doc=""):
+    """Field metadata: the allowed values and a description."""
     return {"choices": options, "doc": doc}
 
 
@@ -99,32 +101,32 @@ def parse_section(cls, data: Any, path: str):
 class MotionConfig:
     """Target motion: the cycle template warped by heart rate (Yuen et al. Sections 2, 4.2, 5.4)."""
 
-    source: str = field(default="template", metadata=_choices(
+    source: str = field(default="template", metadata=field_choices(
         "template", "cycle_csv", "trace_csv",
         doc="template: built-in; cycle_csv: one recorded cycle (t, position); trace_csv: a whole trace"))
     csv: str = field(default="", metadata={"doc": "path of the CSV for cycle_csv / trace_csv"})
-    bpm: float = field(default=60.0, metadata=_rng(20.0, 240.0, doc="heart rate (bpm)"))
-    delta_bpm: float = field(default=0.0, metadata=_rng(-60.0, 60.0, doc="step change of rate (bpm)"))
-    step_time_s: float = field(default=30.0, metadata=_rng(0.0, 1e5, doc="time of the step (s)"))
-    sigma_hr_bpm: float = field(default=0.0, metadata=_rng(0.0, 30.0, doc="beat-to-beat rate std (bpm)"))
-    amplitude_scale: float = field(default=1.0, metadata=_rng(0.0, 10.0, False, True))
+    bpm: float = field(default=60.0, metadata=field_range(20.0, 240.0, doc="heart rate (bpm)"))
+    delta_bpm: float = field(default=0.0, metadata=field_range(-60.0, 60.0, doc="step change of rate (bpm)"))
+    step_time_s: float = field(default=30.0, metadata=field_range(0.0, 1e5, doc="time of the step (s)"))
+    sigma_hr_bpm: float = field(default=0.0, metadata=field_range(0.0, 30.0, doc="beat-to-beat rate std (bpm)"))
+    amplitude_scale: float = field(default=1.0, metadata=field_range(0.0, 10.0, False, True))
     random_phase: bool = field(default=True, metadata={"doc": "random cardiac phase at t = 0"})
 
 
 @dataclass(frozen=True)
 class SensorConfig:
-    rate_hz: float = field(default=28.0, metadata=_rng(1.0, 10000.0, doc="frame rate (Hz)"))
-    sigma_mm: float = field(default=1.3, metadata=_rng(0.0, 50.0, doc="noise std sigma_R (mm)"))
-    delay_ms: float = field(default=0.0, metadata=_rng(0.0, 5000.0, doc="measurement latency (ms)"))
+    rate_hz: float = field(default=28.0, metadata=field_range(1.0, 10000.0, doc="frame rate (Hz)"))
+    sigma_mm: float = field(default=1.3, metadata=field_range(0.0, 50.0, doc="noise std sigma_R (mm)"))
+    delay_ms: float = field(default=0.0, metadata=field_range(0.0, 5000.0, doc="measurement latency (ms)"))
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    init_s: float = field(default=30.0, metadata=_rng(0.0, 1e5, False, True, doc="data to initialise (s)"))
-    eval_s: float = field(default=10.0, metadata=_rng(0.0, 1e5, False, True, doc="evaluated span (s)"))
-    horizon: int = field(default=1, metadata=_rng(1, 10000, doc="prediction horizon beyond the delay (samples)"))
-    trials: int = field(default=100, metadata=_rng(1, 10_000_000, doc="Monte Carlo trials per point"))
-    chunk: int = field(default=1000, metadata=_rng(1, 10_000_000, doc="trials computed at once"))
+    init_s: float = field(default=30.0, metadata=field_range(0.0, 1e5, False, True, doc="data to initialise (s)"))
+    eval_s: float = field(default=10.0, metadata=field_range(0.0, 1e5, False, True, doc="evaluated span (s)"))
+    horizon: int = field(default=1, metadata=field_range(1, 10000, doc="prediction horizon beyond the delay (samples)"))
+    trials: int = field(default=100, metadata=field_range(1, 10_000_000, doc="Monte Carlo trials per point"))
+    chunk: int = field(default=1000, metadata=field_range(1, 10_000_000, doc="trials computed at once"))
 
 
 @dataclass(frozen=True)

@@ -53,12 +53,8 @@ from models.correlation import External, Snapshot, beam_on_rmse, calibrate_delta
 from models.resp_comparators import METHODS, make_estimator
 
 from .checkpoint import ChunkStore, chunk_store, digest, file_digests, pack_rows, unpack_rows
-from .config import ConfigError, check_value, parse_section, read_toml
+from .config import ConfigError, field_range, check_value, parse_section, read_toml
 from .sweep import atomic_write, environment, precision
-
-
-def _rng(lo, hi, lo_incl=True, hi_incl=True, doc=""):
-    return {"range": (lo, hi, lo_incl, hi_incl), "doc": doc}
 
 
 # ---- configuration ----------------------------------------------------------------------------
@@ -78,7 +74,7 @@ _SPEC_RANGES = {
 
 PatientsConfig = dataclasses.make_dataclass(
     "PatientsConfig",
-    [(k, float, field(default=float(DEFAULT_SPEC[k]), metadata=_rng(*_SPEC_RANGES[k])))
+    [(k, float, field(default=float(DEFAULT_SPEC[k]), metadata=field_range(*_SPEC_RANGES[k])))
      for k in DEFAULT_SPEC],
     frozen=True)
 PatientsConfig.__doc__ = "Synthetic patient distribution (mocap.breathing.BreathingSpec)."
@@ -88,43 +84,43 @@ PatientsConfig.__module__ = __name__
 @dataclass(frozen=True)
 class RespSensorConfig:
     ir_rate_hz: float = field(
-        default=60.0, metadata=_rng(1.0, 1000.0, doc="IR tracking rate (Hz); >= 60 in the paper"))
-    ir_sigma_mm: float = field(default=0.01, metadata=_rng(0.0, 10.0, doc="IR noise per marker axis (mm)"))
+        default=60.0, metadata=field_range(1.0, 1000.0, doc="IR tracking rate (Hz); >= 60 in the paper"))
+    ir_sigma_mm: float = field(default=0.01, metadata=field_range(0.0, 10.0, doc="IR noise per marker axis (mm)"))
     xray_sigma_mm: float = field(
-        default=0.3, metadata=_rng(0.0, 20.0, doc="X-ray localisation noise per axis (mm)"))
+        default=0.3, metadata=field_range(0.0, 20.0, doc="X-ray localisation noise per axis (mm)"))
     xray_interval_s: float = field(
-        default=10.0, metadata=_rng(0.1, 600.0, doc="X-ray pair every ... during treatment (s)"))
+        default=10.0, metadata=field_range(0.1, 600.0, doc="X-ray pair every ... during treatment (s)"))
     vel_window_s: float = field(
-        default=0.2, metadata=_rng(0.0, 5.0, False, True, doc="backward difference for the external velocity (s)"))
+        default=0.2, metadata=field_range(0.0, 5.0, False, True, doc="backward difference for the external velocity (s)"))
 
 
 @dataclass(frozen=True)
 class TreatmentConfig:
     init_xrays: int = field(
-        default=10, metadata=_rng(3, 1000, doc="X-ray pairs of the initialisation interval (> table_size: the later ones set delta)"))
-    init_interval_s: float = field(default=2.0, metadata=_rng(0.1, 600.0, doc="their spacing (s)"))
-    treat_s: float = field(default=120.0, metadata=_rng(1.0, 1e5, doc="treatment duration (s)"))
-    table_size: int = field(default=5, metadata=_rng(2, 100, doc="FIFO snapshots (5 in the paper)"))
+        default=10, metadata=field_range(3, 1000, doc="X-ray pairs of the initialisation interval (> table_size: the later ones set delta)"))
+    init_interval_s: float = field(default=2.0, metadata=field_range(0.1, 600.0, doc="their spacing (s)"))
+    treat_s: float = field(default=120.0, metadata=field_range(1.0, 1e5, doc="treatment duration (s)"))
+    table_size: int = field(default=5, metadata=field_range(2, 100, doc="FIFO snapshots (5 in the paper)"))
     min_snapshots: int = field(
-        default=5, metadata=_rng(2, 100, doc="fresh snapshots before the beam resumes after a detection"))
+        default=5, metadata=field_range(2, 100, doc="fresh snapshots before the beam resumes after a detection"))
     detect: bool = field(default=True, metadata={"doc": "patient-motion detection on"})
     delta_scale: float = field(
-        default=1.5, metadata=_rng(0.0, 100.0, False, True, doc="delta = scale x max init deviation"))
-    delta_floor_mm: float = field(default=1.0, metadata=_rng(0.0, 100.0, doc="lower bound of delta (mm)"))
+        default=1.5, metadata=field_range(0.0, 100.0, False, True, doc="delta = scale x max init deviation"))
+    delta_floor_mm: float = field(default=1.0, metadata=field_range(0.0, 100.0, doc="lower bound of delta (mm)"))
     gate_window: float = field(
-        default=0.3, metadata=_rng(0.0, 1.0, False, True, doc="gating window, fraction of range"))
+        default=0.3, metadata=field_range(0.0, 1.0, False, True, doc="gating window, fraction of range"))
     poly_extrapolate: bool = field(
         default=True, metadata={"doc": "polynomial models extrapolate freely (false: clip, see poly_clip_margin)"})
     poly_clip_margin: float = field(
-        default=0.25, metadata=_rng(0.0, 100.0, doc="polynomial models: clip the signal to the table range +- this fraction"))
+        default=0.25, metadata=field_range(0.0, 100.0, doc="polynomial models: clip the signal to the table range +- this fraction"))
 
 
 @dataclass(frozen=True)
 class RespEvalConfig:
-    patients: int = field(default=200, metadata=_rng(1, 10_000_000, doc="synthetic patients"))
-    chunk: int = field(default=100, metadata=_rng(1, 10_000_000, doc="patients computed at once"))
+    patients: int = field(default=200, metadata=field_range(1, 10_000_000, doc="synthetic patients"))
+    chunk: int = field(default=100, metadata=field_range(1, 10_000_000, doc="patients computed at once"))
     detect_window_s: float = field(
-        default=30.0, metadata=_rng(0.0, 1e5, False, True, doc="a detection within this time after an event counts"))
+        default=30.0, metadata=field_range(0.0, 1e5, False, True, doc="a detection within this time after an event counts"))
 
 
 @dataclass(frozen=True)
@@ -140,21 +136,21 @@ class RealConfig:
         default="", metadata={"doc": "'' = the extmarker folder beside the IntERAct one"})
     extmarker_input: str = field(
         default="LAC", metadata={"doc": "input marker code (LAC, UAC, UCC, LAR, UAR)"})
-    extmarker_rate_hz: float = field(default=10.0, metadata=_rng(1.0, 100.0, doc="resampling rate (Hz)"))
+    extmarker_rate_hz: float = field(default=10.0, metadata=field_range(1.0, 100.0, doc="resampling rate (Hz)"))
 
 
 @dataclass(frozen=True)
 class TrainingConfig:
     """Fig. 9: RMS error of predicting a chest marker from an abdominal one vs training points."""
     n_points: tuple[int, ...] = field(
-        default=(2, 7, 12, 17, 22, 27, 32), metadata=_rng(2, 200, doc="training-set sizes (2, then steps of 5)"))
-    spacing_s: float = field(default=1.1, metadata=_rng(0.05, 60.0, doc="time between training points (s)"))
+        default=(2, 7, 12, 17, 22, 27, 32), metadata=field_range(2, 200, doc="training-set sizes (2, then steps of 5)"))
+    spacing_s: float = field(default=1.1, metadata=field_range(0.05, 60.0, doc="time between training points (s)"))
     methods: tuple[str, ...] = field(
         default=("deformation", "deformation_segment", "linear", "dual_linear"),
         metadata={"choices": METHODS, "doc": "models built from the training points"})
-    rate_hz: float = field(default=10.0, metadata=_rng(1.0, 100.0, doc="sample rate (synthetic) and ExtMarker resampling (Hz)"))
-    duration_s: float = field(default=150.0, metadata=_rng(10.0, 1e4, doc="synthetic trace length (s)"))
-    input_marker: int = field(default=4, metadata=_rng(3, 5, doc="synthetic abdominal input marker (3-5); chest markers 0-2 are predicted"))
+    rate_hz: float = field(default=10.0, metadata=field_range(1.0, 100.0, doc="sample rate (synthetic) and ExtMarker resampling (Hz)"))
+    duration_s: float = field(default=150.0, metadata=field_range(10.0, 1e4, doc="synthetic trace length (s)"))
+    input_marker: int = field(default=4, metadata=field_range(3, 5, doc="synthetic abdominal input marker (3-5); chest markers 0-2 are predicted"))
     synthetic: bool = field(default=True, metadata={"doc": "run on synthetic vests"})
     real: bool = field(default=True, metadata={"doc": "run on the ExtMarker sessions (real.extmarker_*)"})
 
@@ -169,16 +165,16 @@ class CorrelationConfig:
     synthetic: bool = field(default=True, metadata={"doc": "run on synthetic patients"})
     real: bool = field(default=True, metadata={"doc": "run on the IntERAct pairs"})
     regression_snapshots: int = field(
-        default=50, metadata=_rng(3, 100000, doc="snapshots of the regression-line test (50 in the paper)"))
+        default=50, metadata=field_range(3, 100000, doc="snapshots of the regression-line test (50 in the paper)"))
 
 
 @dataclass(frozen=True)
 class PatientMotionConfig:
     """Patient-motion detection: sweep of the threshold delta and of the shift size."""
     delta_mm: tuple[float, ...] = field(
-        default=(0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0), metadata=_rng(0.0, 1000.0, False, True, doc="thresholds (mm)"))
+        default=(0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0), metadata=field_range(0.0, 1000.0, False, True, doc="thresholds (mm)"))
     shift_mm: tuple[float, ...] = field(
-        default=(1.0, 2.0, 3.0, 5.0, 8.0), metadata=_rng(0.0, 100.0, False, True, doc="rigid shift sizes (mm)"))
+        default=(1.0, 2.0, 3.0, 5.0, 8.0), metadata=field_range(0.0, 100.0, False, True, doc="rigid shift sizes (mm)"))
     methods: tuple[str, ...] = field(default=("deformation", "linear"), metadata={
         "choices": tuple(m for m in METHODS if m not in ("gating", "none")), "doc": "correlation models"})
 

@@ -58,23 +58,19 @@ import pandas as pd  # noqa: E402
 from models import arm  # noqa: E402
 
 from .checkpoint import chunk_store, digest, file_digests  # noqa: E402
-from .config import ConfigError, parse_section, read_toml  # noqa: E402
+from .config import ConfigError, field_range, parse_section, read_toml  # noqa: E402
 from .sweep import atomic_write, environment  # noqa: E402
-
-
-def _rng(lo, hi, lo_incl=True, hi_incl=True, doc=""):
-    return {"range": (lo, hi, lo_incl, hi_incl), "doc": doc}
 
 
 @dataclass(frozen=True)
 class MotionTableConfig:
     """The motion-table experiment (Fig. 12, 13): linear back-and-forth motion of the needle."""
 
-    speeds_mm_s: tuple[float, ...] = field(default=(3.0, 6.0, 10.0), metadata=_rng(0.0, 50.0, False))
-    stroke_mm: float = field(default=20.0, metadata=_rng(0.0, 100.0, False, doc="motion range (mm)"))
-    duration_s: float = field(default=27.0, metadata=_rng(2.0, 120.0, doc="simulated time (s)"))
-    settle_s: float = field(default=1.0, metadata=_rng(0.0, 60.0, doc="start-up excluded (s)"))
-    direction: tuple[float, ...] = field(default=(0.0, 1.0, 0.0), metadata=_rng(-1.0, 1.0,
+    speeds_mm_s: tuple[float, ...] = field(default=(3.0, 6.0, 10.0), metadata=field_range(0.0, 50.0, False))
+    stroke_mm: float = field(default=20.0, metadata=field_range(0.0, 100.0, False, doc="motion range (mm)"))
+    duration_s: float = field(default=27.0, metadata=field_range(2.0, 120.0, doc="simulated time (s)"))
+    settle_s: float = field(default=1.0, metadata=field_range(0.0, 60.0, doc="start-up excluded (s)"))
+    direction: tuple[float, ...] = field(default=(0.0, 1.0, 0.0), metadata=field_range(-1.0, 1.0,
                                          doc="world direction of the motion (normalised)"))
 
 
@@ -82,32 +78,32 @@ class MotionTableConfig:
 class PaperConfig:
     """Table 1 of the paper: the calibration targets (and the reference printed beside)."""
 
-    rms_mm: tuple[float, ...] = field(default=(0.9, 1.8, 2.8), metadata=_rng(0.0, 100.0, False))
-    lag_s: tuple[float, ...] = field(default=(0.33, 0.30, 0.30), metadata=_rng(0.0, 5.0, False))
-    phase_deg: tuple[float, ...] = field(default=(8.9, 16.5, 25.2), metadata=_rng(0.0, 360.0))
-    breathing_lag_mm: tuple[float, ...] = field(default=(1.0, 2.0), metadata=_rng(0.0, 100.0))
+    rms_mm: tuple[float, ...] = field(default=(0.9, 1.8, 2.8), metadata=field_range(0.0, 100.0, False))
+    lag_s: tuple[float, ...] = field(default=(0.33, 0.30, 0.30), metadata=field_range(0.0, 5.0, False))
+    phase_deg: tuple[float, ...] = field(default=(8.9, 16.5, 25.2), metadata=field_range(0.0, 360.0))
+    breathing_lag_mm: tuple[float, ...] = field(default=(1.0, 2.0), metadata=field_range(0.0, 100.0))
 
 
 @dataclass(frozen=True)
 class BreathingConfig:
     """Breathing-like target motion (Lujan shape) for the 2-4 mm/s lag check."""
 
-    amplitude_mm: float = field(default=10.0, metadata=_rng(0.0, 50.0, False, doc="b (mm)"))
-    period_s: float = field(default=4.5, metadata=_rng(1.0, 20.0, doc="tau (s)"))
-    n: int = field(default=1, metadata=_rng(1, 6, doc="shape exponent (cos^(2n))"))
-    phase: float = field(default=0.3, metadata=_rng(-10.0, 10.0, doc="phi (rad)"))
-    speed_band_mm_s: tuple[float, ...] = field(default=(2.0, 4.0), metadata=_rng(0.0, 100.0))
-    direction: tuple[float, ...] = field(default=(0.0, 1.0, 0.3), metadata=_rng(-1.0, 1.0))
+    amplitude_mm: float = field(default=10.0, metadata=field_range(0.0, 50.0, False, doc="b (mm)"))
+    period_s: float = field(default=4.5, metadata=field_range(1.0, 20.0, doc="tau (s)"))
+    n: int = field(default=1, metadata=field_range(1, 6, doc="shape exponent (cos^(2n))"))
+    phase: float = field(default=0.3, metadata=field_range(-10.0, 10.0, doc="phi (rad)"))
+    speed_band_mm_s: tuple[float, ...] = field(default=(2.0, 4.0), metadata=field_range(0.0, 100.0))
+    direction: tuple[float, ...] = field(default=(0.0, 1.0, 0.3), metadata=field_range(-1.0, 1.0))
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
     """Inner-loop gains (not calibrated; see ``models.arm.default_gains``)."""
 
-    k_task: float = field(default=8.0, metadata=_rng(0.1, 100.0, doc="1/s"))
-    omega_joint: float = field(default=25.0, metadata=_rng(1.0, 200.0, doc="rad/s"))
-    damping_dls: float = field(default=0.05, metadata=_rng(0.0, 1.0))
-    fit_x0: tuple[float, ...] = field(default=(0.2, 0.1), metadata=_rng(0.0, 2.0,
+    k_task: float = field(default=8.0, metadata=field_range(0.1, 100.0, doc="1/s"))
+    omega_joint: float = field(default=25.0, metadata=field_range(1.0, 200.0, doc="rad/s"))
+    damping_dls: float = field(default=0.05, metadata=field_range(0.0, 1.0))
+    fit_x0: tuple[float, ...] = field(default=(0.2, 0.1), metadata=field_range(0.0, 2.0,
                                       doc="start of the (L, T) least squares (s)"))
 
 
@@ -399,13 +395,13 @@ def plot_fig13(path: Path, t, targets_mm, robot_mm, speeds, table: pd.DataFrame,
 
 @dataclass(frozen=True)
 class RespSensorConfig:
-    ir_rate_hz: float = field(default=25.0, metadata=_rng(1.0, 250.0, doc="infrared rate, synthetic (Hz); "
+    ir_rate_hz: float = field(default=25.0, metadata=field_range(1.0, 250.0, doc="infrared rate, synthetic (Hz); "
                               "the real traces keep their own (5 Hz); 250 / rate must be an integer"))
-    ir_sigma_mm: float = field(default=0.01, metadata=_rng(0.0, 10.0, doc="infrared noise (paper: < 0.01 mm)"))
-    xray_sigma_mm: float = field(default=0.3, metadata=_rng(0.0, 10.0, doc="fiducial localisation noise "
+    ir_sigma_mm: float = field(default=0.01, metadata=field_range(0.0, 10.0, doc="infrared noise (paper: < 0.01 mm)"))
+    xray_sigma_mm: float = field(default=0.3, metadata=field_range(0.0, 10.0, doc="fiducial localisation noise "
                                  "(synthetic; the real internal traces are measurements already)"))
-    xray_interval_s: float = field(default=10.0, metadata=_rng(0.1, 600.0, doc="X-ray pair every ... s"))
-    vel_window_s: float = field(default=0.4, metadata=_rng(0.0, 10.0, False,
+    xray_interval_s: float = field(default=10.0, metadata=field_range(0.1, 600.0, doc="X-ray pair every ... s"))
+    vel_window_s: float = field(default=0.4, metadata=field_range(0.0, 10.0, False,
                                 doc="backward difference of the external velocity (inhale/exhale)"))
 
 
@@ -417,13 +413,13 @@ class RespCorrelationConfig:
     models: tuple[str, ...] = field(default=("deformation", "linear"), metadata={
         "choices": ("deformation", "deformation_segment", "linear", "quadratic", "dual_linear",
                     "dual_quadratic"), "doc": "correlation models (models.resp_comparators.make_estimator)"})
-    init_xrays: int = field(default=10, metadata=_rng(2, 1000))
-    init_interval_s: float = field(default=2.0, metadata=_rng(0.01, 600.0))
-    table_size: int = field(default=5, metadata=_rng(2, 100, doc="FIFO of snapshots (paper: five)"))
-    min_snapshots: int = field(default=5, metadata=_rng(1, 100, doc="beam back on after ... new pairs"))
-    delta_scale: float = field(default=1.5, metadata=_rng(0.0, 100.0, False))
-    delta_floor_mm: float = field(default=1.0, metadata=_rng(0.0, 100.0))
-    poly_clip_margin: float = field(default=-1.0, metadata=_rng(-1.0, 100.0,
+    init_xrays: int = field(default=10, metadata=field_range(2, 1000))
+    init_interval_s: float = field(default=2.0, metadata=field_range(0.01, 600.0))
+    table_size: int = field(default=5, metadata=field_range(2, 100, doc="FIFO of snapshots (paper: five)"))
+    min_snapshots: int = field(default=5, metadata=field_range(1, 100, doc="beam back on after ... new pairs"))
+    delta_scale: float = field(default=1.5, metadata=field_range(0.0, 100.0, False))
+    delta_floor_mm: float = field(default=1.0, metadata=field_range(0.0, 100.0))
+    poly_clip_margin: float = field(default=-1.0, metadata=field_range(-1.0, 100.0,
                                     doc="clip of the polynomial models' signal; -1: extrapolate"))
 
 
@@ -432,19 +428,19 @@ class RespInternalConfig:
     """World directions (unit vectors) of the patient axes LR, SI, AP: the patient lies on the
     couch under the vertical beam, SI along world y, AP vertical."""
 
-    lr_axis: tuple[float, ...] = field(default=(1.0, 0.0, 0.0), metadata=_rng(-1.0, 1.0))
-    si_axis: tuple[float, ...] = field(default=(0.0, 1.0, 0.0), metadata=_rng(-1.0, 1.0))
-    ap_axis: tuple[float, ...] = field(default=(0.0, 0.0, 1.0), metadata=_rng(-1.0, 1.0))
+    lr_axis: tuple[float, ...] = field(default=(1.0, 0.0, 0.0), metadata=field_range(-1.0, 1.0))
+    si_axis: tuple[float, ...] = field(default=(0.0, 1.0, 0.0), metadata=field_range(-1.0, 1.0))
+    ap_axis: tuple[float, ...] = field(default=(0.0, 0.0, 1.0), metadata=field_range(-1.0, 1.0))
 
 
 @dataclass(frozen=True)
 class RespSyntheticConfig:
-    patients: int = field(default=4, metadata=_rng(0, 10000, doc="synthetic patients (mocap.breathing)"))
-    treat_s: float = field(default=100.0, metadata=_rng(1.0, 3600.0, doc="treatment after the initialisation"))
-    shift_prob: float = field(default=0.75, metadata=_rng(0.0, 1.0, doc="patients with a sudden shift"))
-    relax_prob: float = field(default=0.3, metadata=_rng(0.0, 1.0))
-    event_t_lo_s: float = field(default=40.0, metadata=_rng(0.0, 3600.0))
-    event_t_hi_s: float = field(default=100.0, metadata=_rng(0.0, 3600.0))
+    patients: int = field(default=4, metadata=field_range(0, 10000, doc="synthetic patients (mocap.breathing)"))
+    treat_s: float = field(default=100.0, metadata=field_range(1.0, 3600.0, doc="treatment after the initialisation"))
+    shift_prob: float = field(default=0.75, metadata=field_range(0.0, 1.0, doc="patients with a sudden shift"))
+    relax_prob: float = field(default=0.3, metadata=field_range(0.0, 1.0))
+    event_t_lo_s: float = field(default=40.0, metadata=field_range(0.0, 3600.0))
+    event_t_hi_s: float = field(default=100.0, metadata=field_range(0.0, 3600.0))
 
 
 @dataclass(frozen=True)
@@ -454,7 +450,7 @@ class RespRealConfig:
                                                      "respiratory/interact_lark or ../shared/data"})
     traces: tuple[str, ...] = field(default=(), metadata={"doc": "pair names; () = all"})
     dedupe: bool = True
-    treat_s: float = field(default=100.0, metadata=_rng(1.0, 3600.0, doc="at most ... s of treatment"))
+    treat_s: float = field(default=100.0, metadata=field_range(1.0, 3600.0, doc="at most ... s of treatment"))
 
 
 @dataclass(frozen=True)
@@ -462,23 +458,23 @@ class RespPredictionConfig:
     methods: tuple[str, ...] = field(default=("none", "nlms", "rls", "wavelet_lms", "future"), metadata={
         "choices": ("none", "nlms", "ar", "rls", "wavelet_lms", "ekf", "future"),
         "doc": "latency predictors; 'future' is the non-causal ideal (the model's own output h ahead)"})
-    nlms_order: int = field(default=12, metadata=_rng(1, 500))
-    nlms_mu: float = field(default=0.3, metadata=_rng(0.0, 2.0, False))
-    rls_order: int = field(default=12, metadata=_rng(1, 200))
-    rls_fading: float = field(default=0.995, metadata=_rng(0.0, 1.0, False))
-    wlms_scales: int = field(default=3, metadata=_rng(0, 10))
-    wlms_taps: int = field(default=4, metadata=_rng(1, 100))
-    wlms_mu: float = field(default=0.3, metadata=_rng(0.0, 2.0, False))
-    max_speed_mm_s: float = field(default=50.0, metadata=_rng(0.0, 1e6, False, doc="plausibility limit: "
+    nlms_order: int = field(default=12, metadata=field_range(1, 500))
+    nlms_mu: float = field(default=0.3, metadata=field_range(0.0, 2.0, False))
+    rls_order: int = field(default=12, metadata=field_range(1, 200))
+    rls_fading: float = field(default=0.995, metadata=field_range(0.0, 1.0, False))
+    wlms_scales: int = field(default=3, metadata=field_range(0, 10))
+    wlms_taps: int = field(default=4, metadata=field_range(1, 100))
+    wlms_mu: float = field(default=0.3, metadata=field_range(0.0, 2.0, False))
+    max_speed_mm_s: float = field(default=50.0, metadata=field_range(0.0, 1e6, False, doc="plausibility limit: "
                                   "|prediction - newest sample| <= max_speed * horizon, per axis"))
 
 
 @dataclass(frozen=True)
 class RespTrackEvalConfig:
-    warmup_s: float = field(default=20.0, metadata=_rng(0.0, 3600.0, doc="treatment seconds not scored "
+    warmup_s: float = field(default=20.0, metadata=field_range(0.0, 3600.0, doc="treatment seconds not scored "
                             "(predictor warm-up)"))
-    seed: int = field(default=0, metadata=_rng(0, 2 ** 31 - 1))
-    chunk: int = field(default=24, metadata=_rng(1, 4096, doc="arm rollouts per compiled batch"))
+    seed: int = field(default=0, metadata=field_range(0, 2 ** 31 - 1))
+    chunk: int = field(default=24, metadata=field_range(1, 4096, doc="arm rollouts per compiled batch"))
 
 
 @dataclass(frozen=True)

@@ -76,7 +76,7 @@ from models import interp, mci  # noqa: E402
 from models.predictors import make_predictor  # noqa: E402
 
 from .checkpoint import chunk_store, pack_rows, unpack_rows  # noqa: E402
-from .config import ConfigError, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
+from .config import ConfigError, field_range, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
 from .plots import save_figure  # noqa: E402
 from .sweep import atomic_write, environment  # noqa: E402
 
@@ -93,65 +93,61 @@ PAPER = {
 PAPER_EKF_DELAY_MS = 82.0  # the Section 6 numbers hold for this chain delay only
 
 
-def _rng(lo, hi, lo_incl=True, hi_incl=True, doc=""):
-    return {"range": (lo, hi, lo_incl, hi_incl), "doc": doc}
-
-
 @dataclass(frozen=True)
 class ServoMotion:
-    bpm: float = field(default=60.0, metadata=_rng(20.0, 240.0, doc="heart rate (bpm)"))
-    sigma_hr_bpm: tuple[float, ...] = field(default=(0.0,), metadata=_rng(
+    bpm: float = field(default=60.0, metadata=field_range(20.0, 240.0, doc="heart rate (bpm)"))
+    sigma_hr_bpm: tuple[float, ...] = field(default=(0.0,), metadata=field_range(
         0.0, 30.0, doc="beat-to-beat rate std sigma_HR (bpm), Section 5.4; one condition each"))
     random_phase: bool = field(default=True, metadata={"doc": "random cardiac phase per trial"})
 
 
 @dataclass(frozen=True)
 class ServoSensor:
-    rate_hz: float = field(default=28.0, metadata=_rng(1.0, 1000.0, doc="3DUS frame rate (Hz)"))
-    imaging_delay_ms: float = field(default=68.0, metadata=_rng(0.0, 1000.0, doc="imaging + segmentation delay"))
+    rate_hz: float = field(default=28.0, metadata=field_range(1.0, 1000.0, doc="3DUS frame rate (Hz)"))
+    imaging_delay_ms: float = field(default=68.0, metadata=field_range(0.0, 1000.0, doc="imaging + segmentation delay"))
     sigma_mm: tuple[float, ...] = field(default=(1.30, 3.30, 4.30),
-                                        metadata=_rng(0.0, 50.0, doc="noise levels sigma_R (mm)"))
+                                        metadata=field_range(0.0, 50.0, doc="noise levels sigma_R (mm)"))
 
 
 @dataclass(frozen=True)
 class ServoInstrument:
-    lag_ms: float = field(default=14.0, metadata=_rng(0.0, 200.0, doc="instrument lag covered by prediction"))
-    f3db_hz: float = field(default=20.6, metadata=_rng(1.0, 100.0, False, True, doc="closed-loop -3 dB target"))
-    effective_delay_ms: float = field(default=14.0, metadata=_rng(0.0, 100.0, doc="closed-loop effective delay target"))
-    stationary_error_mm: float = field(default=0.009, metadata=_rng(
+    lag_ms: float = field(default=14.0, metadata=field_range(0.0, 200.0, doc="instrument lag covered by prediction"))
+    f3db_hz: float = field(default=20.6, metadata=field_range(1.0, 100.0, False, True, doc="closed-loop -3 dB target"))
+    effective_delay_ms: float = field(default=14.0, metadata=field_range(0.0, 100.0, doc="closed-loop effective delay target"))
+    stationary_error_mm: float = field(default=0.009, metadata=field_range(
         0.0, 1.0, doc="stationary error (pot noise calibration)"))
 
 
 @dataclass(frozen=True)
 class ServoEval:
-    init_s: float = field(default=20.0, metadata=_rng(0.0, 1e4, False, True, doc="predictor initialisation (s)"))
-    lead_s: float = field(default=1.0, metadata=_rng(0.0, 100.0, False, True, doc="settling before evaluation (s)"))
-    eval_s: float = field(default=20.0, metadata=_rng(0.0, 1e4, False, True, doc="evaluated span (s)"))
-    trials: int = field(default=10, metadata=_rng(1, 100000, doc="Monte Carlo trials per condition"))
+    init_s: float = field(default=20.0, metadata=field_range(0.0, 1e4, False, True, doc="predictor initialisation (s)"))
+    lead_s: float = field(default=1.0, metadata=field_range(0.0, 100.0, False, True, doc="settling before evaluation (s)"))
+    eval_s: float = field(default=20.0, metadata=field_range(0.0, 1e4, False, True, doc="evaluated span (s)"))
+    trials: int = field(default=10, metadata=field_range(1, 100000, doc="Monte Carlo trials per condition"))
 
 
 @dataclass(frozen=True)
 class ServoInterp:
-    half_width: int = field(default=4, metadata=_rng(1, 64, doc="W: the W-S sum uses 2W samples"))
+    half_width: int = field(default=4, metadata=field_range(1, 64, doc="W: the W-S sum uses 2W samples"))
     window: str = field(default="lanczos", metadata={"choices": interp.WINDOWS, "doc": "kernel taper"})
 
 
 @dataclass(frozen=True)
 class ServoBaseline:
-    uncompensated_delay_ms: tuple[float, ...] = field(default=(75.0,), metadata=_rng(
+    uncompensated_delay_ms: tuple[float, ...] = field(default=(75.0,), metadata=field_range(
         0.0, 1000.0, doc="injected delays of the noiseless, uncompensated servo (Fig. 8: 75 ms)"))
 
 
 @dataclass(frozen=True)
 class ServoContact:
     enabled: bool = field(default=True, metadata={"doc": "also run every condition pressed on the pad"})
-    stiffness_n_per_mm: float = field(default=4.5, metadata=_rng(
+    stiffness_n_per_mm: float = field(default=4.5, metadata=field_range(
         0.0, 1000.0, False, True, doc="pad + pen stiffness k (Section 5.1: 4.5 N/mm)"))
-    preload_n: float = field(default=0.5, metadata=_rng(
+    preload_n: float = field(default=0.5, metadata=field_range(
         0.0, 100.0, doc="pad force F0 at zero tracking error (below the actuator's stall force)"))
-    smoothing_mm: float = field(default=0.01, metadata=_rng(
+    smoothing_mm: float = field(default=0.01, metadata=field_range(
         0.0, 1.0, False, True, doc="softplus width s of the contact onset"))
-    percentile: float = field(default=90.0, metadata=_rng(0.0, 100.0, False, True,
+    percentile: float = field(default=90.0, metadata=field_range(0.0, 100.0, False, True,
                                                           doc="force percentile reported (paper: 90)"))
 
 

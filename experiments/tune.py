@@ -56,51 +56,43 @@ from models import tuning  # noqa: E402
 from models.predictors import PREDICTORS, make_predictor  # noqa: E402
 
 from .checkpoint import ChunkStore, chunk_store, digest  # noqa: E402
-from .config import ConfigError, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
+from .config import ConfigError, field_choices, field_range, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
 from .plots import save_figure  # noqa: E402
 from .sweep import atomic_write, batch_checked_fn, environment, precision  # noqa: E402
-
-
-def _rng(lo, hi, lo_incl=True, hi_incl=True, doc=""):
-    return {"range": (lo, hi, lo_incl, hi_incl), "doc": doc}
-
-
-def _choices(*options, doc=""):
-    return {"choices": options, "doc": doc}
 
 
 # ---- configuration ------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class TuneOptim:
-    optimizer: str = field(default="adam", metadata=_choices(*tuning.OPTIMIZERS))
-    lr: float = field(default=0.05, metadata=_rng(0.0, 10.0, False, True, doc="learning rate (unconstrained units)"))
-    steps: int = field(default=60, metadata=_rng(0, 100000, doc="optimizer updates"))
-    schedule: str = field(default="cosine", metadata=_choices(*tuning.SCHEDULES))
-    decay: float = field(default=0.1, metadata=_rng(0.0, 1.0, doc="final lr / lr of the schedule"))
-    clip: float = field(default=1.0, metadata=_rng(0.0, 1e6, doc="global-norm gradient clip (0: none)"))
-    loss: str = field(default="rmse", metadata=_choices(*tuning.LOSSES))
-    checkpoint: str = field(default="chunk", metadata=_choices(*tuning.CHECKPOINT))
-    chunk: int = field(default=32, metadata=_rng(1, 100000, doc="steps per checkpointed chunk"))
-    penalty: float = field(default=20.0, metadata=_rng(0.0, 1e6, doc="loss of a diverged trace (mm)"))
-    trace_clip: float = field(default=3.0, metadata=_rng(
+    optimizer: str = field(default="adam", metadata=field_choices(*tuning.OPTIMIZERS))
+    lr: float = field(default=0.05, metadata=field_range(0.0, 10.0, False, True, doc="learning rate (unconstrained units)"))
+    steps: int = field(default=60, metadata=field_range(0, 100000, doc="optimizer updates"))
+    schedule: str = field(default="cosine", metadata=field_choices(*tuning.SCHEDULES))
+    decay: float = field(default=0.1, metadata=field_range(0.0, 1.0, doc="final lr / lr of the schedule"))
+    clip: float = field(default=1.0, metadata=field_range(0.0, 1e6, doc="global-norm gradient clip (0: none)"))
+    loss: str = field(default="rmse", metadata=field_choices(*tuning.LOSSES))
+    checkpoint: str = field(default="chunk", metadata=field_choices(*tuning.CHECKPOINT))
+    chunk: int = field(default=32, metadata=field_range(1, 100000, doc="steps per checkpointed chunk"))
+    penalty: float = field(default=20.0, metadata=field_range(0.0, 1e6, doc="loss of a diverged trace (mm)"))
+    trace_clip: float = field(default=3.0, metadata=field_range(
         0.0, 1e6, doc="per-trace gradient norm bound, in batch-median norms (0: none)"))
-    log_every: int = field(default=10, metadata=_rng(1, 100000))
-    save_every: int = field(default=10, metadata=_rng(0, 100000, doc=(
+    log_every: int = field(default=10, metadata=field_range(1, 100000))
+    save_every: int = field(default=10, metadata=field_range(0, 100000, doc=(
         "optimizer steps between saved optimizer states (0: none); a resumed run continues from "
         "the last one; not part of the config digest (it does not change the result)")))
 
 
 @dataclass(frozen=True)
 class TuneData:
-    rate_hz: float = field(default=28.0, metadata=_rng(1.0, 10000.0))
-    init_s: float = field(default=30.0, metadata=_rng(0.0, 1e4, False, True, doc="data to initialise (s)"))
-    eval_s: float = field(default=10.0, metadata=_rng(0.0, 1e4, False, True, doc="scored span (s)"))
-    horizon: int = field(default=3, metadata=_rng(1, 1000, doc="samples ahead (3: 82 ms at 28 Hz)"))
-    train_traces: int = field(default=128, metadata=_rng(1, 100000, doc="training traces per condition"))
-    mixed_traces: int = field(default=128, metadata=_rng(1, 100000, doc="traces of the mixed training set"))
-    eval_traces: int = field(default=500, metadata=_rng(1, 1000000, doc="held-out traces per condition"))
-    eval_chunk: int = field(default=500, metadata=_rng(1, 1000000, doc="held-out traces evaluated at once"))
+    rate_hz: float = field(default=28.0, metadata=field_range(1.0, 10000.0))
+    init_s: float = field(default=30.0, metadata=field_range(0.0, 1e4, False, True, doc="data to initialise (s)"))
+    eval_s: float = field(default=10.0, metadata=field_range(0.0, 1e4, False, True, doc="scored span (s)"))
+    horizon: int = field(default=3, metadata=field_range(1, 1000, doc="samples ahead (3: 82 ms at 28 Hz)"))
+    train_traces: int = field(default=128, metadata=field_range(1, 100000, doc="training traces per condition"))
+    mixed_traces: int = field(default=128, metadata=field_range(1, 100000, doc="traces of the mixed training set"))
+    eval_traces: int = field(default=500, metadata=field_range(1, 1000000, doc="held-out traces per condition"))
+    eval_chunk: int = field(default=500, metadata=field_range(1, 1000000, doc="held-out traces evaluated at once"))
 
 
 @dataclass(frozen=True)
@@ -108,11 +100,11 @@ class TuneCondition:
     """Heart-rate and noise condition; ``rr_synthetic`` replaces the rate model by RR series of
     fresh synthetic subjects (``mocap.rr_synth``, one subject per trace)."""
 
-    bpm: float = field(default=60.0, metadata=_rng(20.0, 240.0))
-    delta_bpm: float = field(default=0.0, metadata=_rng(-60.0, 60.0, doc="step change of rate"))
-    step_time_s: float = field(default=30.0, metadata=_rng(0.0, 1e5))
-    sigma_hr_bpm: float = field(default=0.0, metadata=_rng(0.0, 30.0))
-    sigma_mm: float = field(default=1.3, metadata=_rng(0.0, 50.0))
+    bpm: float = field(default=60.0, metadata=field_range(20.0, 240.0))
+    delta_bpm: float = field(default=0.0, metadata=field_range(-60.0, 60.0, doc="step change of rate"))
+    step_time_s: float = field(default=30.0, metadata=field_range(0.0, 1e5))
+    sigma_hr_bpm: float = field(default=0.0, metadata=field_range(0.0, 30.0))
+    sigma_mm: float = field(default=1.3, metadata=field_range(0.0, 50.0))
     rr_synthetic: bool = field(default=False, metadata={"doc": "RR-modulated synthetic subjects"})
     in_mixed: bool = field(default=True, metadata={"doc": "part of the mixed training set"})
 
@@ -507,30 +499,30 @@ def plot_curves(curves: pd.DataFrame, out: Path, title: str) -> Path:
 
 @dataclass(frozen=True)
 class ServoChain:
-    bpm: float = field(default=60.0, metadata=_rng(20.0, 240.0))
-    sigma_hr_bpm: float = field(default=0.0, metadata=_rng(0.0, 30.0))
-    sigma_mm: float = field(default=1.3, metadata=_rng(0.0, 50.0))
-    rate_hz: float = field(default=28.0, metadata=_rng(1.0, 1000.0))
-    imaging_delay_ms: float = field(default=68.0, metadata=_rng(0.0, 1000.0))
-    lag_ms: float = field(default=14.0, metadata=_rng(0.0, 200.0))
-    effective_delay_ms: float = field(default=14.0, metadata=_rng(0.0, 100.0))
-    init_s: float = field(default=10.0, metadata=_rng(0.0, 1e4, False, True))
-    lead_s: float = field(default=0.5, metadata=_rng(0.0, 100.0, False, True))
-    eval_s: float = field(default=3.0, metadata=_rng(0.0, 1e4, False, True))
-    half_width: int = field(default=4, metadata=_rng(1, 64))
-    window: str = field(default="lanczos", metadata=_choices("rect", "lanczos"))
-    train_traces: int = field(default=8, metadata=_rng(1, 10000))
-    eval_traces: int = field(default=32, metadata=_rng(1, 100000))
+    bpm: float = field(default=60.0, metadata=field_range(20.0, 240.0))
+    sigma_hr_bpm: float = field(default=0.0, metadata=field_range(0.0, 30.0))
+    sigma_mm: float = field(default=1.3, metadata=field_range(0.0, 50.0))
+    rate_hz: float = field(default=28.0, metadata=field_range(1.0, 1000.0))
+    imaging_delay_ms: float = field(default=68.0, metadata=field_range(0.0, 1000.0))
+    lag_ms: float = field(default=14.0, metadata=field_range(0.0, 200.0))
+    effective_delay_ms: float = field(default=14.0, metadata=field_range(0.0, 100.0))
+    init_s: float = field(default=10.0, metadata=field_range(0.0, 1e4, False, True))
+    lead_s: float = field(default=0.5, metadata=field_range(0.0, 100.0, False, True))
+    eval_s: float = field(default=3.0, metadata=field_range(0.0, 1e4, False, True))
+    half_width: int = field(default=4, metadata=field_range(1, 64))
+    window: str = field(default="lanczos", metadata=field_choices("rect", "lanczos"))
+    train_traces: int = field(default=8, metadata=field_range(1, 10000))
+    eval_traces: int = field(default=32, metadata=field_range(1, 100000))
 
 
 @dataclass(frozen=True)
 class ServoStages:
-    predictor_steps: int = field(default=40, metadata=_rng(0, 100000, doc="separate: predictor on prediction RMSE"))
-    pid_steps: int = field(default=30, metadata=_rng(0, 100000, doc="separate: PID on servo error"))
-    joint_steps: int = field(default=30, metadata=_rng(0, 100000, doc="end to end: both on servo error"))
-    predictor_lr: float = field(default=0.05, metadata=_rng(0.0, 10.0, False, True))
-    pid_lr: float = field(default=0.05, metadata=_rng(0.0, 10.0, False, True))
-    joint_lr: float = field(default=0.05, metadata=_rng(0.0, 10.0, False, True))
+    predictor_steps: int = field(default=40, metadata=field_range(0, 100000, doc="separate: predictor on prediction RMSE"))
+    pid_steps: int = field(default=30, metadata=field_range(0, 100000, doc="separate: PID on servo error"))
+    joint_steps: int = field(default=30, metadata=field_range(0, 100000, doc="end to end: both on servo error"))
+    predictor_lr: float = field(default=0.05, metadata=field_range(0.0, 10.0, False, True))
+    pid_lr: float = field(default=0.05, metadata=field_range(0.0, 10.0, False, True))
+    joint_lr: float = field(default=0.05, metadata=field_range(0.0, 10.0, False, True))
     pid_tune: tuple[str, ...] = field(default=("kp", "ki", "kd", "tau_d"), metadata={"doc": "PID fields tuned"})
 
 
