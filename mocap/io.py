@@ -12,6 +12,25 @@ class TraceFileError(ValueError):
     """A motion file that cannot be used; the message names the file and the line."""
 
 
+def number_row(path: Path, lineno: int, fields, labels, previous: list | None) -> list[float]:
+    """The fields of one data row as finite floats, the first (time) above ``previous[0]``;
+    otherwise a TraceFileError naming the file, the line and the field (``labels``)."""
+    vals = []
+    for label, text in zip(labels, fields):
+        text = text.strip()
+        try:
+            v = float(text)
+        except ValueError:
+            raise TraceFileError(f"{path}, line {lineno}: {label} = {text!r} is not a number") from None
+        if not math.isfinite(v):
+            raise TraceFileError(f"{path}, line {lineno}: {label} = {text!r} is not finite")
+        vals.append(v)
+    if previous and vals[0] <= previous[0]:
+        raise TraceFileError(f"{path}, line {lineno}: time {vals[0]} does not increase "
+                             f"(previous {previous[0]})")
+    return vals
+
+
 def read_columns(path: str | Path, columns: tuple[str, ...], min_rows: int = 2,
                  uniform: bool = False) -> dict[str, np.ndarray]:
     """Numeric columns ``columns`` of a CSV with a header row; the first column is time (s).
@@ -40,19 +59,8 @@ def read_columns(path: str | Path, columns: tuple[str, ...], min_rows: int = 2,
                 continue
             if len(row) != len(header):
                 raise TraceFileError(f"{path}, line {lineno}: {len(row)} fields, the header has {len(header)}")
-            vals = []
-            for c, i in zip(columns, idx):
-                text = row[i].strip()
-                try:
-                    v = float(text)
-                except ValueError:
-                    raise TraceFileError(f"{path}, line {lineno}: column {c!r} = {text!r} is not a number") from None
-                if not math.isfinite(v):
-                    raise TraceFileError(f"{path}, line {lineno}: column {c!r} = {text!r} is not finite")
-                vals.append(v)
-            if rows and vals[0] <= rows[-1][0]:
-                raise TraceFileError(f"{path}, line {lineno}: time {vals[0]} does not increase "
-                                     f"(previous {rows[-1][0]})")
+            vals = number_row(path, lineno, [row[i] for i in idx], [f"column {c!r}" for c in columns],
+                              rows[-1] if rows else None)
             rows.append(vals)
     if len(rows) < min_rows:
         raise TraceFileError(f"{path}: {len(rows)} data rows, at least {min_rows} needed")

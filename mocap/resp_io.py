@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .io import TraceFileError, read_columns
+from .io import TraceFileError, number_row, read_columns
 
 EXTMARKER_HEADER = ("Frame", "Timestamp", "x", "y", "z")
 
@@ -145,18 +145,8 @@ def _read_table(path: Path, n_cols: int, what: str, rate_tol: float = 0.01) -> n
             continue
         if len(fields) != n_cols:
             raise TraceFileError(f"{path}, line {lineno}: {len(fields)} fields, {what} needs {n_cols}")
-        vals = []
-        for j, f in enumerate(fields):
-            try:
-                v = float(f)
-            except ValueError:
-                raise TraceFileError(f"{path}, line {lineno}: field {j + 1} = {f!r} is not a number") from None
-            if not math.isfinite(v):
-                raise TraceFileError(f"{path}, line {lineno}: field {j + 1} = {f!r} is not finite")
-            vals.append(v)
-        if rows and vals[0] <= rows[-1][0]:
-            raise TraceFileError(f"{path}, line {lineno}: time {vals[0]:g} does not increase "
-                                 f"(previous {rows[-1][0]:g})")
+        vals = number_row(path, lineno, fields, [f"field {j + 1}" for j in range(n_cols)],
+                          rows[-1] if rows else None)
         rows.append(vals)
     if len(rows) < 4:
         raise TraceFileError(f"{path}: {len(rows)} data rows, at least 4 needed")
