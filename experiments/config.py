@@ -176,6 +176,13 @@ BOOL_OPTIONS = {"last_cycle": ("adaptive",), "ekf": ("structured", "fused")}
 _SECTIONS = {"motion": MotionConfig, "sensor": SensorConfig, "eval": EvalConfig, "sweep": SweepConfig}
 
 
+def parse_predictors(preds: Any) -> tuple[PredictorConfig, ...]:
+    """The ``[predictors.<name>]`` tables of a config, in order; at least one."""
+    if not isinstance(preds, dict) or not preds:
+        raise ConfigError("predictors must hold at least one predictor table, e.g. [predictors.ekf]")
+    return tuple(parse_predictor(n, d) for n, d in preds.items())
+
+
 def parse_predictor(name: str, data: Any) -> PredictorConfig:
     path = f"predictors.{name}"
     if name not in PREDICTORS:
@@ -223,10 +230,7 @@ def parse_config(raw: dict) -> StudyConfig:
     for key, cls in _SECTIONS.items():
         if key in raw:
             kwargs[key] = parse_section(cls, raw[key], key)
-    preds = raw.get("predictors", {name: {} for name in PREDICTORS})
-    if not isinstance(preds, dict) or not preds:
-        raise ConfigError("predictors must be a non-empty table, e.g. [predictors.ekf]")
-    kwargs["predictors"] = tuple(parse_predictor(n, d) for n, d in preds.items())
+    kwargs["predictors"] = parse_predictors(raw.get("predictors", {name: {} for name in PREDICTORS}))
     cfg = StudyConfig(**kwargs)
     validate_study(cfg)
     return cfg

@@ -45,7 +45,7 @@ from mocap.sensor import sample_times
 from mocap.template import default_template
 from models.predictors import rollout
 
-from .config import (ConfigError, EvalConfig, SensorConfig, StudyConfig, parse_override, parse_predictor, parse_section, read_toml,
+from .config import (ConfigError, EvalConfig, SensorConfig, StudyConfig, parse_override, parse_predictors, parse_section, read_toml,
                      validate_study)
 from .checkpoint import chunk_store
 from .plots import save_figure
@@ -133,10 +133,7 @@ def parse_fig11_config(raw: dict) -> Fig11Config:
     for key, cls in sections.items():
         if key in raw:
             kw[key] = parse_section(cls, raw[key], key)
-    preds = raw.get("predictors", PAPER_PREDICTORS)
-    if not isinstance(preds, dict) or not preds:
-        raise ConfigError("predictors must be a non-empty table, e.g. [predictors.ekf]")
-    kw["predictors"] = tuple(parse_predictor(n, d) for n, d in preds.items())
+    kw["predictors"] = parse_predictors(raw.get("predictors", PAPER_PREDICTORS))
     cfg = Fig11Config(**kw)
     s = cfg.subjects
     if s.files and not s.folder:

@@ -76,7 +76,7 @@ from models import interp, mci  # noqa: E402
 from models.predictors import make_predictor  # noqa: E402
 
 from .checkpoint import chunk_store, pack_rows, unpack_rows  # noqa: E402
-from .config import ConfigError, field_range, PredictorConfig, parse_predictor, parse_section, read_toml  # noqa: E402
+from .config import ConfigError, field_range, PredictorConfig, parse_predictors, parse_section, read_toml  # noqa: E402
 from .plots import save_figure  # noqa: E402
 from .sweep import atomic_write, environment  # noqa: E402
 
@@ -218,10 +218,7 @@ def parse_servo_config(raw: dict) -> ServoConfig:
         if key in raw:
             kwargs[key] = parse_section(cls, raw[key], key)
     if "predictors" in raw:
-        preds = raw["predictors"]
-        if not isinstance(preds, dict) or not preds:
-            raise ConfigError("predictors must hold at least one predictor table, e.g. [predictors.ekf]")
-        kwargs["predictors"] = tuple(parse_predictor(n, d) for n, d in preds.items())
+        kwargs["predictors"] = parse_predictors(raw["predictors"])
     cfg = ServoConfig(**kwargs)
     validate_servo(cfg)
     return cfg
