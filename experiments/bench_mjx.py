@@ -11,8 +11,10 @@ Systems, each timed as the batched jitted function the library / study code buil
 * ``servo`` -- the closed 3DUS loop of ``experiments/servo.py`` for one condition (configs/
   servo_3dus.toml, first sigma_R, the EKF by default; free space): 28 Hz measurements ->
   predictor (init on ``init_s`` of history, then one step per arrival) -> freshest-prediction
-  Whittaker-Shannon command at 1 kHz -> PID + MJX instrument, all in one jitted function built
-  from ``servo.predictor_command`` and ``mci.batch_rollout``.  The predictive part alone (the
+  Whittaker-Shannon command at 1 kHz -> PID + MJX instrument, two jitted programs run back to back
+  (as servo.py runs them; ``Chain``) built
+  from ``servo.batch_predictor_command`` and ``mci.batch_rollout`` (``--fused``: the EKF's table
+  through the fused GPU kernel).  The predictive part alone (the
   jitted function servo.py builds for it) is timed too: ``predictor_s`` / ``predictor_frac``;
 * ``arm``   -- the 6-DOF gantry tracking a 3-D breathing-like target at 250 Hz
   (``models.arm.batch_rollout``: latency, envelope, command filter, DLS IK, computed torque).
@@ -31,7 +33,7 @@ Prints a table naming the device and machine, and writes ``<out>/mjx_<platform>_
 from __future__ import annotations
 
 
-from experiments.xla_flags import configure_cpu_flags  # noqa: E402
+from experiments.xla_flags import configure_compile_cache, configure_cpu_flags  # noqa: E402
 
 configure_cpu_flags()
 
@@ -60,7 +62,7 @@ from .config import PredictorConfig  # noqa: E402
 
 SYSTEMS = ("mci", "servo", "arm")
 SERVO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "servo_3dus.toml"
-COLUMNS = ["system", "batch", "unroll", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
+COLUMNS = ["system", "batch", "unroll", "fused", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
            "steps_per_s", "xla_mem_mb", "tracking_rmse_mm", "predictor_s", "predictor_frac",
            "device", "machine"]
 
@@ -96,6 +98,46 @@ def _x64(dtype):
 def _rms(x) -> float:
     x = np.asarray(x, float)
     return float(np.sqrt(np.mean(x * x)))
+
+
+class Chain:
+    """Two jitted stages run back to back as one timed call: ``second(a0, first(*a1), *a2...)``
+    with ``(a1, a2) = split(*args)``; ``lower(*args).compile()`` AOT-compiles both (the
+    interface ``time_fn`` uses) and the memory is the sum of the two executables'."""
+
+    def __init__(self, first, second, split):
+        self.first, self.second, self.split = first, second, split
+
+    def lower(self, *args):
+        return self._Lowered(self, args)
+
+    class _Lowered:
+        def __init__(self, chain, args):
+            self.chain, self.args = chain, args
+
+        def compile(self):
+            c = self.chain
+            a1, a2 = c.split(*self.args)
+            first = c.first.lower(*a1).compile()
+            mid = jax.eval_shape(c.first, *a1)
+            second = c.second.lower(a2[0], mid, *a2[1:]).compile()
+            return _ChainCompiled(c.split, first, second)
+
+
+class _ChainCompiled:
+    def __init__(self, split, first, second):
+        self.split, self.first, self.second = split, first, second
+
+    def __call__(self, *args):
+        a1, a2 = self.split(*args)
+        return self.second(a2[0], self.first(*a1), *a2[1:])
+
+    def memory_analysis(self):
+        ma, mb = self.first.memory_analysis(), self.second.memory_analysis()
+        if ma is None or mb is None:
+            return None
+        return type("Mem", (), {k: getattr(ma, k) + getattr(mb, k) for k in (
+            "temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes")})()
 
 
 # ---- the three systems ---------------------------------------------------------------------------
@@ -163,7 +205,7 @@ def servo_config(batch: int, seconds: float, predictor: str = "ekf", sigma_mm: f
 
 def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "ekf",
                sigma_mm: float | None = None, config: servo_study.ServoConfig | None = None,
-               unroll: int = 1) -> Case:
+               unroll: int = 1, fused: bool = False) -> Case:
     """The closed loop of ``experiments/servo.py`` (``run_servo_config``, compensated free-space
     row) for one condition (``servo_config``), set up as that function does."""
     _check_dtype(dtype)
@@ -178,24 +220,29 @@ def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "
                                                            dtype=dtype), duration, max_bpm, rp)[0]
     _, z_s = cardiac_batch(keys, t_samp, tpl, make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=sigma,
                                                              dtype=dtype), duration, max_bpm, rp)
-    pred = make_predictor(pc.name, fs, **dict(pc.static))
+    static = dict(pc.static)
+    if fused:
+        if pc.name != "ekf":
+            raise ValueError(f"fused: only the EKF has a fused kernel, not {pc.name!r}")
+        static["fused"] = True
+    pred = make_predictor(pc.name, fs, **static)
     params = servo_study.predictor_params(pred, pc, sigma, dtype)
     hw, win = cfg.interp.half_width, cfg.interp.window
 
-    def one_cmd(p, z):
-        return servo_study.predictor_command(pred, p, z, t_sim, tm, hw, win)
+    def cmds(p, z):
+        return servo_study.batch_predictor_command(pred, p, z, t_sim, tm, hw, win)
 
     # servo.py's predictive stage (its `chain` entry) ...
-    chain = jax.jit(jax.vmap(one_cmd, in_axes=(None, 0)))
+    chain = jax.jit(cmds)
 
-    # ... and the whole loop in one program: that stage, then servo.py's `free` rollout on it
-    def loop(s, p, z, noise, y):
-        cmd = jax.vmap(one_cmd, in_axes=(None, 0))(p, z)
+    # ... then servo.py's `free` rollout on its output: two programs, as servo.py runs them (the
+    # fused kernel's Triton compile is paid once, shared with the stage's own timing)
+    def follow(s, cmd, noise, y):
         q, _ = mci.batch_rollout(s, cmd * mci.MM, noise, cmd[:, 0] * mci.MM, latency, y * mci.MM,
                                  unroll=unroll)
         return cmd, q / mci.MM
 
-    fn = jax.jit(loop)
+    fn = Chain(chain, jax.jit(follow), split=lambda s, p, z, noise, y: ((p, z), (s, noise, y)))
     args = (servo, params, z_s, pot, y_sim)
     err = lambda out: float(np.mean(np.sqrt(np.mean(  # noqa: E731  (servo.py's mci_rmse_mm)
         (np.asarray(out[1], float) - np.asarray(y_sim, float))[:, eval_mask] ** 2, axis=-1))))
@@ -313,20 +360,24 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--unroll", type=int, nargs="+", default=[1],
                     help="MJX steps per scan iteration of the MCI rollout (mci, servo), e.g. 1 4 10")
+    ap.add_argument("--fused", action="store_true",
+                    help="servo: the EKF's prediction table through the fused GPU kernel (XLA off a GPU)")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
     if any(b < 1 for b in args.batch + args.unroll) or args.seconds <= 0 or args.repeat < 1:
         ap.error("--batch, --unroll, --seconds and --repeat must be positive")
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    configure_compile_cache()
     print(header(), flush=True)
     rows = []
     for system in args.systems:
         for unroll in (args.unroll if system in ("mci", "servo") else [1]):
-            kw = {"predictor": args.predictor} if system == "servo" else {}
+            kw = {"predictor": args.predictor, "fused": args.fused} if system == "servo" else {}
             if system != "arm":
                 kw["unroll"] = unroll
             for b in args.batch:
-                rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll))
+                rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll,
+                                 fused=bool(kw.get("fused", False))))
                 r = rows[-1]
                 print(f"  {system} batch {b} unroll {unroll}: {r['steps_per_s']:.3g} steps/s "
                       f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)

@@ -73,7 +73,7 @@ from mocap.sensor import delay_samples, sample_times  # noqa: E402
 from mocap.template import default_template  # noqa: E402
 from mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from models import interp, mci  # noqa: E402
-from models.predictors import make_predictor  # noqa: E402
+from models.predictors import batch_prediction_table, make_predictor, prediction_table  # noqa: E402
 
 from .checkpoint import chunk_store, pack_rows, unpack_rows  # noqa: E402
 from .config import ConfigError, field_range, PredictorConfig, parse_predictors, parse_section, read_toml  # noqa: E402
@@ -279,25 +279,6 @@ def validate_servo(cfg: ServoConfig) -> None:
 
 # ---- the chain ----------------------------------------------------------------------------------
 
-def prediction_table(pred, params, z: jax.Array, n0: int, k_max: int) -> jax.Array:
-    """P[u, k-1]: prediction of sample j + k made after absorbing z[:j + 1], j = n0 - 1 + u.
-
-    The predictor starts on z[:n0]; every later measurement is absorbed on arrival.  Shape
-    (len(z) - n0 + 1, k_max).
-    """
-    state = pred.init(params, z[:n0])
-
-    def preds(s):
-        return jnp.stack([pred.predict(params, s, k) for k in range(1, k_max + 1)])
-
-    def body(s, z_new):
-        s = pred.step(params, s, z_new)
-        return s, preds(s)
-
-    _, rest = jax.lax.scan(body, state, z[n0:])
-    return jnp.concatenate([preds(state)[None], rest], axis=0)
-
-
 def command(table: jax.Array, t: jax.Array, fs: float, d_img: float, lag: float, n0: int,
             half_width: int, window: str) -> jax.Array:
     """1 kHz command: W-S interpolation at t + lag of the freshest prediction of each sample.
@@ -321,6 +302,15 @@ def predictor_command(pred, params, z: jax.Array, t: jax.Array, tm: dict, half_w
     command at ticks ``t`` (``prediction_table`` then ``command``)."""
     table = prediction_table(pred, params, z, tm["n0"], tm["k_max"])
     return command(table, t, tm["fs"], tm["d_img"], tm["lag"], tm["n0"], half_width, window)
+
+
+def batch_predictor_command(pred, params, z: jax.Array, t: jax.Array, tm: dict, half_width: int,
+                            window: str) -> jax.Array:
+    """``predictor_command`` for every trace of ``z`` (B, T): (B, len(t)).  The tables come from
+    ``batch_prediction_table`` (the EKF's fused GPU kernel where it is enabled)."""
+    table = batch_prediction_table(pred, params, z, tm["n0"], tm["k_max"])
+    return jax.vmap(lambda tab: command(tab, t, tm["fs"], tm["d_img"], tm["lag"], tm["n0"], half_width,
+                                        window))(table)
 
 
 def predictor_params(pred, pc: PredictorConfig, sigma_mm: float, dtype):
@@ -427,8 +417,8 @@ def run_servo_config(cfg: ServoConfig, out_dir: str | Path = "results", log=None
     chain = {}
     for pc in cfg.predictors:
         pred = make_predictor(pc.name, fs, **dict(pc.static))
-        chain[pc.name] = (pred, jax.jit(jax.vmap(
-            lambda p, z, pred=pred: predictor_command(pred, p, z, t_sim, tm, hw, win), in_axes=(None, 0))))
+        chain[pc.name] = (pred, jax.jit(
+            lambda p, z, pred=pred: batch_predictor_command(pred, p, z, t_sim, tm, hw, win)))
 
     def force_metrics(cmd, y_sim, q_free):
         """Rollout pressed on the pad; metrics over the evaluated span.  Also the force the pad

@@ -59,3 +59,24 @@ def test_batch_rmse_checked_uses_xla_off_gpu():
     a = batch_rmse_checked(off, params, z, y, 280, 1)
     b = jax.vmap(lambda zz, yy: rmse_checked(off, params, zz, yy, 280, 1))(z, y)
     np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[0]))
+
+
+@pytest.mark.parametrize("dtype,tol", [("float64", 1e-11), ("float32", 5e-5)])
+@pytest.mark.parametrize("n0", [252, 300])
+def test_fused_prediction_table_equals_xla(dtype, tol, n0):
+    """The table kernel equals ``prediction_table`` (vmapped XLA scan): every prediction 1..k_max
+    samples ahead after every measurement, including the first row (the state after z[:n0]).
+    n0 = n_init: no silent steps before the first row."""
+    from models.predictors import prediction_table
+    from models.predictors.ekf_kernel import prediction_table_batch
+
+    with jax.enable_x64(dtype == "float64"):
+        dt = jnp.dtype(dtype)
+        ekf = make_predictor("ekf", RATE, harmonics=4, n_init=252)
+        params = jax.tree.map(lambda v: jnp.asarray(v, dt), ekf.default_params()._replace(sigma_r=jnp.asarray(0.9)))
+        _, z = _batch(dt, n=3, steps=330)
+        k_max = 7
+        ref = jax.jit(jax.vmap(lambda zz: prediction_table(ekf, params, zz, n0, k_max)))(z)
+        got = prediction_table_batch(ekf, params, z, n0, k_max, block=4, interpret=True)
+        assert got.shape == ref.shape == (3, 330 - n0 + 1, k_max) and got.dtype == dt
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=tol)

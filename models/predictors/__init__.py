@@ -9,8 +9,8 @@ from __future__ import annotations
 from dataclasses import fields
 
 from .ar import ARParams, ARPredictor, ARState
-from .base import (Predictor, batch_rmse_checked, rmse, rmse_checked, rollout, rollout_state, scan_steps,
-                   state_is_sound)
+from .base import (Predictor, batch_prediction_table, batch_rmse_checked, prediction_table, rmse, rmse_checked,
+                   rollout, rollout_state, scan_steps, state_is_sound)
 from .ekf import EKFParams, EKFState, FourierEKF
 from .last_cycle import LastCycle, LastCycleParams, LastCycleState
 from .wflc import WFLC, WFLCParams, WFLCState

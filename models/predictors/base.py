@@ -122,3 +122,36 @@ def batch_rmse_checked(predictor: Predictor, params, z: jax.Array, y: jax.Array,
     if out is not None:
         return out
     return jax.vmap(lambda zz, yy: rmse_checked(predictor, params, zz, yy, n_init, horizon))(z, y)
+
+
+def prediction_table(predictor: Predictor, params, z: jax.Array, n0: int, k_max: int) -> jax.Array:
+    """T[u, k-1]: prediction of sample j + k made after absorbing z[:j + 1], j = n0 - 1 + u.
+
+    The predictor starts on z[:n0]; every later measurement is absorbed on arrival.  Shape
+    (len(z) - n0 + 1, k_max).  (What a servo loop reads: the freshest predictions of every
+    sample it will need.)
+    """
+    state = predictor.init(params, z[:n0])
+
+    def preds(s):
+        return jnp.stack([predictor.predict(params, s, k) for k in range(1, k_max + 1)])
+
+    def body(s, z_new):
+        s = predictor.step(params, s, z_new)
+        return s, preds(s)
+
+    _, rest = jax.lax.scan(body, state, z[n0:])
+    return jnp.concatenate([preds(state)[None], rest], axis=0)
+
+
+def batch_prediction_table(predictor: Predictor, params, z: jax.Array, n0: int, k_max: int) -> jax.Array:
+    """``prediction_table`` for every trace of ``z`` (B, T): (B, T - n0 + 1, k_max).
+
+    Uses ``predictor.prediction_table_batch`` where the predictor has one that applies (the
+    EKF's fused GPU kernel), else ``jax.vmap`` of ``prediction_table`` (as ``batch_rmse_checked``).
+    """
+    fused = getattr(predictor, "prediction_table_batch", None)
+    out = fused(params, z, n0, k_max) if fused is not None else None
+    if out is not None:
+        return out
+    return jax.vmap(lambda zz: prediction_table(predictor, params, zz, n0, k_max))(z)

@@ -167,6 +167,15 @@ class FourierEKF:
 
         return rmse_checked_batch(self, params, z, y, n_init, horizon)
 
+    def prediction_table_batch(self, params: EKFParams, z: jax.Array, n0: int, k_max: int):
+        """``base.prediction_table`` of every trace of ``z`` (B, T) through the fused GPU kernel,
+        or None where it does not apply (as ``rmse_checked_batch``)."""
+        if not (self.fused and self.structured and jax.default_backend() == "gpu"):
+            return None
+        from .ekf_kernel import prediction_table_batch
+
+        return prediction_table_batch(self, params, z, n0, k_max)
+
     def predict(self, params: EKFParams, state: EKFState, k: int) -> jax.Array:
         """y(t + k dt) = h(F^k x): every theta_i advances by i * omega * k * dt."""
         m = self.harmonics

@@ -1,7 +1,10 @@
 """The Fourier-series EKF rollout as one fused GPU kernel (Pallas/Triton): state kept on chip.
 
 Same recursion as ``ekf.FourierEKF.step`` (Yuen et al. 2009, Section 4.1.3) and the same
-prediction (eq. 5 with every theta_i advanced by i omega k dt); only the schedule differs.  The
+prediction (eq. 5 with every theta_i advanced by i omega k dt); only the schedule differs.  Two
+kernels share the unrolled step (``_Unrolled``): ``rmse_checked_batch`` (a sweep's per-trace RMSE
+at one horizon, ``base.rmse_checked``) and ``prediction_table_batch`` (predictions 1..k_max
+samples ahead after every measurement, ``base.prediction_table``, the servo's predictive stage).  The
 XLA version, vmapped and scanned, writes each trace's 18 x 18 covariance to HBM and reads it
 back several times per time step (1.3 kB per trace in float32), so it is bound by HBM
 bandwidth.  Here one GPU thread owns one trace for the whole rollout: state and covariance
@@ -43,46 +46,44 @@ def _pow2(n: int) -> int:
     return 1 << max(0, (n - 1).bit_length())
 
 
-def _kernel(par_ref, x_ref, p_ref, z_ref, y_ref, acc_ref, xo_ref, po_ref, *, m: int, n_steps: int,
-            horizon: int, dt: float):
-    n = 2 * m + 2
-    w = m + 1                                   # index of omega
-    theta = range(m + 2, n)
-    e = [0.0] * n
-    for i in range(1, m + 1):
-        e[m + 1 + i] = float(i)                 # F = I + dt e w^T
-    pairs = _pairs(n)
-    index = {ab: k for k, ab in enumerate(pairs)}
+class _Unrolled:
+    """The EKF recursion on per-entry values (one per trace of a block), unrolled at trace time.
 
-    def pidx(a, b):
-        return index[(a, b) if a <= b else (b, a)]
+    ``x`` is a list of the n state entries, ``p`` of the covariance's upper triangle (``pairs``
+    order).  Used inside the Pallas kernels; every operation is elementwise over the block."""
 
-    r2 = par_ref[0]
-    q = [par_ref[1]] + [par_ref[2]] * m + [par_ref[3]] + [par_ref[4]] * m  # q_c, q_r, q_omega, q_theta
-    two_pi = 2.0 * jnp.pi
+    def __init__(self, m: int, dt: float, par_ref):
+        self.m, self.dt, self.n = m, dt, 2 * m + 2
+        self.w = m + 1                                   # index of omega
+        self.theta = range(m + 2, self.n)
+        self.e = [0.0] * self.n
+        for i in range(1, m + 1):
+            self.e[m + 1 + i] = float(i)                 # F = I + dt e w^T
+        self.pairs = _pairs(self.n)
+        self.index = {ab: k for k, ab in enumerate(self.pairs)}
+        self.r2 = par_ref[0]
+        self.q = [par_ref[1]] + [par_ref[2]] * m + [par_ref[3]] + [par_ref[4]] * m  # q_c, q_r, q_omega, q_theta
 
-    def body(t, carry):
-        x, p, acc = list(carry[0]), list(carry[1]), carry[2]
+    def pidx(self, a, b):
+        return self.index[(a, b) if a <= b else (b, a)]
+
+    def predict(self, x, k: int):
+        """h(F^k x): every theta_i advanced by i omega k dt (eq. 5)."""
+        m, om = self.m, x[self.w]
+        return x[0] + sum(x[1 + i] * jnp.sin(x[m + 2 + i] + (self.dt * k * (i + 1)) * om) for i in range(m))
+
+    def step(self, x, p, z):
+        """One predict + update with measurement ``z``; returns (x, p, h(F x))."""
+        m, n, dt, w, e, pairs = self.m, self.n, self.dt, self.w, self.e, self.pairs
         om = x[w]
-        # x- = F x: every theta_i advances by i omega dt
-        xp = list(x)
-        for j in theta:
+        xp = list(x)                            # x- = F x: every theta_i advances by i omega dt
+        for j in self.theta:
             xp[j] = x[j] + (dt * e[j]) * om
-        if horizon == 1:
-            s = [jnp.sin(xp[j]) for j in theta]
-            c = [jnp.cos(xp[j]) for j in theta]
-            h = xp[0] + sum(xp[1 + i] * s[i] for i in range(m))
-            pred = h
-        else:
-            pred = x[0] + sum(x[1 + i] * jnp.sin(x[m + 2 + i] + (dt * horizon * (i + 1)) * om)
-                              for i in range(m))
-            s = [jnp.sin(xp[j]) for j in theta]
-            c = [jnp.cos(xp[j]) for j in theta]
-            h = xp[0] + sum(xp[1 + i] * s[i] for i in range(m))
-        err = pred - y_ref[t, :]
-        acc = acc + err * err
+        s = [jnp.sin(xp[j]) for j in self.theta]
+        c = [jnp.cos(xp[j]) for j in self.theta]
+        h = xp[0] + sum(xp[1 + i] * s[i] for i in range(m))
         # P- = F P F^T + Q = P + dt (e v^T + v e^T) + dt^2 P_ww e e^T + Q, v = P[:, omega]
-        v = [p[pidx(a, w)] for a in range(n)]
+        v = [p[self.pidx(a, w)] for a in range(n)]
         pww = v[w]
         pp = list(p)
         for k, (a, b) in enumerate(pairs):
@@ -90,7 +91,7 @@ def _kernel(par_ref, x_ref, p_ref, z_ref, y_ref, acc_ref, xo_ref, po_ref, *, m: 
             if e[a] or e[b]:
                 val = val + dt * (e[a] * v[b] + v[a] * e[b]) + (dt * dt * e[a] * e[b]) * pww
             if a == b:
-                val = val + q[a]
+                val = val + self.q[a]
             pp[k] = val
         jac = [None] * n                        # H = [1, sin theta_i, 0, r_i cos theta_i]
         for i in range(m):
@@ -98,29 +99,129 @@ def _kernel(par_ref, x_ref, p_ref, z_ref, y_ref, acc_ref, xo_ref, po_ref, *, m: 
             jac[m + 2 + i] = xp[1 + i] * c[i]
         u = []
         for a in range(n):
-            acc_u = pp[pidx(a, 0)]
+            acc_u = pp[self.pidx(a, 0)]
             for b in range(1, n):
                 if b != w:
-                    acc_u = acc_u + pp[pidx(a, b)] * jac[b]
+                    acc_u = acc_u + pp[self.pidx(a, b)] * jac[b]
             u.append(acc_u)
-        s_inn = r2 + u[0] + sum(jac[b] * u[b] for b in range(1, n) if b != w)
+        s_inn = self.r2 + u[0] + sum(jac[b] * u[b] for b in range(1, n) if b != w)
         inv = 1.0 / s_inn
-        gain = (z_ref[t, :] - h) * inv
+        gain = (z - h) * inv
         xn = [xp[a] + u[a] * gain for a in range(n)]
-        for j in theta:                         # wrap to [-pi, pi)
+        two_pi = 2.0 * jnp.pi
+        for j in self.theta:                    # wrap to [-pi, pi)
             xn[j] = xn[j] - two_pi * jnp.floor((xn[j] + jnp.pi) / two_pi)
         pn = [pp[k] - (u[a] * inv) * u[b] for k, (a, b) in enumerate(pairs)]
-        return tuple(xn), tuple(pn), acc
+        return xn, pn, h
 
-    x0 = tuple(x_ref[a, :] for a in range(n))
-    p0 = tuple(p_ref[k, :] for k in range(len(pairs)))
-    acc0 = jnp.zeros_like(x0[0])
-    x, p, acc = jax.lax.fori_loop(0, n_steps, body, (x0, p0, acc0))
-    acc_ref[...] = acc
-    for a in range(n):
+
+def _load_state(f: _Unrolled, x_ref, p_ref):
+    return tuple(x_ref[a, :] for a in range(f.n)), tuple(p_ref[k, :] for k in range(len(f.pairs)))
+
+
+def _store_state(f: _Unrolled, x, p, xo_ref, po_ref):
+    for a in range(f.n):
         xo_ref[a, :] = x[a]
-    for k in range(len(pairs)):
+    for k in range(len(f.pairs)):
         po_ref[k, :] = p[k]
+
+
+def _rmse_kernel(par_ref, x_ref, p_ref, z_ref, y_ref, acc_ref, xo_ref, po_ref, *, m: int, n_steps: int,
+                 horizon: int, dt: float):
+    """Squared prediction errors at ``horizon`` summed over the rollout (``base.rollout``)."""
+    f = _Unrolled(m, dt, par_ref)
+
+    def body(t, carry):
+        x, p, acc = carry
+        pred = f.predict(x, horizon) if horizon > 1 else None
+        xn, pn, h = f.step(x, p, z_ref[t, :])
+        err = (h if horizon == 1 else pred) - y_ref[t, :]
+        return tuple(xn), tuple(pn), acc + err * err
+
+    x0, p0 = _load_state(f, x_ref, p_ref)
+    x, p, acc = jax.lax.fori_loop(0, n_steps, body, (x0, p0, jnp.zeros_like(x0[0])))
+    acc_ref[...] = acc
+    _store_state(f, x, p, xo_ref, po_ref)
+
+
+def _table_kernel(par_ref, x_ref, p_ref, z_ref, o_ref, xo_ref, po_ref, *, m: int, n_pre: int, n_rows: int,
+                  k_max: int, dt: float):
+    """``base.prediction_table``: absorb z[:n_pre] silently, then row 0 = predictions 1..k_max of
+    that state and row u = those after absorbing z[n_pre + u - 1].  One loop (the step is
+    unrolled once, which halves Triton's compile): step t writes row max(t - n_pre + 1, 0), so
+    the silent steps write row 0 and the last of them (or the state before the loop, n_pre = 0)
+    leaves the right one."""
+    f = _Unrolled(m, dt, par_ref)
+
+    def write(row, x):
+        for k in range(1, k_max + 1):
+            o_ref[k - 1, row, :] = f.predict(x, k)
+
+    def body(t, carry):
+        xn, pn, _ = f.step(carry[0], carry[1], z_ref[t, :])
+        write(jnp.maximum(t - n_pre + 1, 0), xn)
+        return tuple(xn), tuple(pn)
+
+    x, p = _load_state(f, x_ref, p_ref)
+    if n_pre == 0:
+        write(0, x)
+    x, p = jax.lax.fori_loop(0, n_pre + n_rows - 1, body, (x, p))
+    _store_state(f, x, p, xo_ref, po_ref)
+
+
+def _lay(a, rows: int, bpad: int, dtype):
+    """(B, r) -> (rows, bpad), zero padded: traces on the minor axis."""
+    out = jnp.zeros((rows, bpad), dtype)
+    return out.at[:a.shape[1], :a.shape[0]].set(a.T)
+
+
+def _fused_call(ekf: FourierEKF, params: EKFParams, state: EKFState, kernel, inputs, out_rows, bsz: int,
+                block: int, interpret: bool, num_warps: int):
+    """Run ``kernel`` over blocks of ``block`` traces: inputs (par, x0, p0, *inputs) laid out with
+    traces minor; outputs ``out_rows`` (leading shapes) and the final (x, P).  Returns (outputs
+    trimmed to the batch, final state as EKFState, sound flags)."""
+    dtype = state.x.dtype
+    n = ekf.dim
+    pairs = _pairs(n)
+    rows_a = jnp.asarray([a for a, _ in pairs])
+    rows_b = jnp.asarray([b for _, b in pairs])
+    bpad = -(-bsz // block) * block
+    npad, kpad = _pow2(n), _pow2(len(pairs))
+    x0 = _lay(state.x, npad, bpad, dtype)
+    p0 = _lay(state.cov[:, rows_a, rows_b], kpad, bpad, dtype)
+    par = jnp.zeros((8,), dtype).at[:5].set(jnp.stack([
+        params.sigma_r ** 2, params.q_c, params.q_r, params.q_omega, params.q_theta]).astype(dtype))
+    ins = [_lay(a, _pow2(a.shape[1]), bpad, dtype) for a in inputs]
+
+    def spec(lead):
+        nd = len(lead)
+        return pl.BlockSpec((*lead, block), lambda i: (0,) * nd + (i,))
+
+    extra = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        extra["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+    outs = pl.pallas_call(
+        kernel,
+        out_shape=tuple(jax.ShapeDtypeStruct((*lead, bpad), dtype) for lead in (*out_rows, (npad,), (kpad,))),
+        grid=(bpad // block,),
+        in_specs=[pl.BlockSpec((8,), lambda i: (0,)), spec((npad,)), spec((kpad,))]
+                 + [spec(a.shape[:-1]) for a in ins],
+        out_specs=tuple(spec(lead) for lead in (*out_rows, (npad,), (kpad,))),
+        interpret=interpret, **extra,
+    )(par, x0, p0, *ins)
+    *res, xo, po = outs
+    x = xo[:n, :bsz].T
+    upper = jnp.zeros((bsz, n, n), dtype).at[:, rows_a, rows_b].set(po[:len(pairs), :bsz].T)
+    cov = upper + jnp.swapaxes(upper, 1, 2) - jnp.eye(n, dtype=dtype) * jnp.diagonal(upper, axis1=1, axis2=2)[:, None, :]
+    sound = jax.vmap(lambda xx, cc: state_is_sound(EKFState(x=xx, cov=cc)))(x, cov)
+    return [r[..., :bsz] for r in res], EKFState(x=x, cov=cov), sound
+
+
+def _check(ekf: FourierEKF, k: int, what: str):
+    if ekf.harmonics < 1 or k < 1:
+        raise ValueError(f"harmonics and {what} must be >= 1")
 
 
 @functools.partial(jax.jit, static_argnames=("ekf", "n_init", "horizon", "block", "interpret", "num_warps"))
@@ -128,50 +229,34 @@ def rmse_checked_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, y: jax.
                        horizon: int, block: int = 128, interpret: bool = False, num_warps: int = 4):
     """(RMSE, sound) per trace of ``z``, ``y`` (B, T): the batched equal of
     ``jax.vmap(models.predictors.rmse_checked)`` for the EKF, through the fused kernel."""
-    if ekf.harmonics < 1 or horizon < 1:
-        raise ValueError("harmonics and horizon must be >= 1")
+    _check(ekf, horizon, "horizon")
     bsz, steps = z.shape
-    dtype = z.dtype
     start = n_init - horizon + 1
     n_out = steps - n_init
     state = jax.vmap(lambda zz: ekf.init(params, zz[:start]))(z)
-    n = ekf.dim
-    pairs = _pairs(n)
-    rows_a = jnp.asarray([a for a, _ in pairs])
-    rows_b = jnp.asarray([b for _, b in pairs])
-    bpad = -(-bsz // block) * block
-    npad, kpad, tpad = _pow2(n), _pow2(len(pairs)), _pow2(n_out)
-
-    def lay(a, rows):  # (B, r) -> (rows, bpad), zero padded
-        out = jnp.zeros((rows, bpad), dtype)
-        return out.at[:a.shape[1], :bsz].set(a.T)
-
-    x0 = lay(state.x, npad)
-    p0 = lay(state.cov[:, rows_a, rows_b], kpad)
-    zt = lay(z[:, start:start + n_out], tpad)
-    yt = lay(y[:, n_init:], tpad)
-    par = jnp.zeros((8,), dtype).at[:5].set(jnp.stack([
-        params.sigma_r ** 2, params.q_c, params.q_r, params.q_omega, params.q_theta]).astype(dtype))
-    col = lambda rows: pl.BlockSpec((rows, block), lambda i: (0, i))  # noqa: E731
-    kernel = functools.partial(_kernel, m=ekf.harmonics, n_steps=n_out, horizon=horizon,
+    tpad = _pow2(n_out)
+    kernel = functools.partial(_rmse_kernel, m=ekf.harmonics, n_steps=n_out, horizon=horizon,
                                dt=1.0 / ekf.rate_hz)
-    extra = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as plgpu
-
-        extra["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
-    acc, xo, po = pl.pallas_call(
-        kernel,
-        out_shape=(jax.ShapeDtypeStruct((bpad,), dtype), jax.ShapeDtypeStruct((npad, bpad), dtype),
-                   jax.ShapeDtypeStruct((kpad, bpad), dtype)),
-        grid=(bpad // block,),
-        in_specs=[pl.BlockSpec((8,), lambda i: (0,)), col(npad), col(kpad), col(tpad), col(tpad)],
-        out_specs=(pl.BlockSpec((block,), lambda i: (i,)), col(npad), col(kpad)),
-        interpret=interpret, **extra,
-    )(par, x0, p0, zt, yt)
-    r = jnp.sqrt(acc[:bsz] / n_out)
-    x = xo[:n, :bsz].T
-    upper = jnp.zeros((bsz, n, n), dtype).at[:, rows_a, rows_b].set(po[:len(pairs), :bsz].T)
-    cov = upper + jnp.swapaxes(upper, 1, 2) - jnp.eye(n, dtype=dtype) * jnp.diagonal(upper, axis1=1, axis2=2)[:, None, :]
-    sound = jax.vmap(lambda xx, cc: state_is_sound(EKFState(x=xx, cov=cc)))(x, cov)
+    (acc,), _, sound = _fused_call(ekf, params, state, kernel, [z[:, start:start + n_out], y[:, n_init:]],
+                                   [()], bsz, block, interpret, num_warps)
+    r = jnp.sqrt(acc / n_out)
     return r, jnp.isfinite(r) & sound
+
+
+@functools.partial(jax.jit, static_argnames=("ekf", "n0", "k_max", "block", "interpret", "num_warps"))
+def prediction_table_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, n0: int, k_max: int,
+                           block: int = 128, interpret: bool = False, num_warps: int = 4) -> jax.Array:
+    """``models.predictors.prediction_table`` for every trace of ``z`` (B, T), through the fused
+    kernel: (B, T - n0 + 1, k_max).  The filter starts from the FFT + least-squares
+    initialisation on z[:n_init] (XLA); every later step runs in the kernel."""
+    _check(ekf, k_max, "k_max")
+    if n0 < ekf.n_init:
+        raise ValueError(f"n0 = {n0}: the EKF needs n_init = {ekf.n_init} samples to start")
+    bsz, steps = z.shape
+    n_rows = steps - n0 + 1
+    state = jax.vmap(lambda zz: ekf.init_from_samples(params, zz[:ekf.n_init]))(z)
+    kernel = functools.partial(_table_kernel, m=ekf.harmonics, n_pre=n0 - ekf.n_init, n_rows=n_rows,
+                               k_max=k_max, dt=1.0 / ekf.rate_hz)
+    (tab,), _, _ = _fused_call(ekf, params, state, kernel, [z[:, ekf.n_init:]],
+                               [(_pow2(k_max), _pow2(n_rows))], bsz, block, interpret, num_warps)
+    return jnp.transpose(tab[:k_max, :n_rows], (2, 1, 0))
