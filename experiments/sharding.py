@@ -3,9 +3,12 @@
 Every trial of a study is independent, so the batch axis is the one to split: the trial keys of
 a chunk are placed on a one-axis mesh over all devices (``NamedSharding(mesh, P("trials"))``) and
 the jitted trace generator and predictors, which are ``vmap``\\ s over that axis, are partitioned
-by XLA with no communication.  A chunk whose size is not a multiple of the device count is padded
-with copies of its last key and the padding is cut off the results, so results do not depend on
-the number of devices (tested with forced host devices: ``tests/test_sharding.py``).
+by XLA with no communication.  A chunk is padded with copies of its last key to a multiple of
+``LANES`` x the device count and the padding is cut off the results.  The ``LANES`` (16) matter
+on CPUs: XLA vectorises over the trials, and a trial in the scalar remainder of a vector loop
+gets differently rounded sin/cos; with whole vectors on every device, results are bit-identical
+whatever the number of devices and the chunk size (tested with forced host devices,
+``tests/test_sharding.py``, and chunked vs unchunked, ``tests/test_sweep.py``).
 
 Several machines: start one process per machine with the same config and call
 ``initialize_distributed`` first (``mocomp run --distributed [--coordinator HOST:PORT
@@ -36,14 +39,18 @@ def trial_mesh(n_devices: int | None = None) -> jax.sharding.Mesh:
     return jax.make_mesh((n,), (AXIS,), axis_types=(AxisType.Auto,), devices=devices[:n])
 
 
+LANES = 16  # trials per device are padded to a multiple of this (the widest CPU vector: 16 float32)
+
+
 def padded_size(n: int, mesh: jax.sharding.Mesh) -> int:
-    d = mesh.devices.size
+    """``n`` rounded up to a multiple of ``LANES`` x the device count."""
+    d = mesh.devices.size * LANES
     return -(-n // d) * d
 
 
 def shard_trials(x, mesh: jax.sharding.Mesh):
-    """Pad ``x`` (leading axis = trials) to a multiple of the device count with copies of its
-    last row, and lay it out over ``mesh``; returns (sharded array, original length)."""
+    """Pad ``x`` (leading axis = trials) to ``padded_size`` with copies of its last row, and lay
+    it out over ``mesh``; returns (sharded array, original length)."""
     n = x.shape[0]
     pad = padded_size(n, mesh) - n
     if pad:

@@ -3,8 +3,7 @@
 Two CPU processes on this machine stand in for two machines: they meet at a local coordinator
 (``jax.distributed`` with gloo collectives), shard the trials over both processes' devices,
 gather the results, and only process 0 writes.  Reference: the same config run by one process.
-Tolerance as in test_sharding.py (1e-4 relative per trial in float32: XLA's CPU vector loops
-round remainder lanes differently when a process holds a different share of the batch).
+Exact per trial, as in test_sharding.py (each process's block of trials is whole vectors).
 """
 from __future__ import annotations
 
@@ -73,7 +72,7 @@ def test_two_processes_equal_one(tmp_path):
     assert sorted(a.files) == sorted(b.files) == ["ar/0", "ar/1", "ekf/0", "ekf/1"]
     for k in a.files:
         assert a[k].shape == (9,) and np.all(np.isfinite(a[k]))
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=0, err_msg=k)
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     # one writer: one set of files, no temporary or work files left behind
     files = sorted(p.name for p in (tmp_path / "multi").iterdir() if p.is_file())
     assert files == ["mp.csv", "mp.json", "mp.png", "mp_trials.npz"]

@@ -4,11 +4,11 @@ The device count must be fixed before JAX starts, so the sweep runs in a subproc
 ``--xla_force_host_platform_device_count=4``: once over 4 CPU devices, once over 1 (the unsharded
 path), with a chunk (7 trials) that is not a multiple of the device count, so padding is exercised.
 
-Tolerance: every trial is computed by the same program, but XLA's CPU code vectorises over the
-batch and a trace that lands in a vector loop's remainder takes the scalar sin/cos path, which
-rounds differently (measured: <= 5e-6 relative in float32 for the AR/EKF, 3.3e-5 for the WFLC,
-whose adaptive gains amplify last-bit differences).  So per-trial RMSEs must agree to 1e-4
-relative in float32 and 1e-12 in float64, and every trial must be present exactly once.
+Exact: every trial is computed by the same program, and each device's block of trials is padded
+to a multiple of ``sharding.LANES`` (16), so no trial falls in the scalar remainder of XLA's CPU
+vector loops (whose sin/cos round differently: before the padding, float32 results differed by
+up to 3.3e-5 relative).  Per-trial RMSEs must be equal bit for bit in float32 and float64, and
+every trial must be present exactly once.
 """
 from __future__ import annotations
 
@@ -57,8 +57,8 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     info = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert info == {"devices": 4, "shards": 4, "padded": 8, "n": 7}
-    for dt, rtol in (("float32", 1e-4), ("float64", 1e-12)):
+    assert info == {"devices": 4, "shards": 4, "padded": 64, "n": 7}
+    for dt, rtol in (("float32", 0.0), ("float64", 0.0)):
         a = np.load(tmp_path / f"d4_{dt}" / "fig9a_noise_trials.npz")
         b = np.load(tmp_path / f"d1_{dt}" / "fig9a_noise_trials.npz")
         assert sorted(a.files) == sorted(b.files) and len(a.files) == 10  # 5 predictors x 2 conditions

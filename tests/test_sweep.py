@@ -46,6 +46,10 @@ def test_chunking_does_not_change_results(tmp_path):
     run_study(_cfg(), tmp_path / "a", log=_quiet)
     run_study(_cfg(eval={"chunk": 4}), tmp_path / "b", log=_quiet)
     assert (tmp_path / "a" / "small.csv").read_bytes() == (tmp_path / "b" / "small.csv").read_bytes()
+    a, b = np.load(tmp_path / "a" / "small_trials.npz"), np.load(tmp_path / "b" / "small_trials.npz")
+    assert sorted(a.files) == sorted(b.files) and a.files
+    for k in a.files:  # every trial bit for bit (chunks are padded to whole vectors: sharding.LANES)
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_different_seed_different_numbers(tmp_path):
