@@ -46,6 +46,7 @@ Positions are in metres inside this module; experiments convert from millimetres
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 from typing import NamedTuple
@@ -65,9 +66,24 @@ ENVELOPE_M = 0.05  # Discussion: "the compensating motions are limited to 5 cm"
 
 # ---- model ------------------------------------------------------------------------------------
 
-def load_model(differentiable: bool = True, xml_path: str | Path = XML_PATH) -> mujoco.MjModel:
-    """The arm's MjModel.  ``differentiable`` removes every constraint row (module docstring)."""
-    return mjx_util.load_model(xml_path, differentiable)
+JACOBIANS = {"dense": mujoco.mjtJacobian.mjJAC_DENSE, "sparse": mujoco.mjtJacobian.mjJAC_SPARSE,
+             "auto": mujoco.mjtJacobian.mjJAC_AUTO}
+
+
+def load_model(differentiable: bool = True, xml_path: str | Path = XML_PATH,
+               jacobian: str | None = None) -> mujoco.MjModel:
+    """The arm's MjModel.  ``differentiable`` removes every constraint row (module docstring).
+
+    ``jacobian`` ("dense", "sparse", "auto"; None keeps the XML's, auto) sets ``opt.jacobian``,
+    the storage of the mass matrix in MJX: with "sparse" MJX factorises and solves M (in
+    ``factor_m`` / ``solve_m``, also in the Euler integrator's implicit damping) by its pure-JAX
+    tree LDL^T (gathers and scatter-adds, no linear-algebra custom call) instead of a dense
+    Cholesky (``jax.scipy.linalg.cho_factor`` / ``cho_solve``).  Same equations, other rounding
+    (auto is dense at nv = 6 except on a TPU)."""
+    m = mjx_util.load_model(xml_path, differentiable)
+    if jacobian is not None:
+        m.opt.jacobian = JACOBIANS[jacobian]
+    return m
 
 
 put_model = mjx_util.put_model
@@ -181,15 +197,67 @@ def orientation_error(r: jax.Array, r0: jax.Array) -> jax.Array:
     return 0.5 * jnp.sum(jnp.cross(r.T, r0.T), axis=0)
 
 
-def dls(jac: jax.Array, v: jax.Array, lam) -> jax.Array:
-    """Damped least squares qd = J^T (J J^T + lambda^2 I)^-1 v."""
+def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+    """x = a^-1 b for a symmetric positive definite ``a`` (..., n, n) and ``b`` (..., n): an LDL^T
+    factorisation and the two triangular solves written out entry by entry (Python loops over the
+    n (n + 1) / 2 entries of the lower triangle, n small), so that XLA compiles it to fused
+    elementwise code -- no linear-algebra custom call (LU / Cholesky of cuSolver or LAPACK) for
+    a tiny matrix.  Reads only the lower triangle of ``a``; no pivoting (``a`` must be SPD, as
+    J J^T + lambda^2 I is).  Differentiable; vmaps."""
+    n = a.shape[-1]
+    el = [[None] * n for _ in range(n)]   # unit lower triangular factor, below the diagonal
+    dg = [None] * n                       # the diagonal D
+    for j in range(n):
+        dg[j] = a[..., j, j] - sum(el[j][k] * el[j][k] * dg[k] for k in range(j))
+        inv = 1.0 / dg[j]
+        for i in range(j + 1, n):
+            el[i][j] = (a[..., i, j] - sum(el[i][k] * el[j][k] * dg[k] for k in range(j))) * inv
+    y = [None] * n                        # L y = b
+    for i in range(n):
+        y[i] = b[..., i] - sum(el[i][k] * y[k] for k in range(i))
+    x = [None] * n                        # L^T x = D^-1 y
+    for i in reversed(range(n)):
+        x[i] = y[i] / dg[i] - sum(el[k][i] * x[k] for k in range(i + 1, n))
+    return jnp.stack(x, axis=-1)
+
+
+def dls(jac: jax.Array, v: jax.Array, lam, solve: str = "linalg") -> jax.Array:
+    """Damped least squares qd = J^T (J J^T + lambda^2 I)^-1 v; ``solve``: "linalg"
+    (``jnp.linalg.solve``, LU) or "spd" (``spd_solve``, the same system by unrolled LDL^T)."""
     jjt = jac @ jac.T + lam ** 2 * jnp.eye(jac.shape[0], dtype=jac.dtype)
+    if solve == "spd":
+        return jac.T @ spd_solve(jjt, v)
+    if solve != "linalg":
+        raise ValueError(f"dls solve must be 'linalg' or 'spd', not {solve!r}")
     return jac.T @ jnp.linalg.solve(jjt, v)
 
 
+@jax.tree_util.register_static
+@dataclasses.dataclass(frozen=True)
+class ArmOptions:
+    """Compile-time choices of how ``control`` computes the same quantities (a static pytree
+    node: no leaves, part of the tree structure, so jit retraces when they change).
+
+    dls_solve: "linalg" (default, ``jnp.linalg.solve``) or "spd" (``spd_solve``) for the DLS
+      6 x 6 system;
+    mass_mul:  "full_m" (default, ``mjx.full_m(model, d) @ acc``) or "mul_m" (``mjx.mul_m(model,
+      d, acc)``, no dense M built when the model is sparse) for M(q) acc of the computed torque."""
+
+    dls_solve: str = "linalg"
+    mass_mul: str = "full_m"
+
+    def __post_init__(self):
+        if self.dls_solve not in ("linalg", "spd"):
+            raise ValueError(f"dls_solve must be 'linalg' or 'spd', not {self.dls_solve!r}")
+        if self.mass_mul not in ("full_m", "mul_m"):
+            raise ValueError(f"mass_mul must be 'full_m' or 'mul_m', not {self.mass_mul!r}")
+
+
 def control(model: mjx.Model, d: mjx.Data, st: TrackState, p_cmd: jax.Array, r0: jax.Array,
-            g: TrackGains, phys: ArmPhysics, idx: Ids, dt):
-    """One control period: command filter, DLS differential IK, computed torque (docstring)."""
+            g: TrackGains, phys: ArmPhysics, idx: Ids, dt, opts: ArmOptions | None = None):
+    """One control period: command filter, DLS differential IK, computed torque (docstring);
+    ``opts`` (default ``ArmOptions()``) picks how the linear algebra is done."""
+    opts = ArmOptions() if opts is None else opts
     a = dt / (g.tau_s + dt)
     x_f = st.x_f + a * (p_cmd - st.x_f)
     xd_f = (x_f - st.x_f) / dt
@@ -198,23 +266,25 @@ def control(model: mjx.Model, d: mjx.Data, st: TrackState, p_cmd: jax.Array, r0:
     jp, jr = mjx.jac(model, d, x, idx.linac)
     jac = jnp.concatenate([jp.T, jr.T], axis=0)  # (6, nv)
     v = jnp.concatenate([xd_f + g.k_task * (x_f - x), g.k_task * orientation_error(r, r0)])
-    qd_ref = dls(jac, v, g.damping_dls)
+    qd_ref = dls(jac, v, g.damping_dls, opts.dls_solve)
     lo, hi = phys.q_min + g.q_margin, phys.q_max - g.q_margin
     q_ref = jnp.clip(st.q_ref + dt * qd_ref, lo, hi)
     qd_ref = (q_ref - st.q_ref) / dt
     q, qd = d.qpos, d.qvel
     w = g.omega_joint
     acc = w * w * (q_ref - q) + 2.0 * w * (qd_ref - qd)
-    tau = mjx.full_m(model, d) @ acc + d.qfrc_bias + phys.damping * qd
+    m_acc = mjx.mul_m(model, d, acc) if opts.mass_mul == "mul_m" else mjx.full_m(model, d) @ acc
+    tau = m_acc + d.qfrc_bias + phys.damping * qd
     tau = jnp.clip(tau, -phys.torque_max, phys.torque_max)
     return tau, TrackState(x_f=x_f, q_ref=q_ref, qd_ref=qd_ref)
 
 
 class Arm(NamedTuple):
-    """What a rollout needs besides the target (pytree: MJX model + physics)."""
+    """What a rollout needs besides the target (pytree: MJX model + physics + static options)."""
 
     model: mjx.Model
     phys: ArmPhysics
+    opts: ArmOptions = ArmOptions()
 
 
 @functools.lru_cache(maxsize=1)
@@ -222,8 +292,24 @@ def _plain() -> mujoco.MjModel:
     return load_model(differentiable=False)
 
 
-def make_arm(dtype=jnp.float32) -> Arm:
-    return Arm(model=put_model(load_model(differentiable=True)), phys=default_physics(_plain(), dtype))
+FAST = {"jacobian": "sparse", "dls_solve": "spd", "mass_mul": "mul_m"}
+
+
+def make_arm(dtype=jnp.float32, *, jacobian: str | None = None, dls_solve: str = "linalg",
+             mass_mul: str = "full_m", fast: bool = False) -> Arm:
+    """The differentiable arm for ``rollout``.  The defaults are the original computation; the
+    options change only how the same equations are evaluated (results equal up to rounding):
+
+    jacobian:  MJX mass-matrix storage, "sparse" = pure-JAX LDL^T in MJX's factor_m / solve_m
+               (``load_model``); None keeps the XML's (auto: dense Cholesky here);
+    dls_solve: "spd" = ``spd_solve`` for the DLS system (``dls``);
+    mass_mul:  "mul_m" = ``mjx.mul_m`` for M(q) acc in ``control``;
+    fast:      all three (``FAST``), overriding the others: no LAPACK / cuSolver factorisation
+               or triangular solve per step (for throughput on a GPU)."""
+    if fast:
+        jacobian, dls_solve, mass_mul = FAST["jacobian"], FAST["dls_solve"], FAST["mass_mul"]
+    return Arm(model=put_model(load_model(differentiable=True, jacobian=jacobian)),
+               phys=default_physics(_plain(), dtype), opts=ArmOptions(dls_solve, mass_mul))
 
 
 def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: jax.Array | None = None):
@@ -232,7 +318,7 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
     current focus.  ``center`` is the nominal target (default ``target[0]``) of the 5 cm envelope.
     Returns (focus position (T, 3), joint angles (T, 6), joint torques (T, 6)) at the start of
     every period.  vmap over trials; differentiable (no constraint rows)."""
-    model, phys = arm
+    model, phys, opts = arm
     idx = ids(_plain())
     dt = model.opt.timestep
     center = target[0] if center is None else center
@@ -247,7 +333,7 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
         d, s = carry
         p_k, tgt_k = inp
         p_k = clip_envelope(p_k, center, g.envelope_m)
-        tau, s = control(model, d, s, p_k, r0, g, phys, idx, dt)
+        tau, s = control(model, d, s, p_k, r0, g, phys, idx, dt, opts)
         x = d.site_xpos[idx.focus]
         q = d.qpos
         d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys),

@@ -1,0 +1,223 @@
+"""The arm's evaluation options (models/arm.py: ``make_arm(jacobian=, dls_solve=, mass_mul=, fast=)``,
+``spd_solve``): the same equations as the default rollout, equal up to rounding.  One compiled
+rollout per variant and dtype (~10 s each on 2 CPU cores)."""
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from models import arm
+
+DT = 0.004
+N_STEPS = 250  # 1 s at 250 Hz
+
+
+def _breathing_case(dtype, batch=2, seed=0, amplitude_mm=10.0, period_s=4.0):
+    """experiments/bench_mjx.py::arm_case's target: the focus moved sinusoidally from the treatment
+    pose (random 3-D direction, amplitude and phase per trace, zero displacement at t = 0)."""
+    mj = arm.load_model(differentiable=False)
+    q_home = arm.home_qpos(mj)
+    x0 = arm.focus_pose(mj, q_home)[0]
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(batch, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    amp = amplitude_mm * rng.uniform(0.5, 1.0, size=(batch, 1))
+    phase = rng.uniform(0.0, 2 * np.pi, size=(batch, 1))
+    t = np.arange(N_STEPS) * DT
+    s = amp * (np.sin(2 * np.pi * t / period_s + phase) - np.sin(phase))
+    target = jnp.asarray(x0 + s[:, :, None] * u[:, None, :] * arm.MM, dtype)
+    return target, jnp.asarray(q_home, dtype), arm.default_gains(0.104, 0.212, dtype), jnp.asarray(x0, dtype)
+
+
+# XLA CPU backend optimisation off: the compilation takes ~2/3 of the time (same HLO, same
+# equations; rounding-level differences only), and the four rollouts compile in parallel threads.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+# fast = all three options at once (each piece is also checked alone below)
+VARIANTS = {(jnp.float64, "default"): {}, (jnp.float64, "fast"): {"fast": True},
+            (jnp.float32, "default"): {}, (jnp.float32, "fast"): {"fast": True}}
+
+
+def _compile_all(fns_args):
+    """AOT-compile [(fn, args)] (lowering in this thread, XLA compilation in a thread pool) and run."""
+    lowered = []
+    for fn, args, x64 in fns_args:
+        with jax.enable_x64(x64):
+            lowered.append(jax.jit(fn).lower(*args))
+    with ThreadPoolExecutor(len(lowered)) as ex:
+        compiled = list(ex.map(lambda lo: lo.compile(FAST_COMPILE), lowered))
+    out = []
+    for co, (_, args, x64) in zip(compiled, fns_args):
+        with jax.enable_x64(x64):
+            out.append(jax.tree.map(lambda v: np.asarray(v, float), co(*args)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs():
+    jobs, keys, targets = [], list(VARIANTS), {}
+    for dtype, name in keys:
+        x64 = dtype == jnp.float64
+        with jax.enable_x64(x64):
+            case = _breathing_case(dtype)
+            targets[dtype] = np.asarray(case[0], float)
+            jobs.append((arm.batch_rollout, (arm.make_arm(dtype, **VARIANTS[dtype, name]),) + case, x64))
+    out = dict(zip(keys, _compile_all(jobs)))
+    out["target"] = targets
+    return out
+
+
+@pytest.mark.parametrize("name", ["fast"])
+def test_variant_rollout_matches_default_float64(runs, name):
+    x0, q0, tau0 = runs[jnp.float64, "default"]
+    x, q, tau = runs[jnp.float64, name]
+    # the tracking itself is not vacuous: the focus moved by millimetres
+    assert np.max(np.linalg.norm(x0 - x0[:, :1], axis=-1)) > 2e-3
+    np.testing.assert_allclose(x, x0, rtol=0, atol=1e-6)      # measured ~2e-15 m
+    np.testing.assert_allclose(q, q0, rtol=0, atol=1e-9)      # rad
+    np.testing.assert_allclose(tau, tau0, rtol=0, atol=1e-6)  # N m, measured ~6e-12
+
+
+def test_fast_rollout_matches_default_float32(runs):
+    x0, _, tau0 = runs[jnp.float32, "default"]
+    x, _, tau = runs[jnp.float32, "fast"]
+    # float32 rounding of positions near 1.7 m is 1e-7 m; measured ~1e-6 m over the 250 steps
+    np.testing.assert_allclose(x, x0, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(tau, tau0, rtol=1e-3, atol=1.0)  # N m, torques of ~1e3
+    # and float32 agrees with float64 to the same level; it tracks (mm level)
+    np.testing.assert_allclose(x, runs[jnp.float64, "default"][0], rtol=0, atol=1e-5)
+    assert np.sqrt(np.mean(np.sum((x - runs["target"][jnp.float32]) ** 2, -1))) < 5e-3
+
+
+def test_mul_m_on_the_dense_model_is_the_default_computation():
+    """Dense model: mjx.mul_m is M @ acc, the very operation of mjx.full_m(m, d) @ acc, so the
+    control period's jaxpr is the same (the sparse mul_m is checked against full_m below)."""
+    m = arm.load_model()
+    idx = arm.ids(m)
+    a, b = arm.make_arm(), arm.make_arm(mass_mul="mul_m")
+    d = jax.jit(lambda: mjx.forward(a.model, mjx.make_data(a.model, impl="jax").replace(
+        qpos=jnp.asarray(arm.home_qpos(m)))))()
+    st = arm.TrackState(x_f=d.site_xpos[idx.focus], q_ref=d.qpos, qd_ref=jnp.zeros(6))
+    g = arm.default_gains()
+
+    def jaxpr(arm_):
+        f = lambda dd, ss: arm.control(arm_.model, dd, ss, ss.x_f + 0.01, dd.site_xmat[idx.focus],  # noqa: E731
+                                       g, arm_.phys, idx, DT, arm_.opts)
+        return str(jax.make_jaxpr(f)(d, st))
+
+    assert jaxpr(a) == jaxpr(b)
+    assert jaxpr(a) != jaxpr(arm.make_arm(dls_solve="spd"))  # (the comparison can tell)
+
+
+# ---- the pieces ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("dtype, rtol", [(np.float64, 1e-10), (np.float32, 1e-4)])
+def test_spd_solve_matches_numpy(dtype, rtol):
+    rng = np.random.default_rng(3)
+    n, batch = 6, 200
+    a = rng.normal(size=(batch, n, n))
+    # SPD with condition numbers up to ~1e3 (J J^T + lambda^2 I of the arm: ~1e2)
+    spd = a @ np.swapaxes(a, 1, 2) + np.logspace(-2, 0, batch)[:, None, None] * np.eye(n)
+    b = rng.normal(size=(batch, n))
+    ref = np.linalg.solve(spd, b[..., None])[..., 0]
+    with jax.enable_x64(dtype == np.float64):
+        x = np.asarray(jax.jit(arm.spd_solve)(jnp.asarray(spd, dtype), jnp.asarray(b, dtype)), float)
+        x1 = np.asarray(arm.spd_solve(jnp.asarray(spd[0], dtype), jnp.asarray(b[0], dtype)), float)
+    cond = np.linalg.cond(spd)
+    err = np.linalg.norm(x - ref, axis=1) / np.linalg.norm(ref, axis=1)
+    # relative error, scaled by the condition number beyond 10 (backward-stable LDL^T)
+    assert np.all(err < rtol * np.maximum(1.0, cond / 10.0)), float(np.max(err / np.maximum(1.0, cond / 10.0)))
+    np.testing.assert_allclose(x1, x[0], rtol=10 * rtol)  # unbatched call
+
+
+def test_spd_solve_gradient_matches_linalg_solve():
+    rng = np.random.default_rng(4)
+    with jax.enable_x64(True):
+        a = rng.normal(size=(6, 6))
+        spd = jnp.asarray(a @ a.T + 0.1 * np.eye(6))
+        b = jnp.asarray(rng.normal(size=6))
+        w = jnp.asarray(rng.normal(size=6))
+        f = lambda fn: lambda m, v: w @ fn(m + m.T, v)  # noqa: E731 (a symmetric matrix of m)
+        g1 = jax.grad(f(arm.spd_solve), argnums=(0, 1))(spd / 2, b)
+        g2 = jax.grad(f(jnp.linalg.solve), argnums=(0, 1))(spd / 2, b)
+    for u, v in zip(g1, g2):
+        np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=1e-9, atol=1e-12)
+
+
+def test_sparse_model_mass_matrix_and_step_match_dense():
+    """factor_m / solve_m (forward acceleration), the Euler integrator's implicit damping,
+    full_m and mul_m of the sparse model against the dense one, float64."""
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(True):
+        md = arm.put_model(arm.load_model(differentiable=True))
+        ms = arm.put_model(arm.load_model(differentiable=True, jacobian="sparse"))
+        assert not mjx.is_sparse(md) and mjx.is_sparse(ms)
+        m = arm.load_model()
+        q = jnp.asarray(arm.home_qpos(m) + rng.normal(0, 0.2, 6))
+        v = jnp.asarray(rng.normal(0, 0.3, 6))
+        ctrl = jnp.asarray(rng.uniform(-0.3, 0.3, 6) * m.actuator_ctrlrange[:, 1])
+        acc = jnp.asarray(rng.normal(size=6))
+
+        def run(mx):
+            d = mjx.make_data(mx, impl="jax").replace(qpos=q, qvel=v, ctrl=ctrl)
+            d = mjx.forward(mx, d)
+            return (mjx.full_m(mx, d), mjx.full_m(mx, d) @ acc, mjx.mul_m(mx, d, acc), d.qacc,
+                    mjx.step(mx, d).qvel)
+
+        dense, sparse = (jax.tree.map(np.asarray, jax.jit(lambda mx=mx: run(mx))()) for mx in (md, ms))
+    assert sparse[0].shape == (6, 6) and dense[0].shape == (6, 6)
+    for a, b in zip(dense, sparse):
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(sparse[2], sparse[1], rtol=1e-12, atol=1e-9)
+    assert np.max(np.abs(dense[3])) > 0.1  # a real acceleration
+
+
+def test_gradient_flows_through_fast_variant():
+    """Reverse mode through one control period + mjx.step of the fast variant (sparse LDL^T in
+    factor_m / solve_m and the implicit damping, spd_solve, mul_m): d/d(T, q) against central
+    differences of the same compiled function, float64 (the default variant's rollout gradient
+    is checked in test_arm.py)."""
+    m = arm.load_model()
+    idx = arm.ids(m)
+    rng = np.random.default_rng(6)
+    with jax.enable_x64(True):
+        a = arm.make_arm(jnp.float64, fast=True)
+        q_home = jnp.asarray(arm.home_qpos(m))
+        v0 = jnp.asarray(rng.normal(0, 0.1, 6))
+        d0 = jax.jit(lambda: mjx.forward(a.model, mjx.make_data(a.model, impl="jax").replace(qpos=q_home, qvel=v0)))()
+        p_cmd = d0.site_xpos[idx.focus] + jnp.asarray([0.01, -0.005, 0.003])
+        st = arm.TrackState(x_f=d0.site_xpos[idx.focus], q_ref=q_home, qd_ref=jnp.zeros(6))
+
+        def loss(tau_s, dq):
+            g = arm.default_gains(0.0, 0.0, jnp.float64)._replace(tau_s=tau_s)
+            d = d0.replace(qpos=d0.qpos + dq)  # M(q), bias(q) of the step depend on dq
+            tau, _ = arm.control(a.model, d, st, p_cmd, d0.site_xmat[idx.focus], g, a.phys, idx, DT, a.opts)
+            d = mjx.step(a.model, d.replace(ctrl=tau))
+            return 1e3 * (jnp.sum(d.qvel ** 2) + jnp.sum(d.qpos ** 2))
+
+        args = (jnp.float64(0.05), jnp.asarray(rng.normal(0, 0.05, 6)))
+        vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1))).lower(*args).compile(FAST_COMPILE)
+        _, (g_tau, g_q) = vg(*args)
+        eps = 1e-5
+        fd_tau = (vg(args[0] + eps, args[1])[0] - vg(args[0] - eps, args[1])[0]) / (2 * eps)
+        e = jnp.eye(6)[2] * eps
+        fd_q = (vg(args[0], args[1] + e)[0] - vg(args[0], args[1] - e)[0]) / (2 * eps)
+        g_tau, g_q, fd_tau, fd_q = (float(v) for v in (g_tau, g_q[2], fd_tau, fd_q))
+    assert abs(g_tau) > 1e-2 and abs(g_q) > 1e-2  # not vacuous
+    assert g_tau == pytest.approx(fd_tau, rel=1e-5)
+    assert g_q == pytest.approx(fd_q, rel=1e-5)
+
+
+def test_options_are_validated_and_default_unchanged():
+    a = arm.make_arm()
+    assert a.opts == arm.ArmOptions() and a.opts.dls_solve == "linalg" and a.opts.mass_mul == "full_m"
+    assert int(arm.load_model().opt.jacobian) == int(arm.JACOBIANS["auto"])  # the XML's
+    f = arm.make_arm(fast=True)
+    assert f.opts == arm.ArmOptions("spd", "mul_m")
+    assert jax.tree.structure(a) != jax.tree.structure(f)  # static: jit retraces
+    with pytest.raises(ValueError, match="dls_solve"):
+        arm.ArmOptions(dls_solve="qr")
+    with pytest.raises(KeyError):
+        arm.load_model(jacobian="banded")
