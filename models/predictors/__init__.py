@@ -63,7 +63,7 @@ def make_predictor(name: str, rate_hz: float, **static) -> Predictor:
 __all__ = [
     "ARParams", "ARPredictor", "ARState", "EKFParams", "EKFState", "FourierEKF", "LastCycle",
     "LastCycleParams", "LastCycleState", "PARAM_RANGES", "PREDICTORS", "Predictor",
-    "STATIC_RANGES", "WFLC", "batch_rmse_checked", "WFLCParams", "WFLCState", "make_predictor", "rmse", "rmse_checked",
+    "STATIC_RANGES", "WFLC", "batch_prediction_table", "batch_rmse_checked", "prediction_table", "WFLCParams", "WFLCState", "make_predictor", "rmse", "rmse_checked",
     "rollout_state", "state_is_sound",
     "rollout", "scan_steps",
 ]

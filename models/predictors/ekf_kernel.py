@@ -234,7 +234,6 @@ def rmse_checked_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, y: jax.
     start = n_init - horizon + 1
     n_out = steps - n_init
     state = jax.vmap(lambda zz: ekf.init(params, zz[:start]))(z)
-    tpad = _pow2(n_out)
     kernel = functools.partial(_rmse_kernel, m=ekf.harmonics, n_steps=n_out, horizon=horizon,
                                dt=1.0 / ekf.rate_hz)
     (acc,), _, sound = _fused_call(ekf, params, state, kernel, [z[:, start:start + n_out], y[:, n_init:]],
