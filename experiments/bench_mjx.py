@@ -17,7 +17,8 @@ Systems, each timed as the batched jitted function the library / study code buil
   through the fused GPU kernel).  The predictive part alone (the
   jitted function servo.py builds for it) is timed too: ``predictor_s`` / ``predictor_frac``;
 * ``arm``   -- the 6-DOF gantry tracking a 3-D breathing-like target at 250 Hz
-  (``models.arm.batch_rollout``: latency, envelope, command filter, DLS IK, computed torque).
+  (``models.arm.batch_rollout``: latency, envelope, command filter, DLS IK, computed torque;
+  ``--arm-fast``: ``make_arm(fast=True)``, the same equations without LAPACK / cuSolver calls).
 
 Metric: ``steps_per_s`` = batch x physics steps per trace / run seconds, i.e. instrument-steps
 (1 kHz ``mjx.step`` calls) for mci and servo -- the predictor's 28 Hz steps are not counted --
@@ -62,7 +63,7 @@ from .config import PredictorConfig  # noqa: E402
 
 SYSTEMS = ("mci", "servo", "arm")
 SERVO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "servo_3dus.toml"
-COLUMNS = ["system", "batch", "unroll", "fused", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
+COLUMNS = ["system", "batch", "unroll", "variant", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
            "steps_per_s", "xla_mem_mb", "tracking_rmse_mm", "predictor_s", "predictor_frac",
            "device", "machine"]
 
@@ -254,7 +255,7 @@ def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "
 
 
 def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, amplitude_mm: float = 10.0,
-             period_s: float = 4.0, latency_s: float = 0.104, tau_s: float = 0.212) -> Case:
+             period_s: float = 4.0, latency_s: float = 0.104, tau_s: float = 0.212, fast: bool = False) -> Case:
     """The 6-DOF gantry from its treatment pose tracking a breathing-like target: the focus
     moved sinusoidally (``period_s``, amplitude up to ``amplitude_mm``, random 3-D direction and
     phase per trace, zero displacement at t = 0) at the 250 Hz control rate for ``seconds``.
@@ -262,7 +263,7 @@ def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, ampli
     depend on them."""
     _check_dtype(dtype)
     mj = arm.load_model(differentiable=False)
-    a = arm.make_arm(dtype)
+    a = arm.make_arm(dtype, fast=fast)
     dt = float(mj.opt.timestep)
     n = int(round(seconds / dt))
     q_home = arm.home_qpos(mj)
@@ -362,6 +363,8 @@ def main(argv=None) -> int:
                     help="MJX steps per scan iteration of the MCI rollout (mci, servo), e.g. 1 4 10")
     ap.add_argument("--fused", action="store_true",
                     help="servo: the EKF's prediction table through the fused GPU kernel (XLA off a GPU)")
+    ap.add_argument("--arm-fast", action="store_true",
+                    help="arm: models.arm.make_arm(fast=True) (same equations, no LAPACK/cuSolver calls)")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
     if any(b < 1 for b in args.batch + args.unroll) or args.seconds <= 0 or args.repeat < 1:
@@ -372,12 +375,17 @@ def main(argv=None) -> int:
     rows = []
     for system in args.systems:
         for unroll in (args.unroll if system in ("mci", "servo") else [1]):
-            kw = {"predictor": args.predictor, "fused": args.fused} if system == "servo" else {}
+            if system == "servo":
+                kw, variant = {"predictor": args.predictor, "fused": args.fused}, ("fused" if args.fused else "xla")
+            elif system == "arm":
+                kw, variant = {"fast": args.arm_fast}, ("fast" if args.arm_fast else "default")
+            else:
+                kw, variant = {}, ""
             if system != "arm":
                 kw["unroll"] = unroll
             for b in args.batch:
                 rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll,
-                                 fused=bool(kw.get("fused", False))))
+                                 variant=variant))
                 r = rows[-1]
                 print(f"  {system} batch {b} unroll {unroll}: {r['steps_per_s']:.3g} steps/s "
                       f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
