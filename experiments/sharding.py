@@ -3,12 +3,14 @@
 Every trial of a study is independent, so the batch axis is the one to split: the trial keys of
 a chunk are placed on a one-axis mesh over all devices (``NamedSharding(mesh, P("trials"))``) and
 the jitted trace generator and predictors, which are ``vmap``\\ s over that axis, are partitioned
-by XLA with no communication.  A chunk is padded with copies of its last key to a multiple of
-``LANES`` x the device count and the padding is cut off the results.  The ``LANES`` (16) matter
-on CPUs: XLA vectorises over the trials, and a trial in the scalar remainder of a vector loop
-gets differently rounded sin/cos; with whole vectors on every device, results are bit-identical
+by XLA with no communication.  On CPUs a chunk is computed in calls of ``CPU_BLOCK`` trials per
+device (``trial_blocks``), the last padded with copies of its last key and the padding cut off
+the results: every call then has the same shape, so XLA's CPU code (its vectorisation, remainder
+loops, multiply-add contraction) is the same for every trial, and results are bit-identical
 whatever the number of devices and the chunk size (tested with forced host devices,
-``tests/test_sharding.py``, and chunked vs unchunked, ``tests/test_sweep.py``).
+``tests/test_sharding.py``, and chunked vs unchunked, ``tests/test_sweep.py``).  On GPUs a chunk
+is one call, padded to ``LANES`` trials per device (not verified bit for bit across device
+counts: only one-GPU machines were available).
 
 Several machines: start one process per machine with the same config and call
 ``initialize_distributed`` first (``mocomp run --distributed [--coordinator HOST:PORT
@@ -39,13 +41,32 @@ def trial_mesh(n_devices: int | None = None) -> jax.sharding.Mesh:
     return jax.make_mesh((n,), (AXIS,), axis_types=(AxisType.Auto,), devices=devices[:n])
 
 
-LANES = 16  # trials per device are padded to a multiple of this (the widest CPU vector: 16 float32)
+LANES = 16       # trials per device are padded to a multiple of this (the widest CPU vector: 16 float32)
+CPU_BLOCK = 64   # on CPUs, trials per device per call: every call has the same shape
+
+
+def _unit(mesh: jax.sharding.Mesh) -> int:
+    per_device = CPU_BLOCK if mesh.devices.flat[0].platform == "cpu" else LANES
+    return per_device * mesh.devices.size
 
 
 def padded_size(n: int, mesh: jax.sharding.Mesh) -> int:
-    """``n`` rounded up to a multiple of ``LANES`` x the device count."""
-    d = mesh.devices.size * LANES
+    """``n`` rounded up to a whole number of units: ``CPU_BLOCK`` (CPUs) or ``LANES`` (other
+    backends) trials per device."""
+    d = _unit(mesh)
     return -(-n // d) * d
+
+
+def trial_blocks(n: int, mesh: jax.sharding.Mesh) -> list[tuple[int, int]]:
+    """The (lo, hi) slices of ``n`` trials computed one call each.  On CPUs a call takes
+    ``CPU_BLOCK`` trials per device (the last one padded), so every trial is computed by a
+    program of one shape whatever the chunk size and device count: XLA's CPU code is then the
+    same for every trial (with other shapes it may vectorise, unroll or contract multiply-adds
+    differently, which changes float32 results in the last bits).  Elsewhere: one call."""
+    if mesh.devices.flat[0].platform != "cpu":
+        return [(0, n)]
+    step = _unit(mesh)
+    return [(lo, min(n, lo + step)) for lo in range(0, n, step)]
 
 
 def shard_trials(x, mesh: jax.sharding.Mesh):

@@ -33,7 +33,7 @@ from models.predictors import batch_rmse_checked, make_predictor, rmse
 
 from .checkpoint import atomic_write, chunk_store, save_npz
 from .config import ConfigError, StudyConfig, conditions
-from .sharding import gather_trials, is_writer, shard_over_trials, shard_trials, trial_mesh
+from .sharding import gather_trials, is_writer, shard_over_trials, shard_trials, trial_blocks, trial_mesh
 
 RESULT_COLUMNS = [
     "study", "predictor", "param", "value", "bpm", "delta_bpm", "sigma_hr_bpm", "sigma_mm",
@@ -226,14 +226,15 @@ def _run_conditions(cfg: StudyConfig, source: TraceSource, store, log, mesh):
             per_pred = {p.name: [] for p in cfg.predictors}
 
             def compute(lo, hi):
-                chunk_keys, n = shard_trials(keys[lo:hi], mesh)
-                y, z = source(chunk_keys, cond, t)
-                chunk = {}
-                for (pred, params), pc in zip(setups, cfg.predictors):
-                    r, sound = batch_checked_fn(pred, n_init, cond.total_horizon, mesh)(params, z, y)
-                    # a diverged trace is stored as NaN: counted, never averaged in
-                    chunk[pc.name] = np.where(gather_trials(sound, n), gather_trials(r, n), np.nan)
-                return chunk
+                parts = {pc.name: [] for pc in cfg.predictors}
+                for blo, bhi in trial_blocks(hi - lo, mesh):
+                    block_keys, n = shard_trials(keys[lo + blo:lo + bhi], mesh)
+                    y, z = source(block_keys, cond, t)
+                    for (pred, params), pc in zip(setups, cfg.predictors):
+                        r, sound = batch_checked_fn(pred, n_init, cond.total_horizon, mesh)(params, z, y)
+                        # a diverged trace is stored as NaN: counted, never averaged in
+                        parts[pc.name].append(np.where(gather_trials(sound, n), gather_trials(r, n), np.nan))
+                return {name: np.concatenate(v) for name, v in parts.items()}
 
             for k in range(n_chunks):
                 lo, hi = k * ev.chunk, min(ev.trials, (k + 1) * ev.chunk)

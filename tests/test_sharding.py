@@ -4,11 +4,11 @@ The device count must be fixed before JAX starts, so the sweep runs in a subproc
 ``--xla_force_host_platform_device_count=4``: once over 4 CPU devices, once over 1 (the unsharded
 path), with a chunk (7 trials) that is not a multiple of the device count, so padding is exercised.
 
-Exact: every trial is computed by the same program, and each device's block of trials is padded
-to a multiple of ``sharding.LANES`` (16), so no trial falls in the scalar remainder of XLA's CPU
-vector loops (whose sin/cos round differently: before the padding, float32 results differed by
-up to 3.3e-5 relative).  Per-trial RMSEs must be equal bit for bit in float32 and float64, and
-every trial must be present exactly once.
+Exact: on CPUs the sweep computes every call with ``sharding.CPU_BLOCK`` trials per device (the
+last block padded), so every trial is computed by a program of one shape and XLA's CPU code is
+the same for all of them (with per-device blocks of other sizes, float32 results differed by up to
+3.3e-5 relative: other vectorisation, remainder loops and multiply-add contraction).  Per-trial
+RMSEs must be equal bit for bit in float32 and float64, and every trial must be present once.
 """
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.sharding import CPU_BLOCK
 from experiments.xla_flags import cpu_flags
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +58,7 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     info = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert info == {"devices": 4, "shards": 4, "padded": 64, "n": 7}
+    assert info == {"devices": 4, "shards": 4, "padded": 4 * CPU_BLOCK, "n": 7}
     for dt, rtol in (("float32", 0.0), ("float64", 0.0)):
         a = np.load(tmp_path / f"d4_{dt}" / "fig9a_noise_trials.npz")
         b = np.load(tmp_path / f"d1_{dt}" / "fig9a_noise_trials.npz")

@@ -6,6 +6,7 @@ import pandas as pd
 import pytest
 
 from experiments.config import ConfigError, parse_config
+from experiments import sharding
 from experiments.sweep import run_study
 
 SMALL = {
@@ -42,13 +43,15 @@ def test_same_config_same_csv_bytes(tmp_path):
     assert not (tmp_path / "a" / "_work" / "small").exists()
 
 
-def test_chunking_does_not_change_results(tmp_path):
+def test_chunking_does_not_change_results(tmp_path, monkeypatch):
+    # blocks of 2 trials per call: 6 trials in one chunk = 3 calls; chunks of 4 = 2 + 1 calls
+    monkeypatch.setattr(sharding, "CPU_BLOCK", 2)
     run_study(_cfg(), tmp_path / "a", log=_quiet)
     run_study(_cfg(eval={"chunk": 4}), tmp_path / "b", log=_quiet)
     assert (tmp_path / "a" / "small.csv").read_bytes() == (tmp_path / "b" / "small.csv").read_bytes()
     a, b = np.load(tmp_path / "a" / "small_trials.npz"), np.load(tmp_path / "b" / "small_trials.npz")
     assert sorted(a.files) == sorted(b.files) and a.files
-    for k in a.files:  # every trial bit for bit (chunks are padded to whole vectors: sharding.LANES)
+    for k in a.files:  # every trial bit for bit (every call has CPU_BLOCK trials: sharding.trial_blocks)
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
