@@ -42,7 +42,7 @@ def trial_mesh(n_devices: int | None = None) -> jax.sharding.Mesh:
 
 
 LANES = 16       # trials per device are padded to a multiple of this (the widest CPU vector: 16 float32)
-CPU_BLOCK = 64   # on CPUs, trials per device per call: every call has the same shape
+CPU_BLOCK = 128  # on CPUs, trials per device per call: every call has the same shape
 
 
 def _unit(mesh: jax.sharding.Mesh) -> int:
