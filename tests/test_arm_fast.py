@@ -9,27 +9,17 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from experiments import bench_mjx
 from models import arm
 
 DT = 0.004
 N_STEPS = 250  # 1 s at 250 Hz
 
 
-def _breathing_case(dtype, batch=2, seed=0, amplitude_mm=10.0, period_s=4.0):
-    """experiments/bench_mjx.py::arm_case's target: the focus moved sinusoidally from the treatment
-    pose (random 3-D direction, amplitude and phase per trace, zero displacement at t = 0)."""
-    mj = arm.load_model(differentiable=False)
-    q_home = arm.home_qpos(mj)
-    x0 = arm.focus_pose(mj, q_home)[0]
-    rng = np.random.default_rng(seed)
-    u = rng.normal(size=(batch, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    amp = amplitude_mm * rng.uniform(0.5, 1.0, size=(batch, 1))
-    phase = rng.uniform(0.0, 2 * np.pi, size=(batch, 1))
-    t = np.arange(N_STEPS) * DT
-    s = amp * (np.sin(2 * np.pi * t / period_s + phase) - np.sin(phase))
-    target = jnp.asarray(x0 + s[:, :, None] * u[:, None, :] * arm.MM, dtype)
-    return target, jnp.asarray(q_home, dtype), arm.default_gains(0.104, 0.212, dtype), jnp.asarray(x0, dtype)
+def _breathing_case(dtype, batch=2):
+    """experiments/bench_mjx.py::arm_case's inputs (target, q0, gains, center): the focus moved
+    sinusoidally from the treatment pose (random 3-D direction, amplitude and phase per trace)."""
+    return bench_mjx.arm_case(batch, N_STEPS * DT, dtype).args[1:]
 
 
 # XLA CPU backend optimisation off: the compilation takes ~2/3 of the time (same HLO, same
