@@ -26,7 +26,12 @@ def _cmd_run(args) -> int:
     if kind == "sweep":
         table = table[["predictor", "value", "rmse_mean_mm", "rmse_std_mm", "n", "n_diverged"]]
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
-    print(f"wrote results under {args.out}/")
+    import jax
+
+    from .sharding import is_writer
+
+    print(f"wrote results under {args.out}/" if is_writer() else
+          f"process {jax.process_index()}: results are written by process 0 under {args.out}/")
     return 0
 
 

@@ -49,11 +49,13 @@ def run_config(path: str | Path, out_dir: str | Path = "results", resume: bool =
     if kind == "sweep":
         from .config import apply_overrides, load_config
         from .plots import plot_sweep
+        from .sharding import is_writer
         from .sweep import run_study
 
         cfg = apply_overrides(load_config(path), overrides)
         table = run_study(cfg, out_dir=out_dir, resume=resume, n_devices=n_devices)
-        plot_sweep(table, Path(out_dir) / f"{cfg.name}.png", title=cfg.title)
+        if is_writer():  # with several processes only process 0 writes (the plot too)
+            plot_sweep(table, Path(out_dir) / f"{cfg.name}.png", title=cfg.title)
         return kind, table
     if kind == "fig11":
         from .fig11 import apply_fig11_overrides, load_fig11_config, run_fig11_config

@@ -67,6 +67,7 @@ def test_two_processes_equal_one(tmp_path):
     single = _mocomp([str(cfg), "--out", str(tmp_path / "single")])
     outs = [p.communicate(timeout=600)[0] for p in (*procs, single)]
     assert [p.returncode for p in (*procs, single)] == [0, 0, 0], "\n".join(o[-2000:] for o in outs)
+    assert "wrote results under" in outs[0] and "written by process 0" in outs[1]
     a = np.load(tmp_path / "multi" / "mp_trials.npz")
     b = np.load(tmp_path / "single" / "mp_trials.npz")
     assert sorted(a.files) == sorted(b.files) == ["ar/0", "ar/1", "ekf/0", "ekf/1"]
