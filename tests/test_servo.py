@@ -11,8 +11,8 @@ import pandas as pd
 import pytest
 
 from experiments.config import ConfigError
-from experiments.servo import (_timing, command, load_servo_config, parse_servo_config, predictor_command,
-                               predictor_params, run_servo, run_servo_config)
+from experiments.servo import (_timing, batch_predictor_command, command, load_servo_config, parse_servo_config,
+                               predictor_command, predictor_params, run_servo, run_servo_config)
 from models import interp
 from models.predictors import PREDICTORS, make_predictor
 
@@ -106,6 +106,21 @@ def test_every_predictor_command_is_causal():
         assert np.all(np.isfinite(c0)), pc.name
         np.testing.assert_array_equal(c1[newest < j0], c0[newest < j0], err_msg=pc.name)
         assert np.max(np.abs(c1 - c0)[newest >= j0]) > 0.1, pc.name
+        # the batched stage the study runs (batch_prediction_table, then command) is the same numbers
+        cb = jax.jit(lambda zz: batch_predictor_command(pred, params, zz, t, tm, 4, "lanczos"))(
+            jnp.asarray(np.stack([z, zp]), jnp.float32))
+        np.testing.assert_array_equal(np.asarray(cb), np.stack([c0, c1]), err_msg=pc.name)
+
+
+def test_fused_ekf_option_parses_and_falls_back_off_gpu():
+    """``fused = true`` under [predictors.ekf] reaches the EKF; off a GPU its batched table is the
+    vmapped XLA one (on a GPU: tests/test_ekf_kernel.py checks the kernel in interpret mode)."""
+    cfg = parse_servo_config({"eval": TINY_EVAL, "predictors": {"ekf": {"fused": True}}})
+    (pc,) = [p for p in cfg.predictors if p.name == "ekf"]
+    pred = make_predictor(pc.name, 28.0, **dict(pc.static))
+    assert pred.fused
+    if jax.default_backend() != "gpu":
+        assert pred.prediction_table_batch(pred.default_params(), jnp.zeros((2, 400)), 300, 5) is None
 
 
 def test_tiny_servo_study_all_predictors(tmp_path):
