@@ -11,11 +11,11 @@ Systems, each timed as the batched jitted function the library / study code buil
 * ``servo`` -- the closed 3DUS loop of ``experiments/servo.py`` for one condition (configs/
   servo_3dus.toml, first sigma_R, the EKF by default; free space): 28 Hz measurements ->
   predictor (init on ``init_s`` of history, then one step per arrival) -> freshest-prediction
-  Whittaker-Shannon command at 1 kHz -> PID + MJX instrument, two jitted programs run back to back
-  (as servo.py runs them; ``Chain``) built
-  from ``servo.batch_predictor_command`` and ``mci.batch_rollout`` (``--fused``: the EKF's table
-  through the fused GPU kernel).  The predictive part alone (the
-  jitted function servo.py builds for it) is timed too: ``predictor_s`` / ``predictor_frac``;
+  Whittaker-Shannon command at 1 kHz -> PID + MJX instrument: two jitted programs run back to
+  back as servo.py runs them (``Chain``), built from ``servo.batch_predictor_command`` and
+  ``mci.batch_rollout`` (``--fused``: the EKF's table through the fused GPU kernel).  The
+  predictive part alone (the jitted function servo.py builds for it) is timed too:
+  ``predictor_s`` / ``predictor_frac``;
 * ``arm``   -- the 6-DOF gantry tracking a 3-D breathing-like target at 250 Hz
   (``models.arm.batch_rollout``: latency, envelope, command filter, DLS IK, computed torque;
   ``--arm-fast``: ``make_arm(fast=True)``, the same equations without LAPACK / cuSolver calls).

@@ -157,11 +157,15 @@ class FourierEKF:
         x = x.at[m + 2:].set(wrap_angle(x[m + 2:]))
         return EKFState(x=x, cov=cov)
 
+    def _fused_here(self) -> bool:
+        """The fused kernel applies: asked for, structured form, running on a GPU."""
+        return self.fused and self.structured and jax.default_backend() == "gpu"
+
     def rmse_checked_batch(self, params: EKFParams, z: jax.Array, y: jax.Array, n_init: int,
                            horizon: int):
         """Per-trace (RMSE, sound) of a batch through the fused GPU kernel (``ekf_kernel``),
         or None where it does not apply (not on a GPU, ``fused=False``, dense reference)."""
-        if not (self.fused and self.structured and jax.default_backend() == "gpu"):
+        if not self._fused_here():
             return None
         from .ekf_kernel import rmse_checked_batch
 
@@ -170,7 +174,7 @@ class FourierEKF:
     def prediction_table_batch(self, params: EKFParams, z: jax.Array, n0: int, k_max: int):
         """``base.prediction_table`` of every trace of ``z`` (B, T) through the fused GPU kernel,
         or None where it does not apply (as ``rmse_checked_batch``)."""
-        if not (self.fused and self.structured and jax.default_backend() == "gpu"):
+        if not self._fused_here():
             return None
         from .ekf_kernel import prediction_table_batch
 

@@ -179,7 +179,7 @@ def _fused_call(ekf: FourierEKF, params: EKFParams, state: EKFState, kernel, inp
                 block: int, interpret: bool, num_warps: int):
     """Run ``kernel`` over blocks of ``block`` traces: inputs (par, x0, p0, *inputs) laid out with
     traces minor; outputs ``out_rows`` (leading shapes) and the final (x, P).  Returns (outputs
-    trimmed to the batch, final state as EKFState, sound flags)."""
+    trimmed to the batch, final state as EKFState)."""
     dtype = state.x.dtype
     n = ekf.dim
     pairs = _pairs(n)
@@ -215,8 +215,7 @@ def _fused_call(ekf: FourierEKF, params: EKFParams, state: EKFState, kernel, inp
     x = xo[:n, :bsz].T
     upper = jnp.zeros((bsz, n, n), dtype).at[:, rows_a, rows_b].set(po[:len(pairs), :bsz].T)
     cov = upper + jnp.swapaxes(upper, 1, 2) - jnp.eye(n, dtype=dtype) * jnp.diagonal(upper, axis1=1, axis2=2)[:, None, :]
-    sound = jax.vmap(lambda xx, cc: state_is_sound(EKFState(x=xx, cov=cc)))(x, cov)
-    return [r[..., :bsz] for r in res], EKFState(x=x, cov=cov), sound
+    return [r[..., :bsz] for r in res], EKFState(x=x, cov=cov)
 
 
 def _check(ekf: FourierEKF, k: int, what: str):
@@ -236,10 +235,10 @@ def rmse_checked_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, y: jax.
     state = jax.vmap(lambda zz: ekf.init(params, zz[:start]))(z)
     kernel = functools.partial(_rmse_kernel, m=ekf.harmonics, n_steps=n_out, horizon=horizon,
                                dt=1.0 / ekf.rate_hz)
-    (acc,), _, sound = _fused_call(ekf, params, state, kernel, [z[:, start:start + n_out], y[:, n_init:]],
-                                   [()], bsz, block, interpret, num_warps)
+    (acc,), final = _fused_call(ekf, params, state, kernel, [z[:, start:start + n_out], y[:, n_init:]],
+                                [()], bsz, block, interpret, num_warps)
     r = jnp.sqrt(acc / n_out)
-    return r, jnp.isfinite(r) & sound
+    return r, jnp.isfinite(r) & jax.vmap(state_is_sound)(final)
 
 
 @functools.partial(jax.jit, static_argnames=("ekf", "n0", "k_max", "block", "interpret", "num_warps"))
@@ -256,6 +255,6 @@ def prediction_table_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, n0:
     state = jax.vmap(lambda zz: ekf.init_from_samples(params, zz[:ekf.n_init]))(z)
     kernel = functools.partial(_table_kernel, m=ekf.harmonics, n_pre=n0 - ekf.n_init, n_rows=n_rows,
                                k_max=k_max, dt=1.0 / ekf.rate_hz)
-    (tab,), _, _ = _fused_call(ekf, params, state, kernel, [z[:, ekf.n_init:]],
-                               [(_pow2(k_max), _pow2(n_rows))], bsz, block, interpret, num_warps)
+    (tab,), _ = _fused_call(ekf, params, state, kernel, [z[:, ekf.n_init:]],
+                            [(_pow2(k_max), _pow2(n_rows))], bsz, block, interpret, num_warps)
     return jnp.transpose(tab[:k_max, :n_rows], (2, 1, 0))
