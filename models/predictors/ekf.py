@@ -58,7 +58,7 @@ class FourierEKF:
     rate_hz: float = 28.0
     nfft: int = 4096  # zero-padded FFT length of the rate search (0: bare N-point FFT)
     structured: bool = True  # O(n^2) predict exploiting F = I + dt e_theta e_omega^T (else dense)
-    fused: bool = False  # on a GPU, batched rollouts run as one fused kernel (``ekf_kernel``)
+    fused: bool = False  # batched rollouts run as one fused kernel (GPU: ``ekf_kernel``, CPU: ``ekf_cpu``)
     name: str = "ekf"
 
     def default_params(self) -> EKFParams:
@@ -79,12 +79,16 @@ class FourierEKF:
 
     def init_from_samples(self, params: EKFParams, z: jax.Array) -> EKFState:
         """x(T|T) and P(T|T) from exactly N samples (the FFT + least-squares start)."""
-        m, dtype = self.harmonics, z.dtype
-        omega, c0, a, b = harmonic_init(z, m, self.rate_hz, self.nfft)
+        omega, c0, a, b = harmonic_init(z, self.harmonics, self.rate_hz, self.nfft)
+        return self.state_from_fit(params, z.shape[0], omega, c0, a, b)
+
+    def state_from_fit(self, params: EKFParams, n: int, omega, c0, a, b) -> EKFState:
+        """x(T|T) and P(T|T) from the rate and the least-squares coefficients of N = n samples."""
+        m, dtype = self.harmonics, c0.dtype
         x = jnp.concatenate([c0[None], jnp.sqrt(a * a + b * b), omega[None], jnp.arctan2(b, a)])
         i = self._harm(dtype)
         p_diag = jnp.concatenate([
-            (params.sigma_r ** 2 / z.shape[0])[None].astype(dtype),
+            (params.sigma_r ** 2 / n)[None].astype(dtype),
             (params.sigma1_sq / i ** 2).astype(dtype),
             jnp.asarray(params.sigma_omega_sq, dtype)[None],
             jnp.full((m,), params.p_theta, dtype),
@@ -157,28 +161,35 @@ class FourierEKF:
         x = x.at[m + 2:].set(wrap_angle(x[m + 2:]))
         return EKFState(x=x, cov=cov)
 
-    def _fused_here(self) -> bool:
-        """The fused kernel applies: asked for, structured form, running on a GPU."""
-        return self.fused and self.structured and jax.default_backend() == "gpu"
+    def _fused_kernel(self):
+        """The fused kernel module that applies here, or None: asked for (``fused``), structured
+        form, and on a GPU (``ekf_kernel``, Pallas/Triton) or on a CPU where the C++ kernel
+        compiled (``ekf_cpu``; without a compiler it warns once and XLA runs)."""
+        if not (self.fused and self.structured):
+            return None
+        backend = jax.default_backend()
+        if backend == "gpu":
+            from . import ekf_kernel
+
+            return ekf_kernel
+        if backend == "cpu":
+            from . import ekf_cpu
+
+            return ekf_cpu if ekf_cpu.available() else None
+        return None
 
     def rmse_checked_batch(self, params: EKFParams, z: jax.Array, y: jax.Array, n_init: int,
                            horizon: int):
-        """Per-trace (RMSE, sound) of a batch through the fused GPU kernel (``ekf_kernel``),
-        or None where it does not apply (not on a GPU, ``fused=False``, dense reference)."""
-        if not self._fused_here():
-            return None
-        from .ekf_kernel import rmse_checked_batch
-
-        return rmse_checked_batch(self, params, z, y, n_init, horizon)
+        """Per-trace (RMSE, sound) of a batch through the fused kernel (``_fused_kernel``), or
+        None where none applies (``fused=False``, dense reference, no kernel for this backend)."""
+        kernel = self._fused_kernel()
+        return None if kernel is None else kernel.rmse_checked_batch(self, params, z, y, n_init, horizon)
 
     def prediction_table_batch(self, params: EKFParams, z: jax.Array, n0: int, k_max: int):
-        """``base.prediction_table`` of every trace of ``z`` (B, T) through the fused GPU kernel,
-        or None where it does not apply (as ``rmse_checked_batch``)."""
-        if not self._fused_here():
-            return None
-        from .ekf_kernel import prediction_table_batch
-
-        return prediction_table_batch(self, params, z, n0, k_max)
+        """``base.prediction_table`` of every trace of ``z`` (B, T) through the fused kernel,
+        or None where none applies (as ``rmse_checked_batch``)."""
+        kernel = self._fused_kernel()
+        return None if kernel is None else kernel.prediction_table_batch(self, params, z, n0, k_max)
 
     def predict(self, params: EKFParams, state: EKFState, k: int) -> jax.Array:
         """y(t + k dt) = h(F^k x): every theta_i advances by i * omega * k * dt."""

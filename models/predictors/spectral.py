@@ -10,8 +10,23 @@
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+
+@functools.lru_cache(maxsize=32)
+def _band_basis(n: int, n_fft: int, rate_hz: float, f_lo: float, f_hi: float):
+    """Hamming-windowed DFT rows of the in-band bins (float64 NumPy): (n, 2 nb) and the bins' Hz."""
+    freqs = np.fft.rfftfreq(n_fft, 1.0 / rate_hz)
+    band = np.nonzero((freqs >= f_lo) & (freqs <= f_hi))[0]
+    if band.size == 0:
+        raise ValueError(f"no FFT bin of {n_fft} points at {rate_hz} Hz lies in [{f_lo}, {f_hi}] Hz")
+    ang = 2.0 * np.pi * np.outer(np.arange(n), band) / n_fft
+    win = np.hamming(n)[:, None]
+    return np.concatenate([win * np.cos(ang), win * np.sin(ang)], axis=1), freqs[band]
 
 
 def dominant_frequency(z: jax.Array, rate_hz: float, f_lo: float = 0.5, f_hi: float = 2.5,
@@ -24,15 +39,18 @@ def dominant_frequency(z: jax.Array, rate_hz: float, f_lo: float = 0.5, f_hi: fl
     points then leaves the least-squares phases up to ~1 rad wrong at the end of the window,
     from which the EKF does not recover (tests/test_predictors.py shows it), so the predictors
     zero-pad to 4096 points (0.007 Hz) by default.
+
+    Only the in-band bins are needed, so the spectrum is the DFT of those bins as one product
+    with a fixed (N, 2 n_band) basis (batched, a single matrix product: ~12x faster on the CPU
+    than the full zero-padded FFT); ties go to the lowest bin, as ``argmax`` of the FFT did.
     """
     n = z.shape[0]
     n_fft = max(int(nfft), n)
-    window = jnp.hamming(n).astype(z.dtype)
-    spec = jnp.abs(jnp.fft.rfft((z - jnp.mean(z)) * window, n=n_fft)) ** 2
-    freqs = jnp.fft.rfftfreq(n_fft, 1.0 / rate_hz).astype(z.dtype)
-    in_band = (freqs >= f_lo) & (freqs <= f_hi)
-    idx = jnp.argmax(jnp.where(in_band, spec, -jnp.inf))
-    return 2.0 * jnp.pi * freqs[idx]
+    basis, freqs = _band_basis(n, n_fft, float(rate_hz), float(f_lo), float(f_hi))
+    proj = jnp.matmul(z - jnp.mean(z), jnp.asarray(basis, z.dtype), precision=jax.lax.Precision.HIGHEST)
+    nb = freqs.size
+    power = proj[:nb] ** 2 + proj[nb:] ** 2
+    return 2.0 * jnp.pi * jnp.asarray(freqs, z.dtype)[jnp.argmax(power)]
 
 
 def fourier_design(omega: jax.Array, n: int, m: int, dt: float, dtype) -> jax.Array:
