@@ -3,7 +3,8 @@
     python -m experiments.bench_compare [--batch 1000] [--numpy-traces 20] [--dtype float64]
 
 (a) ``models.predictors.FourierEKF`` (structured O(n^2) predict, rank-one update), vmapped and
-scanned; (b) the plain NumPy loop of the paper's equations that the tests use as reference
+scanned, and on the CPU the same filter through its C++ kernel (``fused = true``,
+``models/predictors/ekf_cpu.py``); (b) the plain NumPy loop of the paper's equations that the tests use as reference
 (``tests/reference.py::ekf_reference``: dense F P F^T, one trace at a time); (c) dynamax's
 ``extended_kalman_filter`` (Jacobians by ``jacfwd``, dense products) vmapped, started from the
 same FFT + least-squares initial state.  dynamax is a benchmark-only extra
@@ -59,6 +60,17 @@ def traces(batch: int, steps: int, dtype):
 def ours_fn(ekf, params):
     n0 = ekf.min_history()
     return jax.jit(jax.vmap(lambda z, y: rmse(ekf, params, z, y, n0, 1)))
+
+
+def ours_kernel_fn(ekf, params):
+    """The same EKF through the CPU kernel (``fused = true``: models/predictors/ekf_cpu.py); None
+    off the CPU or where the kernel is unavailable (no C++ compiler)."""
+    from models.predictors import ekf_cpu
+
+    if jax.default_backend() != "cpu" or not ekf_cpu.available():
+        return None
+    n0 = ekf.min_history()
+    return lambda z, y: ekf_cpu.rmse_checked_batch(ekf, params, z, y, n0, 1)[0]
 
 
 def dynamax_fn(ekf, params):
@@ -126,6 +138,9 @@ def compare(batch: int = 1000, numpy_traces: int = 20, steps: int = 1120, dtype=
     tol = 1e-6 if dtype == jnp.float64 else 2e-3
 
     fns = {"mocomp (JAX, structured)": ours_fn(ekf, params)}
+    kern = ours_kernel_fn(ekf, params)
+    if kern is not None:
+        fns["mocomp (CPU kernel, fused = true)"] = kern
     dx = dynamax_fn(ekf, params)
     if dx is not None:
         fns["dynamax extended_kalman_filter (vmapped)"] = dx
@@ -149,8 +164,8 @@ def compare(batch: int = 1000, numpy_traces: int = 20, steps: int = 1120, dtype=
                  "trace_steps_per_s": numpy_traces * steps / best, "max_rmse_diff_vs_numpy_mm": 0.0,
                  "mean_rmse_mm": float(r_np.mean())})
     table = pd.DataFrame(rows)
-    ours = table["trace_steps_per_s"].iloc[0]
-    table["ours_speedup"] = ours / table["trace_steps_per_s"]
+    ours = table.loc[table["implementation"].str.startswith("mocomp"), "trace_steps_per_s"].max()
+    table["ours_speedup"] = ours / table["trace_steps_per_s"]  # our fastest row over each row
     table["steps_per_trace"] = steps
     table["dtype"] = jnp.dtype(dtype).name
     return table

@@ -24,6 +24,10 @@ def test_ekf_three_ways_agree():
     assert names[0].startswith("mocomp") and names[-1].startswith("NumPy")
     if importlib.util.find_spec("dynamax") is not None:
         assert any(n.startswith("dynamax") for n in names)
+    from models.predictors import ekf_cpu
+
+    if ekf_cpu.available():                      # the C++ kernel row, checked like the others
+        assert any("CPU kernel" in n for n in names)
     assert (table["max_rmse_diff_vs_numpy_mm"] <= 1e-6).all()
     assert np.all(np.isfinite(table["trace_steps_per_s"])) and (table["trace_steps_per_s"] > 0).all()
     assert np.allclose(table["mean_rmse_mm"], table["mean_rmse_mm"].iloc[-1], atol=1e-6)
