@@ -9,12 +9,17 @@
 // P is kept as its upper triangle (a <= b, row-major pairs, as ekf_kernel._pairs), so it stays
 // exactly symmetric.
 //
-// Schedule: traces are processed in groups of kLanes (one or two SIMD registers wide); inside a
-// group every statement is a loop over the lanes, which the compiler vectorises, and the group's
-// state (x, P) stays in L1 for the whole rollout.  sin and cos are a branch-free polynomial
-// (fdlibm's kernels after a Cody-Waite reduction by pi/2) so that they vectorise too.  Groups
-// are spread over std::threads.  Lanes never interact, so a trace's numbers do not depend on
-// the batch it is in, on the group, or on the thread count.
+// Schedule: traces are processed in groups of one 512-bit register's worth of lanes (8 float64,
+// 16 float32), each entry of x and P one GCC vector, so every statement below is elementwise over
+// the group and compiles to SIMD instructions (two 256-bit halves on AVX2 machines); the group's
+// state (x, P: 190 vectors, 12 kB in float64) stays in L1 for the whole rollout.  sin and cos are
+// branch-free polynomials (fdlibm's kernels in float64, cephes' in float32, after a Cody-Waite
+// reduction by pi/2) so that they vectorise too.  Groups are spread over std::threads
+// (MOCOMP_CPU_THREADS, default: all cores).  Lanes never interact, so a trace's numbers do not
+// depend on the batch it is in, on its group, or on the thread count (tested).
+//
+// Also here: the least squares of eq. (6) that starts the filter (spectral.fourier_lstsq), in
+// float64 whatever the dtype.
 //
 // Built on first use by ekf_cpu.py with the system C++ compiler (-O3 -march=native).
 #include <algorithm>

@@ -76,6 +76,9 @@ def _compile(out: Path) -> None:
             os.remove(tmp)
 
 
+_REGISTERED = None  # the library whose handlers the FFI targets name
+
+
 @functools.lru_cache(maxsize=None)
 def _library():
     """Compile (once per source/flags/jaxlib/CPU) and register the FFI targets; None if impossible."""
@@ -91,9 +94,12 @@ def _library():
     except OSError as err:
         warnings.warn(f"mocomp: the CPU EKF kernel is unavailable, using XLA ({err})", stacklevel=3)
         return None
-    for name in _TARGETS.values():
-        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
-    return lib
+    global _REGISTERED
+    if _REGISTERED is None:                      # XLA keeps the first registration for the process
+        for name in _TARGETS.values():
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+        _REGISTERED = lib
+    return _REGISTERED
 
 
 def available() -> bool:
