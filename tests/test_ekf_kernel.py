@@ -47,13 +47,16 @@ def test_fused_kernel_equals_xla_ekf(dtype, tol, horizon):
         np.testing.assert_allclose(np.asarray(r[:4]), np.asarray(ref_r[:4]), rtol=0, atol=tol)
 
 
-def test_batch_rmse_checked_uses_xla_off_gpu():
-    """Off a GPU (and with fused=False, the default) the batched call is the vmapped
-    rmse_checked, exactly."""
+def test_batch_rmse_checked_uses_xla_unless_fused():
+    """With fused=False (the default) the batched call is the vmapped rmse_checked, exactly;
+    fused=True takes a kernel on a GPU and on a CPU with the C++ kernel (tests/test_ekf_cpu.py)."""
+    from models.predictors import ekf_cpu
+
     on = make_predictor("ekf", RATE, harmonics=4, n_init=252, fused=True)
     params = on.default_params()
     y, z = _batch(jnp.float32, n=3)
-    assert on.rmse_checked_batch(params, z, y, 280, 1) is None or jax.default_backend() == "gpu"
+    if jax.default_backend() == "cpu":
+        assert (on.rmse_checked_batch(params, z, y, 280, 1) is None) == (not ekf_cpu.available())
     off = make_predictor("ekf", RATE, harmonics=4, n_init=252)
     assert off.rmse_checked_batch(params, z, y, 280, 1) is None
     a = batch_rmse_checked(off, params, z, y, 280, 1)

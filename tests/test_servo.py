@@ -112,15 +112,21 @@ def test_every_predictor_command_is_causal():
         np.testing.assert_array_equal(np.asarray(cb), np.stack([c0, c1]), err_msg=pc.name)
 
 
-def test_fused_ekf_option_parses_and_falls_back_off_gpu():
-    """``fused = true`` under [predictors.ekf] reaches the EKF; off a GPU its batched table is the
-    vmapped XLA one (on a GPU: tests/test_ekf_kernel.py checks the kernel in interpret mode)."""
+def test_fused_ekf_option_parses_and_reaches_the_kernel():
+    """``fused = true`` under [predictors.ekf] reaches the EKF; on the CPU its batched table runs
+    in the C++ kernel where that compiled, else it is the vmapped XLA one (the kernels' numbers:
+    tests/test_ekf_cpu.py, and tests/test_ekf_kernel.py for the GPU kernel in interpret mode)."""
+    from models.predictors import ekf_cpu
+
     cfg = parse_servo_config({"eval": TINY_EVAL, "predictors": {"ekf": {"fused": True}}})
     (pc,) = [p for p in cfg.predictors if p.name == "ekf"]
     pred = make_predictor(pc.name, 28.0, **dict(pc.static))
     assert pred.fused
-    if jax.default_backend() != "gpu":
-        assert pred.prediction_table_batch(pred.default_params(), jnp.zeros((2, 400)), 300, 5) is None
+    if jax.default_backend() == "cpu":
+        out = pred.prediction_table_batch(pred.default_params(), jnp.zeros((2, 400)), 300, 5)
+        assert (out is None) == (not ekf_cpu.available())
+        if out is not None:
+            assert out.shape == (2, 101, 5)
 
 
 def test_tiny_servo_study_all_predictors(tmp_path):
