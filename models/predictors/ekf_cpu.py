@@ -13,7 +13,9 @@ source, the flags, jaxlib's version and the CPU, and loaded with ctypes.  Where 
 ``available()`` is False and ``FourierEKF`` falls back to XLA (warning once).
 
 Entry points mirror ``ekf_kernel``: ``rmse_checked_batch`` (a sweep's per-trace RMSE at one
-horizon, ``base.rmse_checked``) and ``prediction_table_batch`` (``base.prediction_table``).
+horizon, ``base.rmse_checked``) and ``prediction_table_batch`` (``base.prediction_table``); both
+start from ``init_batch`` (``FourierEKF.init_from_samples`` with eq. (6)'s least squares in the
+kernel) and absorb any further start-up samples in the kernel.
 Not differentiable (tuning uses the XLA filter); under ``vmap`` it runs once per mapped element.
 """
 from __future__ import annotations
