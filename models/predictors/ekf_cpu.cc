@@ -9,9 +9,9 @@
 // P is kept as its upper triangle (a <= b, row-major pairs, as ekf_kernel._pairs), so it stays
 // exactly symmetric.
 //
-// Schedule: traces are processed in groups of one 512-bit register's worth of lanes (8 float64,
-// 16 float32), each entry of x and P one GCC vector, so every statement below is elementwise over
-// the group and compiles to SIMD instructions (two 256-bit halves on AVX2 machines); the group's
+// Schedule: traces are processed in groups of one SIMD register's worth of lanes (AVX-512: 8
+// float64, 16 float32; AVX2: 4 and 8), each entry of x and P one GCC vector, so every statement
+// below is elementwise over the group and compiles to SIMD instructions; the group's
 // state (x, P: 190 vectors, 12 kB in float64) stays in L1 for the whole rollout.  sin and cos are
 // branch-free polynomials (fdlibm's kernels in float64, cephes' in float32, after a Cody-Waite
 // reduction by pi/2) so that they vectorise too.  Groups are spread over std::threads
@@ -35,8 +35,14 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-#ifndef MOCOMP_LANE_BYTES
-#define MOCOMP_LANE_BYTES 64  // bytes per lane group: one 512-bit register
+#ifndef MOCOMP_LANE_BYTES  // bytes per lane group: one native SIMD register
+#if defined(__AVX512F__)
+#define MOCOMP_LANE_BYTES 64
+#elif defined(__AVX__)
+#define MOCOMP_LANE_BYTES 32      // wider GCC vectors on AVX2 ran 3.4x slower (C++ harness)
+#else
+#define MOCOMP_LANE_BYTES 16
+#endif
 #endif
 constexpr int kMaxM = 16;                    // harmonics supported
 constexpr int kMaxN = 2 * kMaxM + 2;         // state size
