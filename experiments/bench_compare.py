@@ -23,6 +23,7 @@ from experiments.xla_flags import configure_cpu_flags  # noqa: E402
 configure_cpu_flags()
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import importlib.util  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -36,7 +37,7 @@ from experiments.bench_io import report  # noqa: E402
 from mocap.sensor import sample_times  # noqa: E402
 from mocap.template import default_template  # noqa: E402
 from mocap.traces import cardiac_batch, make_condition  # noqa: E402
-from models.predictors import make_predictor, rmse  # noqa: E402
+from models.predictors import batch_rmse_checked, make_predictor, rmse  # noqa: E402
 
 RATE, SIGMA = 28.0, 1.3
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,8 +70,9 @@ def ours_kernel_fn(ekf, params):
 
     if jax.default_backend() != "cpu" or not ekf_cpu.available():
         return None
-    n0 = ekf.min_history()
-    return lambda z, y: ekf_cpu.rmse_checked_batch(ekf, params, z, y, n0, 1)[0]
+    fused = dataclasses.replace(ekf, fused=True)   # as a sweep runs it with fused = true
+    n0 = fused.min_history()
+    return lambda z, y: batch_rmse_checked(fused, params, z, y, n0, 1)[0]
 
 
 def dynamax_fn(ekf, params):

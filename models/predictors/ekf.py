@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .spectral import harmonic_init
 
@@ -47,6 +48,20 @@ class EKFState(NamedTuple):
 
 def wrap_angle(theta: jax.Array) -> jax.Array:
     return jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+
+
+def cov_upper(cov: jax.Array) -> jax.Array:
+    """The upper triangle of ``cov`` (..., n, n) as (..., n (n + 1) / 2), row-major (a <= b):
+    the layout of the fused kernels (``ekf_kernel``, ``ekf_cpu``)."""
+    a, b = np.triu_indices(cov.shape[-1])
+    return cov[..., a, b]
+
+
+def cov_from_upper(p: jax.Array, n: int) -> jax.Array:
+    """The symmetric (..., n, n) matrix whose upper triangle is ``p`` (``cov_upper``'s layout)."""
+    a, b = np.triu_indices(n)
+    upper = jnp.zeros((*p.shape[:-1], n, n), p.dtype).at[..., a, b].set(p)
+    return upper + jnp.swapaxes(upper, -1, -2) - upper * jnp.eye(n, dtype=p.dtype)
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .base import state_is_sound
-from .ekf import EKFParams, EKFState, FourierEKF
+from .ekf import EKFParams, EKFState, FourierEKF, cov_from_upper, cov_upper
 from .spectral import dominant_frequency
 
 SOURCE = Path(__file__).with_name("ekf_cpu.cc")
@@ -109,19 +109,6 @@ def available() -> bool:
     return _library() is not None
 
 
-def _packed(ekf: FourierEKF, state: EKFState):
-    n = ekf.dim
-    a, b = np.triu_indices(n)                    # row-major a <= b: ekf_kernel._pairs order
-    return state.x, state.cov[..., a, b]
-
-
-def _unpacked(ekf: FourierEKF, x, p) -> EKFState:
-    n = ekf.dim
-    a, b = np.triu_indices(n)
-    upper = jnp.zeros((*p.shape[:-1], n, n), p.dtype).at[..., a, b].set(p)
-    return EKFState(x=x, cov=upper + jnp.swapaxes(upper, -1, -2) - upper * jnp.eye(n, dtype=p.dtype))
-
-
 def _par(params: EKFParams, dtype):
     return jnp.stack([params.sigma_r ** 2, params.q_c, params.q_r, params.q_omega, params.q_theta]).astype(dtype)
 
@@ -165,14 +152,15 @@ def rmse_checked_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, y: jax.
         raise ValueError(f"ekf: initialisation needs at least {ekf.n_init} samples, got {start} "
                          f"(n_init={n_init}, horizon={horizon})")
     n_out = steps - n_init
-    x0, p0 = _packed(ekf, init_batch(ekf, params, z[:, :ekf.n_init]))
+    start_state = init_batch(ekf, params, z[:, :ekf.n_init])
+    x0, p0 = start_state.x, cov_upper(start_state.cov)
     sd = jax.ShapeDtypeStruct
     acc, xo, po = _call("rmse", dtype, (sd((bsz,), dtype), sd(x0.shape, dtype), sd(p0.shape, dtype)),
                         _par(params, dtype), x0, p0, z[:, ekf.n_init:start + n_out], y[:, n_init:],
                         m=np.int64(ekf.harmonics), horizon=np.int64(horizon),
                         n_pre=np.int64(start - ekf.n_init), dt=np.float64(1.0 / ekf.rate_hz))
     r = jnp.sqrt(acc / n_out)
-    return r, jnp.isfinite(r) & jax.vmap(state_is_sound)(_unpacked(ekf, xo, po))
+    return r, jnp.isfinite(r) & jax.vmap(state_is_sound)(EKFState(x=xo, cov=cov_from_upper(po, ekf.dim)))
 
 
 @functools.partial(jax.jit, static_argnames=("ekf", "n0", "k_max"))
@@ -185,7 +173,8 @@ def prediction_table_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, n0:
     bsz, steps = z.shape
     dtype = z.dtype
     n_rows = steps - n0 + 1
-    x0, p0 = _packed(ekf, init_batch(ekf, params, z[:, :ekf.n_init]))
+    start_state = init_batch(ekf, params, z[:, :ekf.n_init])
+    x0, p0 = start_state.x, cov_upper(start_state.cov)
     sd = jax.ShapeDtypeStruct
     tab, _, _ = _call("table", dtype, (sd((bsz, n_rows, k_max), dtype), sd(x0.shape, dtype), sd(p0.shape, dtype)),
                       _par(params, dtype), x0, p0, z[:, ekf.n_init:],

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from .base import state_is_sound
-from .ekf import EKFParams, EKFState, FourierEKF
+from .ekf import EKFParams, EKFState, FourierEKF, cov_from_upper, cov_upper
 
 
 def _pairs(n: int):
@@ -183,12 +183,10 @@ def _fused_call(ekf: FourierEKF, params: EKFParams, state: EKFState, kernel, inp
     dtype = state.x.dtype
     n = ekf.dim
     pairs = _pairs(n)
-    rows_a = jnp.asarray([a for a, _ in pairs])
-    rows_b = jnp.asarray([b for _, b in pairs])
     bpad = -(-bsz // block) * block
     npad, kpad = _pow2(n), _pow2(len(pairs))
     x0 = _lay(state.x, npad, bpad, dtype)
-    p0 = _lay(state.cov[:, rows_a, rows_b], kpad, bpad, dtype)
+    p0 = _lay(cov_upper(state.cov), kpad, bpad, dtype)
     par = jnp.zeros((8,), dtype).at[:5].set(jnp.stack([
         params.sigma_r ** 2, params.q_c, params.q_r, params.q_omega, params.q_theta]).astype(dtype))
     ins = [_lay(a, _pow2(a.shape[1]), bpad, dtype) for a in inputs]
@@ -213,9 +211,7 @@ def _fused_call(ekf: FourierEKF, params: EKFParams, state: EKFState, kernel, inp
     )(par, x0, p0, *ins)
     *res, xo, po = outs
     x = xo[:n, :bsz].T
-    upper = jnp.zeros((bsz, n, n), dtype).at[:, rows_a, rows_b].set(po[:len(pairs), :bsz].T)
-    cov = upper + jnp.swapaxes(upper, 1, 2) - jnp.eye(n, dtype=dtype) * jnp.diagonal(upper, axis1=1, axis2=2)[:, None, :]
-    return [r[..., :bsz] for r in res], EKFState(x=x, cov=cov)
+    return [r[..., :bsz] for r in res], EKFState(x=x, cov=cov_from_upper(po[:len(pairs), :bsz].T, n))
 
 
 def _check(ekf: FourierEKF, k: int, what: str):
