@@ -41,6 +41,7 @@ configure_cpu_flags()
 import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import dataclasses  # noqa: E402
+import functools  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
@@ -255,7 +256,8 @@ def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "
 
 
 def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, amplitude_mm: float = 10.0,
-             period_s: float = 4.0, latency_s: float = 0.104, tau_s: float = 0.212, fast: bool = False) -> Case:
+             period_s: float = 4.0, latency_s: float = 0.104, tau_s: float = 0.212, fast: bool = False,
+             unroll: int = 1) -> Case:
     """The 6-DOF gantry from its treatment pose tracking a breathing-like target: the focus
     moved sinusoidally (``period_s``, amplitude up to ``amplitude_mm``, random 3-D direction and
     phase per trace, zero displacement at t = 0) at the 250 Hz control rate for ``seconds``.
@@ -279,7 +281,7 @@ def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, ampli
     g = arm.default_gains(latency_s, tau_s, dtype)
     q0 = jnp.asarray(q_home, dtype)
     center = jnp.asarray(x0, dtype)
-    fn = jax.jit(arm.batch_rollout)  # the library function as it is, jitted
+    fn = jax.jit(functools.partial(arm.batch_rollout, unroll=unroll))  # the library function, jitted
     args = (a, target, q0, g, center)
     return Case("arm", fn, args, batch, n, dtype,
                 error_mm=lambda out: _rms(np.linalg.norm(np.asarray(out[0], float) - np.asarray(target, float),
@@ -360,7 +362,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--unroll", type=int, nargs="+", default=[1],
-                    help="MJX steps per scan iteration of the MCI rollout (mci, servo), e.g. 1 4 10")
+                    help="MJX steps per scan iteration of the rollout, e.g. 1 4 10")
     ap.add_argument("--fused", action="store_true",
                     help="servo: the EKF's prediction table through the fused GPU kernel (XLA off a GPU)")
     ap.add_argument("--arm-fast", action="store_true",
@@ -374,15 +376,14 @@ def main(argv=None) -> int:
     print(header(), flush=True)
     rows = []
     for system in args.systems:
-        for unroll in (args.unroll if system in ("mci", "servo") else [1]):
+        for unroll in args.unroll:
             if system == "servo":
                 kw, variant = {"predictor": args.predictor, "fused": args.fused}, ("fused" if args.fused else "xla")
             elif system == "arm":
                 kw, variant = {"fast": args.arm_fast}, ("fast" if args.arm_fast else "default")
             else:
                 kw, variant = {}, ""
-            if system != "arm":
-                kw["unroll"] = unroll
+            kw["unroll"] = unroll
             for b in args.batch:
                 rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll,
                                  variant=variant))

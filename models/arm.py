@@ -312,12 +312,14 @@ def make_arm(dtype=jnp.float32, *, jacobian: str | None = None, dls_solve: str =
                phys=default_physics(_plain(), dtype), opts=ArmOptions(dls_solve, mass_mul))
 
 
-def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: jax.Array | None = None):
+def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: jax.Array | None = None,
+            unroll: int = 1):
     """Closed-loop tracking of ``target`` (T, 3) world positions (m, one per control period):
     ``lax.scan`` of ``control`` + ``mjx.step``; starts at rest at ``q0`` with the filter at the
     current focus.  ``center`` is the nominal target (default ``target[0]``) of the 5 cm envelope.
     Returns (focus position (T, 3), joint angles (T, 6), joint torques (T, 6)) at the start of
-    every period.  vmap over trials; differentiable (no constraint rows)."""
+    every period.  vmap over trials; differentiable (no constraint rows).  ``unroll`` control
+    periods per scan iteration (``lax.scan(unroll=...)``) change the schedule, not the result."""
     model, phys, opts = arm
     idx = ids(_plain())
     dt = model.opt.timestep
@@ -341,15 +343,15 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
         d = mjx.step(model, d)
         return (d, s), (x, q, tau)
 
-    _, (x, q, tau) = jax.lax.scan(body, (data, st), (cmd, target))
+    _, (x, q, tau) = jax.lax.scan(body, (data, st), (cmd, target), unroll=unroll)
     return x, q, tau
 
 
 def batch_rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains,
-                  center: jax.Array | None = None):
-    """``rollout`` vmapped over a leading trial axis of ``target`` (B, T, 3) (``q0``, ``g`` and
-    ``center`` shared)."""
-    return jax.vmap(lambda tt: rollout(arm, tt, q0, g, center))(target)
+                  center: jax.Array | None = None, unroll: int = 1):
+    """``rollout`` vmapped over a leading trial axis of ``target`` (B, T, 3) (``q0``, ``g``,
+    ``center`` and ``unroll`` shared)."""
+    return jax.vmap(lambda tt: rollout(arm, tt, q0, g, center, unroll))(target)
 
 
 # ---- lag statistics and the calibration of (L, T) to Table 1 ------------------------------------

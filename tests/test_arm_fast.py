@@ -1,6 +1,7 @@
 """The arm's evaluation options (models/arm.py: ``make_arm(jacobian=, dls_solve=, mass_mul=, fast=)``,
 ``spd_solve``): the same equations as the default rollout, equal up to rounding.  One compiled
 rollout per variant and dtype (~10 s each on 2 CPU cores)."""
+import functools
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -27,7 +28,9 @@ def _breathing_case(dtype, batch=2):
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
 # fast = all three options at once (each piece is also checked alone below)
 VARIANTS = {(jnp.float64, "default"): {}, (jnp.float64, "fast"): {"fast": True},
-            (jnp.float32, "default"): {}, (jnp.float32, "fast"): {"fast": True}}
+            (jnp.float32, "default"): {}, (jnp.float32, "fast"): {"fast": True},
+            (jnp.float64, "fast_unroll5"): {"fast": True}}
+UNROLL = {"fast_unroll5": 5}  # control periods per scan iteration (250 = 50 x 5)
 
 
 def _compile_all(fns_args):
@@ -53,7 +56,8 @@ def runs():
         with jax.enable_x64(x64):
             case = _breathing_case(dtype)
             targets[dtype] = np.asarray(case[0], float)
-            jobs.append((arm.batch_rollout, (arm.make_arm(dtype, **VARIANTS[dtype, name]),) + case, x64))
+            fn = functools.partial(arm.batch_rollout, unroll=UNROLL.get(name, 1))
+            jobs.append((fn, (arm.make_arm(dtype, **VARIANTS[dtype, name]),) + case, x64))
     out = dict(zip(keys, _compile_all(jobs)))
     out["target"] = targets
     return out
@@ -68,6 +72,17 @@ def test_variant_rollout_matches_default_float64(runs, name):
     np.testing.assert_allclose(x, x0, rtol=0, atol=1e-6)      # measured ~2e-15 m
     np.testing.assert_allclose(q, q0, rtol=0, atol=1e-9)      # rad
     np.testing.assert_allclose(tau, tau0, rtol=0, atol=1e-6)  # N m, measured ~6e-12
+
+
+def test_unrolled_scan_is_the_same_rollout(runs):
+    """``unroll`` changes the schedule only: 5 control periods per scan iteration give the
+    1-period rollout up to rounding (float64)."""
+    x1, q1, tau1 = runs[jnp.float64, "fast"]
+    x5, q5, tau5 = runs[jnp.float64, "fast_unroll5"]
+    assert x5.shape == x1.shape == (2, N_STEPS, 3)
+    np.testing.assert_allclose(x5, x1, rtol=0, atol=1e-9)     # m
+    np.testing.assert_allclose(q5, q1, rtol=0, atol=1e-9)     # rad
+    np.testing.assert_allclose(tau5, tau1, rtol=0, atol=1e-6)  # N m
 
 
 def test_fast_rollout_matches_default_float32(runs):
