@@ -94,7 +94,7 @@ class WaveletLMS:
         return jnp.concatenate(parts)
 
     def step(self, params: WLMSParams, state: WLMSState, z: jax.Array) -> WLMSState:
-        h, n = self.horizon, self.window
+        n = self.window
         buf = jnp.concatenate([state.buf[1:], jnp.reshape(z, (1,)).astype(state.buf.dtype)])
         old = buf[:n]                                   # window ending at k - h
         phi = self.features(old)
