@@ -1,6 +1,6 @@
 """Benchmark: throughput of the MJX rollouts (issue 8), batched over traces, compile separately.
 
-    python -m experiments.bench_mjx [--systems mci servo arm] [--batch 1 16 256] [--seconds 2]
+    python -m experiments.bench_mjx [--systems mci servo arm arm_step] [--batch 1 16 256] [--seconds 2]
                                     [--dtype float32] [--repeat 3] [--out results/bench]
 
 Systems, each timed as the batched jitted function the library / study code builds:
@@ -18,7 +18,12 @@ Systems, each timed as the batched jitted function the library / study code buil
   ``predictor_s`` / ``predictor_frac``;
 * ``arm``   -- the 6-DOF gantry tracking a 3-D breathing-like target at 250 Hz
   (``models.arm.batch_rollout``: latency, envelope, command filter, DLS IK, computed torque;
-  ``--arm-fast``: ``make_arm(fast=True)``, the same equations without LAPACK / cuSolver calls).
+  ``--arm-fast``: ``make_arm(fast=True)``, the same equations without LAPACK / cuSolver calls);
+* ``arm_step`` -- the ceiling of ``arm``: the same MJX model stepped alone (``mjx.step`` and
+  nothing else, no controller) from the treatment pose plus a small random joint offset, at rest,
+  under the constant torque that holds gravity at the treatment pose (``--arm-fast``: the sparse
+  mass matrix of ``make_arm(fast=True)``).  Its ``tracking_rmse_mm`` is the RMS drift of the focus
+  from where it started.
 
 Metric: ``steps_per_s`` = batch x physics steps per trace / run seconds, i.e. instrument-steps
 (1 kHz ``mjx.step`` calls) for mci and servo -- the predictor's 28 Hz steps are not counted --
@@ -52,6 +57,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from mujoco import mjx  # noqa: E402
 
 from mocap.template import default_template  # noqa: E402
 from mocap.traces import cardiac_batch, make_condition  # noqa: E402
@@ -62,7 +68,7 @@ from . import servo as servo_study  # noqa: E402
 from .bench_io import device_name, header, machine_name, report, xla_memory_mb  # noqa: E402
 from .config import PredictorConfig  # noqa: E402
 
-SYSTEMS = ("mci", "servo", "arm")
+SYSTEMS = ("mci", "servo", "arm", "arm_step")
 SERVO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "servo_3dus.toml"
 COLUMNS = ["system", "batch", "unroll", "variant", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
            "steps_per_s", "xla_mem_mb", "tracking_rmse_mm", "predictor_s", "predictor_frac",
@@ -289,7 +295,46 @@ def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, ampli
                 info={"arm": a, "target_m": target, "q0": q0, "gains": g, "center": center})
 
 
-CASES = {"mci": mci_case, "servo": servo_case, "arm": arm_case}
+def arm_step_rollout(model: mjx.Model, q0: jax.Array, ctrl: jax.Array, n: int, unroll: int = 1) -> jax.Array:
+    """``mjx.step`` alone, ``n`` steps from each row of ``q0`` (B, 6) at rest, ``ctrl`` (6,)
+    fixed; returns the focus positions (B, n, 3) before each step."""
+    focus = arm.ids(arm.load_model(differentiable=False)).focus
+
+    def one(q):
+        d = mjx.forward(model, mjx.make_data(model, impl="jax").replace(qpos=q, ctrl=ctrl))
+
+        def body(dd, _):
+            return mjx.step(model, dd), dd.site_xpos[focus]
+
+        return jax.lax.scan(body, d, None, length=n, unroll=unroll)[1]
+
+    return jax.vmap(one)(q0)
+
+
+def arm_step_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, fast: bool = False,
+                  unroll: int = 1, offset_rad: float = 0.02) -> Case:
+    """``arm_step`` (module docstring): the arm's MJX step without its controller, from the
+    treatment pose offset by N(0, ``offset_rad``) per joint, under the torque that holds gravity
+    at the treatment pose itself (so the arm sags slowly from the offset start)."""
+    _check_dtype(dtype)
+    mj = arm.load_model(differentiable=False)
+    model = arm.make_arm(dtype, fast=fast).model
+    n = int(round(seconds / float(mj.opt.timestep)))
+    rng = np.random.default_rng(seed)
+    q_home = arm.home_qpos(mj)
+    q0 = jnp.asarray(q_home + rng.normal(0.0, offset_rad, (batch, mj.nv)), dtype)
+    ctrl = jnp.asarray(arm.gravity_torque(mj, q_home), dtype)
+    fn = jax.jit(functools.partial(arm_step_rollout, n=n, unroll=unroll))
+
+    def drift_mm(out):
+        x = np.asarray(out, float)
+        return _rms(np.linalg.norm(x - x[:, :1], axis=-1) / arm.MM)
+
+    return Case("arm_step", fn, (model, q0, ctrl), batch, n, dtype, error_mm=drift_mm,
+                info={"model": model, "q0": q0, "ctrl": ctrl})
+
+
+CASES = {"mci": mci_case, "servo": servo_case, "arm": arm_case, "arm_step": arm_step_case}
 
 
 # ---- timing --------------------------------------------------------------------------------------
@@ -348,7 +393,12 @@ def bench_arm(batch: int, seconds: float = 2.0, dtype=jnp.float32, repeat: int =
     return _bench("arm", batch, seconds, dtype, repeat, **kw)
 
 
-BENCHES = {"mci": bench_mci, "servo": bench_servo, "arm": bench_arm}
+def bench_arm_step(batch: int, seconds: float = 2.0, dtype=jnp.float32, repeat: int = 3, **kw) -> dict:
+    """Arm-steps/s of ``mjx.step`` alone on the arm's model (``arm_step_case``)."""
+    return _bench("arm_step", batch, seconds, dtype, repeat, **kw)
+
+
+BENCHES = {"mci": bench_mci, "servo": bench_servo, "arm": bench_arm, "arm_step": bench_arm_step}
 
 
 def main(argv=None) -> int:
@@ -379,7 +429,7 @@ def main(argv=None) -> int:
         for unroll in args.unroll:
             if system == "servo":
                 kw, variant = {"predictor": args.predictor, "fused": args.fused}, ("fused" if args.fused else "xla")
-            elif system == "arm":
+            elif system in ("arm", "arm_step"):
                 kw, variant = {"fast": args.arm_fast}, ("fast" if args.arm_fast else "default")
             else:
                 kw, variant = {}, ""

@@ -119,6 +119,15 @@ def focus_pose(m: mujoco.MjModel, q) -> tuple[np.ndarray, np.ndarray]:
     return d.site_xpos[i.focus].copy(), d.site_xmat[i.focus].reshape(3, 3).copy()
 
 
+def gravity_torque(m: mujoco.MjModel, q) -> np.ndarray:
+    """Joint torques (N m) that hold the arm at rest at ``q``: ``qfrc_bias`` at zero velocity
+    (plain MuJoCo)."""
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    return d.qfrc_bias.copy()
+
+
 class ArmPhysics(NamedTuple):
     """Limits read from the plain XML (array leaves)."""
 

@@ -74,6 +74,37 @@ def test_arm_bench_equals_library_rollout():
     assert row["tracking_rmse_mm"] < 20.0  # the focus follows a <= 10 mm motion
 
 
+@pytest.mark.parametrize("fast", [False, True])
+def test_arm_step_bench_equals_mujoco_c_loop(fast):
+    """``arm_step`` (mjx.step alone) against MuJoCo's own C ``mj_step`` loop on the same
+    model, float64, 50 steps (0.2 s) from the same start; the focus drifts under the fixed
+    treatment pose's gravity torque (the start is offset from that pose), so the comparison is
+    not vacuous."""
+    import mujoco
+
+    with jax.enable_x64(True):
+        case = bench_mjx.arm_step_case(B, 0.2, jnp.float64, fast=fast)
+        row = bench_mjx.run_case(case, repeat=1)
+    assert row["system"] == "arm_step" and row["sim_steps_per_trace"] == 50
+    x = np.asarray(row["_out"])
+    assert x.shape == (B, 50, 3)
+    mj = arm.load_model(differentiable=True)  # what put_model got: no contact, no constraint rows
+    focus = arm.ids(mj).focus
+    for b in range(B):
+        d = mujoco.MjData(mj)
+        d.qpos[:] = np.asarray(case.info["q0"][b])
+        d.ctrl[:] = np.asarray(case.info["ctrl"])
+        mujoco.mj_forward(mj, d)
+        ref = []
+        for _ in range(50):
+            ref.append(d.site_xpos[focus].copy())
+            mujoco.mj_step(mj, d)
+        ref = np.asarray(ref)
+        np.testing.assert_allclose(x[b], ref, rtol=0, atol=1e-9)  # m, measured 9e-16
+    assert np.max(np.abs(x[:, -1] - x[:, 0])) / arm.MM > 1.0  # it moved (measured 7 mm)
+    assert row["tracking_rmse_mm"] > 0
+
+
 def test_cli_writes_csv(tmp_path, capsys):
     """One float64 run of the CLI (the x64 context is entered and left again)."""
     assert bench_mjx.main(["--systems", "mci", "--batch", str(B), "--seconds", "0.1", "--repeat", "1",
