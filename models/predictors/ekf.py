@@ -50,6 +50,13 @@ def wrap_angle(theta: jax.Array) -> jax.Array:
     return jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
+def noise_vector(params: EKFParams, dtype) -> jax.Array:
+    """(sigma_R^2, q_c, q_r, q_omega, q_theta): the noise parameters in the order the fused
+    kernels (``ekf_kernel``, ``ekf_cpu``) read them."""
+    return jnp.stack([params.sigma_r ** 2, params.q_c, params.q_r, params.q_omega,
+                      params.q_theta]).astype(dtype)
+
+
 def cov_upper(cov: jax.Array) -> jax.Array:
     """The upper triangle of ``cov`` (..., n, n) as (..., n (n + 1) / 2), row-major (a <= b):
     the layout of the fused kernels (``ekf_kernel``, ``ekf_cpu``)."""

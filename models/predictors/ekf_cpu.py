@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .base import state_is_sound
-from .ekf import EKFParams, EKFState, FourierEKF, cov_from_upper, cov_upper
+from .ekf import EKFParams, EKFState, FourierEKF, cov_from_upper, cov_upper, noise_vector
 from .spectral import dominant_frequency
 
 SOURCE = Path(__file__).with_name("ekf_cpu.cc")
@@ -109,10 +109,6 @@ def available() -> bool:
     return _library() is not None
 
 
-def _par(params: EKFParams, dtype):
-    return jnp.stack([params.sigma_r ** 2, params.q_c, params.q_r, params.q_omega, params.q_theta]).astype(dtype)
-
-
 def _check(ekf: FourierEKF, k: int, what: str):
     if not 1 <= ekf.harmonics <= MAX_HARMONICS or k < 1:
         raise ValueError(f"harmonics must be in [1, {MAX_HARMONICS}] and {what} >= 1 "
@@ -156,7 +152,7 @@ def rmse_checked_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, y: jax.
     x0, p0 = start_state.x, cov_upper(start_state.cov)
     sd = jax.ShapeDtypeStruct
     acc, xo, po = _call("rmse", dtype, (sd((bsz,), dtype), sd(x0.shape, dtype), sd(p0.shape, dtype)),
-                        _par(params, dtype), x0, p0, z[:, ekf.n_init:start + n_out], y[:, n_init:],
+                        noise_vector(params, dtype), x0, p0, z[:, ekf.n_init:start + n_out], y[:, n_init:],
                         m=np.int64(ekf.harmonics), horizon=np.int64(horizon),
                         n_pre=np.int64(start - ekf.n_init), dt=np.float64(1.0 / ekf.rate_hz))
     r = jnp.sqrt(acc / n_out)
@@ -177,6 +173,6 @@ def prediction_table_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, n0:
     x0, p0 = start_state.x, cov_upper(start_state.cov)
     sd = jax.ShapeDtypeStruct
     tab, _, _ = _call("table", dtype, (sd((bsz, n_rows, k_max), dtype), sd(x0.shape, dtype), sd(p0.shape, dtype)),
-                      _par(params, dtype), x0, p0, z[:, ekf.n_init:],
+                      noise_vector(params, dtype), x0, p0, z[:, ekf.n_init:],
                       m=np.int64(ekf.harmonics), n_pre=np.int64(n0 - ekf.n_init), dt=np.float64(1.0 / ekf.rate_hz))
     return tab

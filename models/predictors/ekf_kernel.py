@@ -35,7 +35,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from .base import state_is_sound
-from .ekf import EKFParams, EKFState, FourierEKF, cov_from_upper, cov_upper
+from .ekf import EKFParams, EKFState, FourierEKF, cov_from_upper, cov_upper, noise_vector
 
 
 def _pairs(n: int):
@@ -187,8 +187,7 @@ def _fused_call(ekf: FourierEKF, params: EKFParams, state: EKFState, kernel, inp
     npad, kpad = _pow2(n), _pow2(len(pairs))
     x0 = _lay(state.x, npad, bpad, dtype)
     p0 = _lay(cov_upper(state.cov), kpad, bpad, dtype)
-    par = jnp.zeros((8,), dtype).at[:5].set(jnp.stack([
-        params.sigma_r ** 2, params.q_c, params.q_r, params.q_omega, params.q_theta]).astype(dtype))
+    par = jnp.zeros((8,), dtype).at[:5].set(noise_vector(params, dtype))
     ins = [_lay(a, _pow2(a.shape[1]), bpad, dtype) for a in inputs]
 
     def spec(lead):
