@@ -123,6 +123,58 @@ def wflc_near_ekf_at_zero(files):
     return f"WFLC/EKF at ΔHR = 0: {r:.2f}", bool(r <= 1.2)
 
 
+def ordered_everywhere(better: str, worse: str, where=lambda v: True):
+    """``better`` has a lower RMSE than ``worse`` at every swept value selected by ``where``."""
+    def f(files):
+        p = _pivot(files)
+        sel = [v for v in p.index if where(v)]
+        if not sel:
+            raise KeyError(f"no swept value selected for {better} < {worse}")
+        wins = int((p.loc[sel, better] < p.loc[sel, worse]).sum())
+        return f"{better} below {worse} at {wins}/{len(sel)}", wins == len(sel)
+    return f
+
+
+def ratio_at(num: str, den: str, value: float, hi: float):
+    """RMSE(num) / RMSE(den) at one swept value, at most ``hi``."""
+    def f(files):
+        p = _pivot(files)
+        r = float(p.loc[value, num] / p.loc[value, den])
+        return f"{num}/{den} at {value:g}: {r:.2f}", bool(r <= hi)
+    return f
+
+
+def ratio_band(num: str, den: str, lo=0.8, hi=1.2):
+    """RMSE(num) / RMSE(den) inside [lo, hi] at every swept value."""
+    def f(files):
+        p = _pivot(files)
+        r = (p[num] / p[den]).to_numpy()
+        return f"{num}/{den} {r.min():.2f}-{r.max():.2f}", bool((r >= lo).all() and (r <= hi).all())
+    return f
+
+
+def only_majority_below_sigma(pred: str):
+    """``pred`` is below σR at more than half of the swept values, and no other predictor is."""
+    def f(files):
+        t = files.table()
+        share = {k: float((g.rmse_mean_mm < g.sigma_mm).mean()) for k, g in t.groupby("predictor")}
+        others = {k: v for k, v in share.items() if k != pred}
+        text = ", ".join(f"{k} {100 * v:.0f} %" for k, v in sorted(share.items()))
+        return text, bool(share[pred] > 0.5 and all(v <= 0.5 for v in others.values()))
+    return f
+
+
+def above_sigma_where(pred: str, where):
+    def f(files):
+        t = files.table()
+        g = t[(t.predictor == pred) & t.value.map(where)]
+        ratio = (g.rmse_mean_mm / g.sigma_mm).to_numpy()
+        if ratio.size == 0:
+            raise KeyError(f"no swept value of {pred} selected")
+        return f"min RMSE/σR {ratio.min():.2f} over {len(ratio)} steps", bool((ratio > 1).all())
+    return f
+
+
 def fig11_all_subjects(test: Callable[[pd.DataFrame], bool], what: str):
     def f(files):
         t = files.table()
@@ -228,6 +280,9 @@ CLAIMS: list[Claim] = [
           "0.8-1.2 σR", about_sigma("last_cycle")),
     Claim("Y-9A-fading", YUEN, "Fig. 9A", "fading AR about σR", "prediction", "fig9a", "≈ σR",
           "0.8-1.2 σR", about_sigma("fading_ar")),
+    Claim("Y-9A-fading-lc", YUEN, "Fig. 9A", "fading AR (f = 0.985) no worse than the last cycle",
+          "prediction", "fig9a", "fading AR ≤ last cycle", "at every σR",
+          ordered_everywhere("fading_ar", "last_cycle")),
     # Fig. 9B: step change of heart rate
     Claim("Y-9B-ekf", YUEN, "Fig. 9B", "EKF below σR for every step ΔHR", "prediction", "fig9b",
           "RMSE < σR", "strict", ekf_below_sigma_all_steps),
@@ -239,6 +294,17 @@ CLAIMS: list[Claim] = [
           "fig9b", "fading < AR", "every |ΔHR| ≥ 2", fading_beats_ar),
     Claim("Y-9B-wflc", YUEN, "Fig. 9B", "WFLC close to the EKF without a rate change", "prediction",
           "fig9b", "≈ EKF", "≤ 1.2x EKF", wflc_near_ekf_at_zero),
+    Claim("Y-9B-only", YUEN, "Fig. 9B", "EKF the only method below σR for most ΔHR", "prediction",
+          "fig9b", "EKF only", "> half of the steps; others ≤ half", only_majority_below_sigma("ekf")),
+    Claim("Y-9B-ar-small", YUEN, "Fig. 9B", "AR close to the EKF without a rate change", "prediction",
+          "fig9b", "≈ EKF", "≤ 1.2x EKF", ratio_at("ar", "ekf", 0.0, 1.2)),
+    Claim("Y-9B-wflc-slow", YUEN, "Fig. 9B", "WFLC slow to converge for ΔHR > 4 bpm", "prediction",
+          "fig9b", "slow", "above σR at every ΔHR > 4", above_sigma_where("wflc", lambda v: v > 4)),
+    Claim("Y-9B-fading-cost", YUEN, "Fig. 9B", "fading AR less accurate than AR without a rate change",
+          "prediction", "fig9b", "AR < fading AR", "at ΔHR = 0",
+          ordered_everywhere("ar", "fading_ar", lambda v: v == 0.0)),
+    Claim("Y-9B-lc", YUEN, "Fig. 9B", "last cycle comparable to the fading AR", "prediction", "fig9b",
+          "≈ fading AR", "0.8-1.2x at every ΔHR", ratio_band("last_cycle", "fading_ar")),
     # Fig. 11: RR-modulated subjects
     Claim("Y-11-ekf", YUEN, "Fig. 11", "EKF best for every subject", "prediction", "fig11", "EKF lowest",
           "every subject", fig11_all_subjects(
@@ -252,6 +318,12 @@ CLAIMS: list[Claim] = [
     Claim("Y-11-wflc", YUEN, "Fig. 11", "WFLC worst for every subject", "prediction", "fig11",
           "WFLC highest", "every subject", fig11_all_subjects(
               lambda g: g.loc[g.rmse_mean_mm.idxmax(), "predictor"] == "wflc", "WFLC worst")),
+    Claim("Y-11-ar-fading", YUEN, "Fig. 11", "AR moderately better than the fading AR", "prediction",
+          "fig11", "AR < fading AR", "every subject", fig11_all_subjects(
+              lambda g: _sub(g, "ar") < _sub(g, "fading_ar"), "AR < fading AR")),
+    Claim("Y-11-lc", YUEN, "Fig. 11", "last cycle worse than the AR", "prediction", "fig11",
+          "last cycle > AR", "every subject", fig11_all_subjects(
+              lambda g: _sub(g, "last_cycle") > _sub(g, "ar"), "last cycle > AR")),
     # Section 6: delay-compensated 3DUS servoing through the MCI
     # The tracker error model (mocap.sensor_errors) is fitted to the EKF prediction RMSE at
     # σR = 1.3 and 4.3 mm (experiments/fit_sensor.py -> results/sensor_fit.json); 3.3 mm is held out.

@@ -19,6 +19,8 @@ OPEN = {  # prediction claims that do not hold today, with the measured reason (
     "Y-9B-wflc": "the WFLC is 1.28x the EKF at ΔHR = 0 (100 trials), above the 1.2x band",
     "Y-6-added": "the simulated instrument adds ~0 mm (paper 0.14 mm)",
     "Y-54-ekf": "the EKF degrades from 0.63 to 1.96 mm for σHR 0-4 bpm",
+    "Y-9A-fading-lc": "fading AR (f = 0.985) above the last cycle at σR = 0.3 mm",
+    "Y-11-lc": "the last cycle beats the AR on 1-2 of the 5 synthetic subjects",
 }
 
 SLOW = {"servo", "servo_hr", "mci"}  # minutes on a 2-core CPU: run by `mocomp reproduce`
@@ -85,9 +87,19 @@ def test_negative_control_below_sigma(work):
 def test_negative_control_ordering(work):
     """A one-harmonic EKF is no longer the best filter after a rate step."""
     files = _perturbed(work, "fig9b", ("eval.trials=20", "predictors.ekf.harmonics=1",
-                                       "sweep.values=[-4.0, 0.0, 4.0]"), "neg_fig9b")
+                                       "predictors.fading_ar.fading=1.0",
+                                       "sweep.values=[-6.0, 0.0, 6.0]"), "neg_fig9b")
     assert not _claim("Y-9B-best").evaluate(files)[1]
     assert not _claim("Y-9B-ekf").evaluate(files)[1]
+    # ... nor the only one below σR for most steps; and a fading AR that does not fade (f = 1,
+    # the AR itself) is not less accurate than the AR, nor comparable to the last cycle after a step
+    assert not _claim("Y-9B-only").evaluate(files)[1]
+    assert not _claim("Y-9B-fading-cost").evaluate(files)[1]
+    assert not _claim("Y-9B-lc").evaluate(files)[1]
+    # the one-harmonic EKF is far from the AR at ΔHR = 0, and is not slow only above 4 bpm: the
+    # ratio and the threshold checks read the perturbed filter
+    assert not claims.ratio_at("ekf", "ar", 0.0, 1.2)(files)[1]
+    assert not claims.above_sigma_where("ar", lambda v: v <= 0)(files)[1]
 
 
 def test_negative_control_per_subject(work):
