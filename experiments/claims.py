@@ -246,12 +246,18 @@ def ekf_no_degradation(files, limit=1.2):
     return f"worst/σHR=0: {r:.2f} ({e.loc[0.0]:.2f} → {e.max():.2f} mm)", bool(r <= limit)
 
 
-def mci_quantity(name, paper, rel):
+def mci_quantity(name, paper, rel, diagnostics=False):
+    """A measured MCI quantity; with ``diagnostics`` the same measured without potentiometer
+    noise and for the linear loop is shown beside it (the verdict is on the instrument as built)."""
     def f(files):
         t = files.table("_characteristics").set_index("quantity")
         v = float(t.loc[name, "value"])
         ok = abs(v - paper) <= rel * abs(paper) if paper else abs(v) <= rel
-        return _fmt(v), bool(ok)
+        text = _fmt(v)
+        if diagnostics:
+            text += (f" (no pot noise {_fmt(float(t.loc[name + '_no_noise', 'value']))}, "
+                     f"linear loop {_fmt(float(t.loc[name + '_linear', 'value']))})")
+        return text, bool(ok)
     return f
 
 
@@ -356,9 +362,9 @@ CLAIMS: list[Claim] = [
     Claim("Y-3-stat", YUEN, "Sec. 3", "MCI stationary error", "fitted", "mci", "0.009 mm", "±15 %",
           mci_quantity("stationary_error_pot_mm", 0.009, 0.15)),
     Claim("Y-3-rolloff", YUEN, "Sec. 3, Fig. 6", "MCI roll-off above the bandwidth", "prediction", "mci",
-          "-40 dB/decade", "±15 %", mci_quantity("rolloff_db_per_decade", -40.0, 0.15)),
+          "-40 dB/decade", "±15 %", mci_quantity("rolloff_db_per_decade", -40.0, 0.15, True)),
     Claim("Y-3-overshoot", YUEN, "Sec. 3, Fig. 7", "MCI step response without overshoot", "prediction",
-          "mci", "0 %", "≤ 1 %", mci_quantity("step_overshoot_pct", 0.0, 1.0)),
+          "mci", "0 %", "≤ 1 %", mci_quantity("step_overshoot_pct", 0.0, 1.0, True)),
     Claim("Y-3-speed", YUEN, "Sec. 3", "MCI peak speed", "input", "mci", "290 mm/s", "±5 %",
           mci_quantity("peak_speed_mm_s", 290.0, 0.05)),
     Claim("Y-3-accel", YUEN, "Sec. 3", "MCI peak acceleration", "input", "mci", "17.5 m/s²", "±5 %",
@@ -384,9 +390,8 @@ def run_source(key: str, work: Path, overrides: tuple[str, ...] = (), log=None):
     if key == "mci" or not src.config:
         from .mci_characterize import characterize
 
-        out = work / "mci"
-        if not (out / "mci_characteristics.csv").exists():
-            characterize(out_dir=out)
+        out = work / "mci"  # about a minute: measured again every time (no digest of its own)
+        characterize(out_dir=out)
         return ResultFiles(out, "mci")
     config = CONFIGS / src.config
     _, cfg = runner.load_config(config, (*src.overrides, *overrides))

@@ -5,15 +5,23 @@ Procedure (every number comes from a batched ``models.mci.rollout``; the linear 
 discrete loop is only drawn for comparison in the Bode plot):
 
 * frequency response: one sinusoidal command per frequency (0.2 mm, inside the linear range of the
-  force limit), vmapped; amplitude and phase by least squares on the last second;
+  force limit), vmapped; amplitude and phase by least squares on the last second, averaged over
+  ``n_rep`` runs through the instrument's potentiometer noise (as a bench measurement is: the
+  noise also dithers the 12-bit reading, whose count is 0.013 mm; the response above 2 f_-3dB is
+  below one count);
   -3 dB point by log-linear interpolation; roll-off = least-squares slope of |T| in dB per decade
   over two octaves above the corner (2 to 8 times f_-3dB);
-* step: a 0.2 mm step (linear range): overshoot, 10-90 % rise time; a 20 mm step (force- and
+* step: a 0.2 mm step (linear range), the mean of ``n_rep`` noisy runs (one count is 6.6 % of
+  it, the true position's noise about 3 %): overshoot, 10-90 % rise time; a 20 mm step (force- and
   back-EMF-limited) for the peak speed and acceleration (paper: 290 mm/s, 17.5 m/s^2);
 * stationary error: zero command with potentiometer noise, RMS of the error the potentiometer
   reports (command - measurement, as the paper measures it) and of the true position;
 * mitral tracking at 60 bpm: the lag tau minimising RMS(q(t) - r(t - tau)) (fractional lag by a
   Fourier phase shift), the "effective delay" of Fig. 7.
+
+The -3 dB point, roll-off and overshoot are also reported without the noise (``*_no_noise``:
+undithered quantisation) and for the linear loop (``*_linear``: no quantisation, no noise), so
+what the 12-bit reading does to each is measured rather than argued.
 
 Writes ``<out>/mci_characteristics.csv`` (quantity, value, unit, paper, method),
 ``mci_characteristics.json`` (gains, fit, environment) and ``mci_bode.png``.
@@ -65,8 +73,38 @@ def lag_s(y: np.ndarray, r: np.ndarray, dt: float, max_lag_s: float = 0.05) -> f
     return float(taus[int(np.argmin(cost))])
 
 
+def frequency_response(run, servo, freqs: np.ndarray, dt: float, key, n_rep: int,
+                       amp: float = 0.2 * mci.MM, n_steps: int = 2000, n_fit: int = 1000) -> np.ndarray:
+    """Complex closed-loop gain at ``freqs`` from sinusoidal commands of amplitude ``amp``: LS fit
+    of the last ``n_fit`` samples, averaged over ``n_rep`` runs with independent potentiometer
+    noise (``key``; None: one run without noise)."""
+    t = np.arange(n_steps) * dt
+    r = jnp.asarray(amp * np.sin(2 * np.pi * freqs[:, None] * t[None, :]), jnp.float32)
+    reps = 1 if key is None else n_rep
+    g = np.zeros(freqs.size, complex)
+    for k in range(reps):
+        noise = (jnp.zeros_like(r) if key is None else
+                 servo.phys.pot_noise * jax.random.normal(jax.random.fold_in(key, k), r.shape, jnp.float32))
+        q, _ = run(servo, r, noise, jnp.zeros((freqs.size,), jnp.float32))
+        g += np.array([sine_response(np.asarray(qi, float), fi, dt, amp, n_fit) for qi, fi in zip(q, freqs)])
+    return g / reps
+
+
+def step_responses(run, servo, steps: np.ndarray, key, n_rep: int, n_step: int = 600,
+                   at: int = 50) -> np.ndarray:
+    """Mean true-position response to each step of ``steps`` (m) applied at sample ``at``, over
+    ``n_rep`` runs with independent potentiometer noise (``key``; None: one run without noise)."""
+    reps = 1 if key is None else n_rep
+    r = jnp.asarray(np.where(np.arange(n_step)[None, :] >= at, steps[:, None], 0.0), jnp.float32)
+    r = jnp.tile(r, (reps, 1))
+    noise = (jnp.zeros_like(r) if key is None else
+             servo.phys.pot_noise * jax.random.normal(key, r.shape, jnp.float32))
+    q, _ = run(servo, r, noise, jnp.zeros((r.shape[0],), jnp.float32))
+    return np.asarray(q, float).reshape(reps, steps.size, n_step).mean(0)
+
+
 def characterize(out_dir: str | Path = "results", f3db_hz: float = 20.6, delay_ms: float = 14.0,
-                 bpm: float = 60.0, seed: int = 0, n_freqs: int = 36,
+                 bpm: float = 60.0, seed: int = 0, n_freqs: int = 36, n_rep: int = 16,
                  pot_lsb_mm: float = mci.POT_LSB_MM, force_droop: float = mci.FORCE_DROOP) -> pd.DataFrame:
     """Fit the MCI servo (gains + command latency), measure it in MJX, write the results.  The
     instrument carries the Section 3 non-idealities (quantised potentiometer reading, force-constant
@@ -85,39 +123,41 @@ def characterize(out_dir: str | Path = "results", f3db_hz: float = 20.6, delay_m
         rows.append({"quantity": q, "value": v, "unit": unit, "paper": PAPER.get(q, float("nan")),
                      "method": method})
 
-    # Frequency response (Fig. 6).
-    amp, n_steps, n_fit = 0.2 * mci.MM, 2000, 1000
+    # Frequency response (Fig. 6) and steps (Fig. 7), measured as on the bench: through the
+    # instrument's own potentiometer noise, averaged over repetitions.  Two diagnostic readings
+    # beside them: the same without the noise (the quantiser then acts on sub-count signals
+    # undithered) and the linear loop (no quantisation, no noise).
+    k_fr, k_step, k_noise, k_mitral = jax.random.split(key, 4)
     freqs = np.unique(np.concatenate([np.logspace(0, math.log10(300.0), n_freqs),
                                       np.linspace(0.7, 1.4, 15) * f3db_hz]))  # dense at the corner
-    t = np.arange(n_steps) * dt
-    r = jnp.asarray(amp * np.sin(2 * np.pi * freqs[:, None] * t[None, :]), jnp.float32)
-    q, _ = run(servo, r, jnp.zeros_like(r), jnp.zeros((freqs.size,), jnp.float32))
-    g = np.array([sine_response(np.asarray(qi, float), fi, dt, amp, n_fit) for qi, fi in zip(q, freqs)])
-    f3 = mci.minus3db_hz(freqs, g)
-    band = (freqs >= 2 * f3) & (freqs <= 8 * f3)
-    slope = float(np.polyfit(np.log10(freqs[band]), 20 * np.log10(np.abs(g[band])), 1)[0])
-    add("f_3db_hz", f3, "Hz", "swept sine 0.2 mm, LS gain, log-linear interpolation")
-    add("rolloff_db_per_decade", slope, "dB/decade", "LS slope of |T| over [2, 8] x f_-3dB")
-
-    # Steps (linear 0.2 mm; large 20 mm for speed/acceleration).
-    n_step = 600
-    steps = np.array([0.2, 20.0]) * mci.MM
-    r = jnp.asarray(np.where(np.arange(n_step)[None, :] >= 50, steps[:, None], 0.0), jnp.float32)
-    q, _ = run(servo, r, jnp.zeros_like(r), jnp.zeros((2,), jnp.float32))
-    q = np.asarray(q, float)
-    small = q[0, 50:] / steps[0]
-    overshoot = max(0.0, float(small.max() - 1.0) * 100)
-    rise = (np.argmax(small >= 0.9) - np.argmax(small >= 0.1)) * dt
-    vel = np.diff(q[1]) / dt
-    acc = np.diff(q[1], 2) / dt ** 2
-    add("step_overshoot_pct", overshoot, "%", "0.2 mm step, (max - step) / step")
-    add("step_rise_10_90_ms", rise * 1e3, "ms", "0.2 mm step")
-    add("peak_speed_mm_s", float(np.abs(vel).max() / mci.MM), "mm/s", "20 mm step (force/back-EMF limited)")
-    add("peak_accel_m_s2", float(np.abs(acc).max()), "m/s^2", "20 mm step (force limited)")
+    linear = servo._replace(phys=servo.phys._replace(pot_lsb=jnp.zeros_like(servo.phys.pot_lsb)))
+    readings = {"": (servo, k_fr, k_step), "_no_noise": (servo, None, None), "_linear": (linear, None, None)}
+    for suffix, (sv, kf, ks) in readings.items():
+        g = frequency_response(run, sv, freqs, dt, kf, n_rep)
+        f3 = mci.minus3db_hz(freqs, g)
+        band = (freqs >= 2 * f3) & (freqs <= 8 * f3)
+        slope = float(np.polyfit(np.log10(freqs[band]), 20 * np.log10(np.abs(g[band])), 1)[0])
+        how = (f"pot noise, mean of {n_rep}" if kf is not None else
+               "no pot noise" if suffix == "_no_noise" else "no quantisation, no noise")
+        add(f"f_3db_hz{suffix}", f3, "Hz", f"swept sine 0.2 mm, LS gain, log-linear interpolation; {how}")
+        add(f"rolloff_db_per_decade{suffix}", slope, "dB/decade", f"LS slope of |T| over [2, 8] x f_-3dB; {how}")
+        if not suffix:
+            g_main, f3_main = g, f3
+        small, big = step_responses(run, sv, np.array([0.2, 20.0]) * mci.MM, ks, n_rep)
+        small = small[50:] / (0.2 * mci.MM)
+        overshoot = max(0.0, float(small.max() - 1.0) * 100)
+        add(f"step_overshoot_pct{suffix}", overshoot, "%", f"0.2 mm step, (max - step) / step; {how}")
+        if not suffix:
+            rise = (np.argmax(small >= 0.9) - np.argmax(small >= 0.1)) * dt
+            vel, acc = np.diff(big) / dt, np.diff(big, 2) / dt ** 2
+            add("step_rise_10_90_ms", rise * 1e3, "ms", f"0.2 mm step; {how}")
+            add("peak_speed_mm_s", float(np.abs(vel).max() / mci.MM), "mm/s",
+                "20 mm step (force/back-EMF limited), one run")
+            add("peak_accel_m_s2", float(np.abs(acc).max()), "m/s^2", "20 mm step (force limited), one run")
+    g, f3 = g_main, f3_main
 
     # Stationary error with potentiometer noise.
     n_trials, n_hold, settle = 8, 3000, 500
-    k_noise, k_mitral = jax.random.split(key)
     noise = servo.phys.pot_noise * jax.random.normal(k_noise, (n_trials, n_hold), jnp.float32)
     r = jnp.zeros((n_trials, n_hold), jnp.float32)
     q, _ = run(servo, r, noise, jnp.zeros((n_trials,), jnp.float32))
