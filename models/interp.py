@@ -9,6 +9,10 @@ The sum is truncated to the 2W samples n = floor(u) - W + 1 .. floor(u) + W arou
 rate.  ``window="rect"`` keeps the plain truncated sinc (exact for a signal that is a sum of sinc
 pulses centred on those samples); ``window="lanczos"`` tapers it by sinc(k / W), which trades a
 little pass-band droop for much smaller truncation ripple on general band-limited signals.
+``window="hold"`` is no interpolation at all: a zero-order hold of sample floor(u), the reading of
+a servo loop that keeps each new 28 Hz prediction until the next one arrives (on average half a
+sample, 18 ms at 28 Hz, behind; an ablation of the paper's pipeline, not its formula);
+``window="hold_centred"`` holds the nearest sample, round(u): the same staircase without the lag.
 Truncation makes the interpolation need W samples after t: a causal servo must predict that many
 further samples ahead (``experiments/servo.py``).
 """
@@ -17,7 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-WINDOWS = ("rect", "lanczos")
+WINDOWS = ("rect", "lanczos", "hold", "hold_centred")
 
 
 def kernel_weights(u: jax.Array, half_width: int, window: str = "lanczos"):
@@ -33,6 +37,9 @@ def kernel_weights(u: jax.Array, half_width: int, window: str = "lanczos"):
     base = jnp.floor(u)
     offsets = jnp.arange(-half_width + 1, half_width + 1)
     x = (u - base)[..., None] - offsets.astype(u.dtype)  # distance to each sample
+    if window in ("hold", "hold_centred"):  # weight 1 on sample floor(u) (or round(u)), 0 elsewhere
+        pick = jnp.zeros_like(u) if window == "hold" else (u - base >= 0.5).astype(u.dtype)
+        return base.astype(jnp.int32), offsets, (offsets.astype(u.dtype) == pick[..., None]).astype(u.dtype)
     w = jnp.sinc(x)
     if window == "lanczos":
         w = w * jnp.sinc(x / half_width)

@@ -306,3 +306,13 @@ def test_static_penetration_in_closed_loop(x64):
     assert float(f[-1]) == pytest.approx(-float(fc[-1]), rel=1e-5)  # actuator balances the pad
     assert float(jnp.max(fc)) > float(f_end)                      # the step was felt dynamically
     np.testing.assert_allclose(np.asarray(jac), [delta, 1.0], rtol=1e-4)
+
+
+@pytest.mark.parametrize("window, pick", [("hold", np.floor), ("hold_centred", lambda u: np.floor(u + 0.5))])
+def test_hold_windows_are_zero_order_holds(window, pick):
+    """The two holds of the command-path ablation pick sample floor(u) / round(u) (NumPy index)."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=80).astype(np.float32)
+    t = np.sort(rng.uniform(5.0, 30.0, size=200))
+    got = np.asarray(interp.interpolate(jnp.asarray(x), 2.0, jnp.asarray(t), half_width=3, window=window))
+    np.testing.assert_array_equal(got, x[pick(t * 2.0).astype(int)])
