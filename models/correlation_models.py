@@ -30,7 +30,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import jax
 
 from .correlation import BeamAlwaysOn, DeformationModel, External, RefitOnFifo, Snapshot, Table
-from .lagged_correlation import LaggedLinearModel
+from .lagged_correlation import DRIFT_FADE_S, LaggedLinearModel
 from .resp_comparators import Gating, NoCompensation, PolynomialModel
 
 
@@ -85,6 +85,10 @@ CORRELATION_MODELS: dict[str, ModelEntry] = {
     "lagged_gated": ModelEntry(LaggedLinearModel, {"gated": True},
                                "lagged, beam on only while its leave-one-out RMSE over the FIFO "
                                "<= loo_gate_mm (1.5 mm a priori)"),
+    "lagged_drift": ModelEntry(LaggedLinearModel, {"gated": False, "drift": True, "fade_s": DRIFT_FADE_S},
+                               "lagged with a local linear trend in time (the internal-external "
+                               "baseline drift, taken at the newest snapshot) and snapshot weights "
+                               "fading over 45 s (both chosen on a tuning subset of the real pairs)"),
     "gating": ModelEntry(Gating, {},
                          "amplitude gating at end-exhale: beam fixed, on inside the window"),
     "none": ModelEntry(NoCompensation, {},

@@ -38,6 +38,30 @@ about 1 mm correlation error that Synchrony reports clinically).  Ungated (``gat
 beam is never turned off by the model.  Fading (``fade_s``, default inf = none, the FIFO is the
 only forgetting, as in the paper): snapshot weights exp(-age / fade_s).
 
+Drift (``drift = True``, registry name ``lagged_drift``): the internal-external baseline wanders
+over minutes (the IntERAct pairs: the residual of one fit to a whole recording is mostly slower
+than 20 s), and a FIFO of equally weighed snapshots lags behind it.  The drift model adds a local
+linear trend in time to the design and fades the snapshot weights (``fade_s``):
+
+    internal(t) = A [s(t), s'(t), 1] + b (t - t_n),     weights exp(-(t_n - t_j) / fade_s)
+
+with t_n the newest snapshot's time and (t - t_n) in minutes (``DRIFT_UNIT_S``), unstandardised
+and penalised by the same ridge as the other terms.  The prediction takes the trend at t = t_n:
+the fitted level at the newest X-ray, free of the lag a weighted mean of the table has on a
+trend (the end point of a local linear fit), and no extrapolation of the slope into the interval
+that follows (the protocol's ``External`` carries no time; on the tuning pairs below extrapolating
+it was worse).  So a pair with internal = a e(t) + b t + c exactly is predicted exactly at the
+newest X-ray and b (t - t_n) off at t: the test's closed form.
+
+Design choices of the drift model, made on a tuning subset of the real pairs only: the shared
+IntERAct LARK set (9 pairs after removing the duplicate, sorted by name) split by position --
+even positions (1.Mean_motion_1_092, 3.High_complexity_102, 5.Mean_complexity_high_motion_113,
+Test_motion_101, Test_motion_112) tune, odd positions (2.Medium_complexity_093,
+4.Mean_motion_2_111, Test_motion_091, Test_motion_103) are held out.  Chosen on the tuning five
+(X-ray every 10 s, detection off): the trend evaluated at t_n (not extrapolated), ``fade_s`` =
+``DRIFT_FADE_S`` = 45 s (of 20, 30, 45, 60, 90 s) and a FIFO of 30 snapshots (of 10-40; the
+fading makes the older ones weigh little).  The other ridge/term choices are the lagged model's.
+
 All functions are pure JAX over NamedTuple pytrees (vmappable, jit-able); the float32 default
 and float64 agree to the round-off of the normal equations (tests/models/test_lagged_correlation).
 """
@@ -64,6 +88,12 @@ LOO_GATE_MM = 1.5
 #: 1 - h_ii below this: the snapshot is fitted exactly, its leave-one-out residual is unknown.
 HAT_MARGIN = 1e-6
 
+#: Forgetting time constant (s) of the drift model's snapshot weights (chosen on the tuning pairs).
+DRIFT_FADE_S = 45.0
+
+#: Unit (s) of the drift term's time: minutes, so its slope is mm/min, of the order of the others.
+DRIFT_UNIT_S = 60.0
+
 
 class LaggedParams(NamedTuple):
     ridges: jax.Array       # (R,) ridge candidates
@@ -76,7 +106,8 @@ class LaggedState(NamedTuple):
     proj: Projection
     mean: jax.Array     # (F,) weighted mean of each term over the table
     scale: jax.Array    # (F,) its weighted standard deviation (plus a floor)
-    coef: jax.Array     # (F + 1, M * 3) of the chosen candidate (masked terms zero), intercept last
+    coef: jax.Array     # (F + 1 [+ 1], M * 3) of the chosen candidate (masked terms zero), [drift,]
+    #                     intercept last
     loo_mm: jax.Array   # () its leave-one-out RMSE of the target over the table (inf: none)
     n_terms: jax.Array  # () int32 terms of the chosen candidate
     ridge: jax.Array    # () its ridge
@@ -101,6 +132,20 @@ def design(f: jax.Array, mean: jax.Array, scale: jax.Array, mask: jax.Array) -> 
     """(..., F + 1) standardised terms with the masked-out ones zero, and the intercept 1."""
     z = (f - mean) / scale * mask
     return jnp.concatenate([z, jnp.ones(z.shape[:-1] + (1,), z.dtype)], axis=-1)
+
+
+def with_drift(a: jax.Array, tau: jax.Array) -> jax.Array:
+    """(..., F + 2) the design ``a`` (..., F + 1) with the drift column ``tau`` (...,) before its
+    intercept."""
+    tau = jnp.broadcast_to(tau, a.shape[:-1]).astype(a.dtype)
+    return jnp.concatenate([a[..., :-1], tau[..., None], a[..., -1:]], axis=-1)
+
+
+def drift_time(table: Table, w: jax.Array) -> jax.Array:
+    """(K,) (t_j - t_n) / ``DRIFT_UNIT_S`` of each slot, t_n the newest weighed (``w`` > 0) one's
+    time; 0 for the empty slots."""
+    t_n = jnp.max(jnp.where(w > 0, table.t, -jnp.inf))
+    return jnp.where(w > 0, (table.t - t_n) / DRIFT_UNIT_S, 0.0)
 
 
 def ridge_fit_loo(a: jax.Array, y: jax.Array, w: jax.Array, ridge, mask: jax.Array):
@@ -134,19 +179,27 @@ class LaggedLinearModel(RefitOnFifo):
     """Internal = A [terms of s(t), s'(t), 1] over the FIFO, the terms and the ridge chosen by
     leave-one-out on the table (module docstring).  ``max_terms``: the largest nested term set
     (1: linear in s alone; 2: position and velocity, the lag form; 4: with s^2 and s s');
-    ``gated``: the beam check on the leave-one-out RMSE."""
+    ``gated``: the beam check on the leave-one-out RMSE; ``drift``: the local linear trend in
+    time (taken at the newest snapshot); ``fade_s``: the default of ``LaggedParams.fade_s``
+    (> 0 s, inf: no forgetting)."""
 
     max_terms: int = 2
     gated: bool = False
+    drift: bool = False
+    fade_s: float = float("inf")
     table_size: int = 5
     name: str = "lagged"
 
     def __post_init__(self):
         if not 1 <= self.max_terms <= len(TERMS):
             raise ValueError(f"{self.name}: max_terms = {self.max_terms!r} must be in [1, {len(TERMS)}]")
+        fade = self.fade_s
+        if isinstance(fade, bool) or not isinstance(fade, (int, float)) or not fade > 0:
+            raise ValueError(f"{self.name}: fade_s = {self.fade_s!r} must be a number of seconds > 0 "
+                             "(inf: no forgetting)")
 
     def default_params(self) -> LaggedParams:
-        return LaggedParams(ridges=jnp.asarray(RIDGES), fade_s=jnp.asarray(jnp.inf),
+        return LaggedParams(ridges=jnp.asarray(RIDGES), fade_s=jnp.asarray(float(self.fade_s)),
                             loo_gate_mm=jnp.asarray(LOO_GATE_MM if self.gated else jnp.inf))
 
     def weights(self, params: LaggedParams, table: Table) -> jax.Array:
@@ -169,10 +222,13 @@ class LaggedLinearModel(RefitOnFifo):
         mean, scale = weighted_standardise(f, w)
         y = table.internal.reshape(table.internal.shape[0], -1)
         m = table.internal.shape[1]
+        tau = drift_time(table, w)
 
         def candidate(n, ridge):
             mask = (jnp.arange(f_n) < n).astype(f.dtype)
             a = design(f, mean, scale, mask)
+            if self.drift:
+                a, mask = with_drift(a, tau), jnp.concatenate([mask, jnp.ones((1,), f.dtype)])
             coef, res, omh = ridge_fit_loo(a, y, w, ridge, mask)
             res_target = res.reshape(-1, m, 3).mean(axis=1)
             return coef, loo_rmse(res_target, w, omh)
@@ -187,6 +243,8 @@ class LaggedLinearModel(RefitOnFifo):
     def predict(self, params: LaggedParams, state: LaggedState, external: External) -> jax.Array:
         f = raw_terms(state.proj, external.pos, external.vel, self.max_terms)
         a = design(f, state.mean, state.scale, jnp.ones_like(state.mean))
+        if self.drift:
+            a = with_drift(a, jnp.zeros((), a.dtype))     # the trend at the newest snapshot
         return (a @ state.coef).reshape(state.table.internal.shape[1:])
 
     def beam(self, params: LaggedParams, state: LaggedState, external: External) -> jax.Array:

@@ -151,7 +151,7 @@ def np_reference(name, params, ext, vel, internal, xs, vs):
             pr = [np_deformation(e, y, x, model.per_segment) for x in xs]
             bm = [True] * len(xs)
         elif name.startswith("lagged"):
-            pr, score, _, _ = np_lagged(model, params, e, v, y, valid, xs, vs)
+            pr, score, _, _ = np_lagged(model, params, e, v, y, valid, xs, vs, t=slots.astype(float))
             bm = [bool(np.isinf(p["loo_gate_mm"]) or score <= p["loo_gate_mm"])] * len(xs)
         elif name == "none":
             aim = internal[:7].mean(0) if stage < 2 else y[valid].mean(0)   # init plan; kept by update

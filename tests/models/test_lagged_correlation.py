@@ -13,7 +13,7 @@ import pytest
 
 from mocomp.models.correlation import External, Snapshot, Table, table_from
 from mocomp.models.correlation_models import make_correlation_model
-from mocomp.models.lagged_correlation import LOO_GATE_MM, RIDGES
+from mocomp.models.lagged_correlation import DRIFT_FADE_S, LOO_GATE_MM, RIDGES
 
 TOL_MM = 1e-9
 
@@ -78,32 +78,45 @@ def np_fit(z, y, w, ridge):
     return np.linalg.solve(a.T @ (w[:, None] * a) + r, a.T @ (w[:, None] * y))
 
 
-def np_lagged(model, params, table_ext, table_vel, table_int, valid, xs, vs):
-    """(predictions (R, M, 3), LOO RMSE of the chosen candidate, its term count, its ridge)."""
+def np_lagged(model, params, table_ext, table_vel, table_int, valid, xs, vs, t=None):
+    """(predictions (R, M, 3), LOO RMSE of the chosen candidate, its term count, its ridge).
+
+    ``t`` (K,): the slots' times (needed for fading weights and the drift term).  A plain loop of
+    the fit: weights w_j = exp(-(t_n - t_j) / fade_s) on the real slots, the terms standardised
+    with those weights, with drift the column (t_j - t_n) / 60 s, ridge normal equations solved
+    per candidate, leave-one-out by refitting without each real slot."""
     ridges = np.asarray(params.ridges, float)
-    w = valid.astype(float)
-    terms = np_terms(table_ext, table_vel, w, model.max_terms)
+    fade = float(params.fade_s)
+    if t is None:
+        if model.drift or np.isfinite(fade):
+            raise ValueError("np_lagged: the slots' times t are needed for fading or drift")
+        t = np.zeros(len(valid))
+    t = np.asarray(t, float)
+    t_n = t[valid].max()
+    w = valid * np.exp(-(t_n - t) / fade)
+    terms = np_terms(table_ext, table_vel, valid.astype(float), model.max_terms)
     f = terms(table_ext, table_vel)
     y = table_int.reshape(len(f), -1)
     m = table_int.shape[1]
+    wn = w / w.sum()
+    mu = (wn[:, None] * f).sum(0)
+    sd = np.sqrt((wn[:, None] * (f - mu) ** 2).sum(0)) + 1e-6
+    tau = np.where(valid, (t - t_n) / 60.0, 0.0)
     best = None
     for n in range(1, model.max_terms + 1):
         for ridge in ridges:
-            def standardise(rows):
-                wn = w[rows] / w[rows].sum()
-                mu = (wn[:, None] * f[rows]).sum(0)
-                return mu, np.sqrt((wn[:, None] * (f[rows] - mu) ** 2).sum(0)) + 1e-6
-            mu, sd = standardise(w > 0)
             z = ((f - mu) / sd)[:, :n]
+            if model.drift:
+                z = np.c_[z, tau]
             coef = np_fit(z, y, w, ridge)
-            # brute-force leave-one-out (the standardisation kept from the whole table, as the
-            # closed form does)
+            # brute-force leave-one-out (the standardisation and the weights kept from the whole
+            # table, as the closed form does)
             real = np.flatnonzero(w > 0)
             sq = []
             for i in real:
                 keep = w.copy()
                 keep[i] = 0.0
-                if np.linalg.matrix_rank(np.c_[z, np.ones(len(z))][keep > 0]) < n + 1 and ridge == 0:
+                if np.linalg.matrix_rank(np.c_[z, np.ones(len(z))][keep > 0]) < z.shape[1] + 1 and ridge == 0:
                     sq = None
                     break
                 c_i = np_fit(z, y, keep, ridge)
@@ -111,11 +124,11 @@ def np_lagged(model, params, table_ext, table_vel, table_int, valid, xs, vs):
                 sq.append(w[i] * r @ r)
             score = np.inf if sq is None or len(real) < 2 else np.sqrt(np.sum(sq) / w.sum())
             if best is None or score < best[0]:
-                full = np.zeros((model.max_terms + 1, y.shape[1]))
-                full[:n], full[-1] = coef[:n], coef[-1]
-                best = (score, n, ridge, full, mu, sd)
-    score, n, ridge, coef, mu, sd = best
-    zx = (terms(xs, vs) - mu) / sd
+                best = (score, n, ridge, coef)
+    score, n, ridge, coef = best
+    zx = ((terms(xs, vs) - mu) / sd)[:, :n]
+    if model.drift:
+        zx = np.c_[zx, np.zeros(len(zx))]          # the trend at the newest snapshot
     pred = (np.c_[zx, np.ones(len(zx))] @ coef).reshape(len(xs), m, 3)
     return pred, score, n, ridge
 
@@ -247,3 +260,80 @@ def test_a_table_is_table():
     model = make_correlation_model("lagged", 5)
     t, ext, vel, internal, _, _ = case(1, 6)
     assert isinstance(model.init(model.default_params(), snaps_of(t, ext, vel, internal, jnp.float32)).table, Table)
+
+
+# ---- the drift model (lagged_drift) -------------------------------------------------------------
+
+@pytest.mark.parametrize("k, n", [(12, 12), (14, 10)])
+def test_drift_model_matches_a_numpy_loop(x64, k, n):
+    """lagged_drift (fading weights, the local trend in time) against the NumPy loop of its fit:
+    a full table and one still filling."""
+    model = make_correlation_model("lagged_drift", k)
+    params = model.default_params()
+    assert model.drift and float(params.fade_s) == DRIFT_FADE_S
+    t, ext, vel, internal, xs, vs = case(6, n)
+    internal = internal + 0.8 * t[:, None, None] * np.array([0.1, 1.0, -0.3])   # a baseline drift
+    st = model.init(params, snaps_of(t, ext, vel, internal))
+    pred = jax.vmap(lambda p, v: model.predict(params, st, External(p, v)))(jnp.asarray(xs), jnp.asarray(vs))
+    tab = st.table
+    valid = np.arange(k) >= k - n
+    want, score, n_terms, ridge = np_lagged(model, params, np.asarray(tab.ext), np.asarray(tab.ext_vel),
+                                            np.asarray(tab.internal), valid, xs, vs, t=np.asarray(tab.t))
+    np.testing.assert_allclose(np.asarray(pred), want, rtol=0, atol=TOL_MM)
+    assert float(st.loo_mm) == pytest.approx(score, rel=1e-9)
+    assert (int(st.n_terms), float(st.ridge)) == (n_terms, ridge)
+
+
+def test_drift_closed_form_linear_trend(x64):
+    """internal = a e(t) + b t + c exactly, X-rays every 10 s: once the FIFO is full the drift
+    model reproduces the newest X-ray's reading exactly and is b (t - t_n) off at a later t (the
+    trend is taken at the newest snapshot, not extrapolated); its slope is b in mm/min.  The
+    lagged model without the trend cannot follow it."""
+    k = 10
+    drift = make_correlation_model("lagged_drift", k)
+    plain = make_correlation_model("lagged", k)
+    exact = lambda m: m.default_params()._replace(ridges=jnp.asarray([1e-12]))  # noqa: E731
+    a, b, c = np.array([0.4, 1.1, -0.6]), np.array([0.02, 0.05, -0.03]), np.array([3.0, -1.0, 5.0])
+
+    def pair(tt):
+        e = breathing(tt)
+        p = np.stack([e, 0 * e, 0 * e], 1)
+        v = (p - np.stack([breathing(tt - 0.4), 0 * e, 0 * e], 1)) / 0.4
+        return p, v, e[:, None] * a + tt[:, None] * b + c
+
+    t = 10.0 * np.arange(14)                      # more X-rays than the FIFO holds
+    p, v, y = pair(t)
+    snaps = snaps_of(t, p, v, y[:, None, :])
+    for model, follows in ((drift, True), (plain, False)):
+        params = exact(model)
+        st = model.init(params, snaps)
+        tq = t[-1] + np.array([0.0, 2.5, 6.0, 9.8])
+        pq, vq, yq = pair(tq)
+        pred = np.asarray(jax.vmap(lambda q, w: model.predict(params, st, External(q, w)))(
+            jnp.asarray(pq), jnp.asarray(vq)))[:, 0]
+        if follows:
+            np.testing.assert_allclose(pred, yq - (tq - t[-1])[:, None] * b, rtol=0, atol=1e-7)
+            assert float(st.loo_mm) < 1e-6
+            # the drift coefficient (next to the intercept) is the slope in mm per minute
+            np.testing.assert_allclose(np.asarray(st.coef)[-2], 60.0 * b, rtol=1e-7)
+        else:
+            assert np.abs(pred[0] - yq[0]).max() > 0.05
+
+
+def test_drift_float32_agrees_with_float64():
+    t, ext, vel, internal, xs, vs = case(8, 12)
+    model = make_correlation_model("lagged_drift", 12)
+    out = {}
+    for dt in (jnp.float32, jnp.float64):
+        with jax.enable_x64(dt is jnp.float64):
+            params = jax.tree.map(lambda a: jnp.asarray(a, dt), model.default_params())
+            st = jax.jit(model.init)(params, snaps_of(t, ext, vel, internal, dt))
+            out[dt] = np.asarray(jax.vmap(lambda p, v: model.predict(params, st, External(p, v)))(
+                jnp.asarray(xs, dt), jnp.asarray(vs, dt)), float)
+    np.testing.assert_allclose(out[jnp.float32], out[jnp.float64], rtol=0, atol=1e-3)
+
+
+@pytest.mark.parametrize("fade", [0, -5.0, float("nan"), "45", True, None])
+def test_fade_refused_with_field_and_range(fade):
+    with pytest.raises(ValueError, match=r"lagged: fade_s = .* must be a number of seconds > 0"):
+        make_correlation_model("lagged", 5, fade_s=fade)
