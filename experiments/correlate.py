@@ -23,9 +23,9 @@ Defaults: ``model`` and ``fifo`` are the recommendation of the real-pair correla
 Output: one row per sample from the first snapshot on: ``t``, the external columns, for every
 internal column its true value and ``pred_<column>``, ``err_mm`` (3-D distance of the predicted
 target from the true one), ``beam`` (1 on / 0 off: off until the table holds ``fifo``
-snapshots -- a gated model: until its own check passes, ``first_beam_snapshots`` -- and after a
-detected patient motion until it is rebuilt), ``snapshot`` (1 where an
-X-ray was taken) and ``n_snapshots`` (table fill).  The summary's ``rmse_3d_mm`` is over the
+snapshots -- a gated model: until its own check passes, a fading one: until its memory is
+filled, ``first_beam_snapshots`` -- and after a detected patient motion until it is rebuilt),
+``snapshot`` (1 where an X-ray was taken) and ``n_snapshots`` (table fill).  The summary's ``rmse_3d_mm`` is over the
 beam-on samples; the summary is also written beside ``out`` as JSON (``<out>.json``).
 
 Real pairs need not share their time stamps: an IntERAct pair is aligned by time
@@ -198,7 +198,7 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     with precision(dtype):
         params = jax.tree.map(lambda v: jnp.asarray(v, jdt), est.default_params())
         delta = math.inf if (delta_mm is None or not model_based) else float(delta_mm)
-        o = _stream_jit(est, first_beam_snapshots(est, int(fifo)), model == "none")(
+        o = _stream_jit(est, first_beam_snapshots(est, int(fifo), float(xray_every_s)), model == "none")(
             params, jnp.asarray(mask), jnp.asarray(t - t[0], jdt), jnp.asarray(ext, jdt),
             jnp.asarray(vel, jdt), jnp.asarray(intl, jdt), jnp.asarray(delta, jdt))
         pred = np.asarray(o.pred, float)
@@ -238,12 +238,24 @@ def summary_path(out: str | Path) -> Path:
         else out.with_name(out.name + ".summary.json")
 
 
-def first_beam_snapshots(est, fifo: int) -> int:
+#: A fading model's memory: snapshots older than this many ``fade_s`` weigh below e^-3 (5 %).
+MEMORY_FADES = 3.0
+
+
+def first_beam_snapshots(est, fifo: int, xray_every_s: float | None = None) -> int:
     """Snapshots needed before the beam may come on: the full FIFO, except for a model with its
     own beam check (``gated``, e.g. ``lagged_gated``: its leave-one-out RMSE over the snapshots
     taken so far at most ``loo_gate_mm``), which starts with the two snapshots a score needs and
-    grows to the FIFO size."""
-    return 2 if getattr(est, "gated", False) else fifo
+    grows to the FIFO size, and for a model whose snapshot weights fade (``fade_s``, e.g.
+    ``lagged_drift``): the snapshots of its memory, 1 + ceil(``MEMORY_FADES`` fade_s /
+    ``xray_every_s``) (those it lacks for a full FIFO would weigh below e^-3 each), at most the
+    FIFO."""
+    if getattr(est, "gated", False):
+        return 2
+    fade = getattr(est, "fade_s", math.inf)
+    if xray_every_s is not None and math.isfinite(fade):
+        return int(min(fifo, 1 + math.ceil(MEMORY_FADES * fade / xray_every_s - 1e-9)))
+    return fifo
 
 
 @functools.lru_cache(maxsize=None)

@@ -313,3 +313,28 @@ def test_lagged_models_recover_a_lag_and_the_gated_one_starts_early(tmp_path):
     first_on = lambda df: int(df["n_snapshots"][df["beam"] == 1].iloc[0])   # noqa: E731
     assert first_on(free) == 10 and 3 <= first_on(gated) < 10
     assert s_gated["beam_on_fraction"] > s_free["beam_on_fraction"]
+
+
+def test_drift_model_follows_a_baseline_drift_and_starts_with_its_memory(tmp_path):
+    """internal = a e(t) + b t + c: the drift model (trend taken at the newest X-ray) is off by
+    no more than the drift since that X-ray, |b| x 10 s, once its memory is filled; the lagged
+    model without the trend lags behind it.  Its beam comes on with the snapshots of its memory,
+    1 + ceil(3 fade_s / xray_every_s) = 15 at 10 s, before the FIFO of 20 is full."""
+    from mocomp.experiments.correlate import MEMORY_FADES, first_beam_snapshots
+    from mocomp.models.correlation_models import make_correlation_model
+    from mocomp.models.lagged_correlation import DRIFT_FADE_S
+
+    t, e, _ = _world(n=int(250 * RATE), seed=4)
+    b = np.asarray([0.004, 0.01, -0.006])                   # mm/s: 0.6 mm/min along SI
+    y = np.asarray([1.0, -2.0, 3.0]) + e[:, None] * np.asarray([0.5, 2.0, -1.0]) + t[:, None] * b
+    src = _csv(tmp_path / "d.csv", t, e, y)
+    kw = dict(xray_every_s=10.0, fifo=20, dtype="float64")
+    drift, s_drift = correlate_recording(src, model="lagged_drift", **kw)
+    plain, _ = correlate_recording(src, model="lagged", **kw)
+    n_mem = 1 + int(np.ceil(MEMORY_FADES * DRIFT_FADE_S / 10.0))
+    assert n_mem == first_beam_snapshots(make_correlation_model("lagged_drift", 20), 20, 10.0) == 15
+    first_on = int(drift["n_snapshots"][drift["beam"] == 1].iloc[0])
+    assert first_on == n_mem
+    late = drift["n_snapshots"] >= 20
+    assert drift["err_mm"][late].max() <= np.linalg.norm(b) * 10.0 + 1e-2
+    assert plain["err_mm"][late].mean() > 2 * drift["err_mm"][late].mean()

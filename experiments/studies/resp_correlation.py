@@ -6,9 +6,10 @@ piece per chunk of patients and FIFO size) and the recorded IntERAct pairs (one 
 with the table size and the fresh snapshots needed after a detection both set to the FIFO size.
 The main table has one row per source, trace, model and FIFO size; ``_real_summary`` per model
 and FIFO size the median 3-D beam-on RMSE over the IntERAct traces next to the beam-on duty
-cycle; ``_series`` the RMSE per X-ray interval over treatment time; ``_regression`` the regression-line test (absolute
-displacements of internal and external at ``regression_snapshots`` snapshots; the paper reports
-an RMS of 0.61 mm for 50 X-ray pairs of one patient).  The JSON's ``recommended`` is the model
+cycle, also over the ``held_out`` traces and over the rest apart; ``_series`` the RMSE per X-ray
+interval over treatment time; ``_regression`` the regression-line test (absolute displacements
+of internal and external at ``regression_snapshots`` snapshots; the paper reports an RMS of
+0.61 mm for 50 X-ray pairs of one patient).  The JSON's ``recommended`` is the model
 ``mocomp correlate`` defaults to (read by ``experiments.correlate.recommended``).
 """
 from __future__ import annotations
@@ -57,6 +58,9 @@ class CorrelationConfig:
     real: bool = field(default=True, metadata={"doc": "run on the IntERAct pairs"})
     regression_snapshots: int = field(default=50, metadata=field_range(
         3, 100000, doc="snapshots of the regression-line test (50 in the paper)"))
+    held_out: tuple[str, ...] = field(default=(), metadata={
+        "doc": "IntERAct traces (file stems, among those run) kept out of design choices: the "
+               "real-pair summary gives their median apart from the others'"})
 
 
 @dataclass(frozen=True)
@@ -162,23 +166,39 @@ def recommend(table: pd.DataFrame) -> dict:
 
 
 REAL_SUMMARY_COLUMNS = ["method", "fifo", "traces", "traces_beam_on", "rmse_median_mm", "rmse_mean_mm",
-                        "beam_on_fraction_mean", "beam_on_fraction_median"]
+                        "beam_on_fraction_mean", "beam_on_fraction_median",
+                        "traces_held_out", "rmse_median_held_out_mm", "beam_on_fraction_mean_held_out",
+                        "rmse_median_rest_mm", "beam_on_fraction_mean_rest"]
 
 
-def real_summary(table: pd.DataFrame) -> pd.DataFrame:
+def _median_finite(r: np.ndarray) -> float:
+    ok = np.isfinite(r)
+    return float(np.median(r[ok])) if ok.any() else float("nan")
+
+
+def real_summary(table: pd.DataFrame, held_out=()) -> pd.DataFrame:
     """Per (method, fifo) over the IntERAct traces: the median (and mean) of the per-trace 3-D
     beam-on RMSE over the traces with a beam-on sample (``traces_beam_on`` of ``traces``), next
-    to the beam-on duty cycle (mean and median over all traces); sorted by the median RMSE."""
+    to the beam-on duty cycle (mean and median over all traces); the same median and mean duty
+    over the ``held_out`` traces and over the rest (NaN where a part has no trace); sorted by
+    the median RMSE."""
     sub = table[table["source"] == "interact"]
+    held = set(held_out)
     out = []
     for (m, k), g in sub.groupby(["method", "fifo"], sort=False):
         r = g["rmse_mean_mm"].to_numpy(float)
         ok = np.isfinite(r)
         frac = g["beam_on_fraction"].to_numpy(float)
+        is_held = g["trace"].isin(held).to_numpy()
+        part = {}
+        for tag, sel in (("held_out", is_held), ("rest", ~is_held)):
+            part[f"rmse_median_{tag}_mm"] = _median_finite(r[sel])
+            part[f"beam_on_fraction_mean_{tag}"] = float(frac[sel].mean()) if sel.any() else float("nan")
         out.append({"method": m, "fifo": int(k), "traces": int(r.size), "traces_beam_on": int(ok.sum()),
-                    "rmse_median_mm": float(np.median(r[ok])) if ok.any() else float("nan"),
+                    "rmse_median_mm": _median_finite(r),
                     "rmse_mean_mm": float(np.mean(r[ok])) if ok.any() else float("nan"),
-                    "beam_on_fraction_mean": float(frac.mean()), "beam_on_fraction_median": float(np.median(frac))})
+                    "beam_on_fraction_mean": float(frac.mean()), "beam_on_fraction_median": float(np.median(frac)),
+                    "traces_held_out": int(is_held.sum()), **part})
     return pd.DataFrame(out, columns=REAL_SUMMARY_COLUMNS).sort_values(
         ["rmse_median_mm", "method", "fifo"], kind="stable").reset_index(drop=True)
 
@@ -277,7 +297,8 @@ def run(cfg: RespCorrelationConfig, ctx: RunContext) -> Results:
     tables = {"": table}
     meta["recommended"] = recommend(table)
     if (table["source"] == "interact").any():
-        tables["_real_summary"] = real_summary(table)
+        tables["_real_summary"] = real_summary(table, cc.held_out)
+        meta["held_out"] = list(cc.held_out)
     reg, series = pd.DataFrame(reg), pd.DataFrame(series)
     if not reg.empty:
         tables["_regression"] = reg
@@ -311,7 +332,13 @@ def _validate(cfg: RespCorrelationConfig) -> None:
         check_ir_clock(cfg.sensor, cfg.treatment)
     if cc.real:
         check_folder("real.folder", *interact_folder(cfg.real))
-        interact_paths(cfg.real)
+        names = [p.stem for p in interact_paths(cfg.real)]
+        if len(set(cc.held_out)) != len(cc.held_out):
+            raise ConfigError(f"correlation_study.held_out has duplicated entries: {list(cc.held_out)}")
+        for i, n in enumerate(cc.held_out):
+            if names and n not in names:
+                raise ConfigError(f"correlation_study.held_out[{i}] = {n!r} is not one of the IntERAct "
+                                  f"traces run; choose among {names}")
 
 
 def _inputs(cfg: RespCorrelationConfig) -> list:

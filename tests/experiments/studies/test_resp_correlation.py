@@ -80,6 +80,38 @@ def test_real_summary_is_the_median_over_the_traces_with_beam_on():
     assert gated.beam_on_fraction_mean == pytest.approx(0.1)
 
 
+def test_real_summary_gives_the_held_out_traces_apart():
+    from mocomp.experiments.studies.resp_correlation import real_summary
+
+    rows = [("interact", "a", "linear", 5, 1.0, 1.0), ("interact", "b", "linear", 5, 3.0, 1.0),
+            ("interact", "c", "linear", 5, 8.0, 0.5), ("interact", "a", "lagged_gated", 10, 0.5, 0.2),
+            ("interact", "b", "lagged_gated", 10, np.nan, 0.0)]
+    table = pd.DataFrame(rows, columns=["source", "trace", "method", "fifo", "rmse_mean_mm", "beam_on_fraction"])
+    got = real_summary(table, held_out=("b",)).set_index("method")
+    lin, gated = got.loc["linear"], got.loc["lagged_gated"]
+    assert (lin.traces_held_out, lin.rmse_median_held_out_mm, lin.beam_on_fraction_mean_held_out) == (1, 3.0, 1.0)
+    assert (lin.rmse_median_rest_mm, lin.beam_on_fraction_mean_rest) == (4.5, 0.75)
+    assert np.isnan(gated.rmse_median_held_out_mm) and gated.beam_on_fraction_mean_held_out == 0.0
+    assert (gated.rmse_median_rest_mm, gated.beam_on_fraction_mean_rest) == (0.5, 0.2)
+    none_held = real_summary(table).set_index("method").loc["linear"]
+    assert none_held.traces_held_out == 0 and np.isnan(none_held.rmse_median_held_out_mm)
+    assert none_held.rmse_median_rest_mm == none_held.rmse_median_mm == 3.0
+
+
+def test_held_out_refused_when_not_a_trace_run_or_repeated():
+    from mocomp.experiments.runner import data_root
+
+    with pytest.raises(ConfigError, match="correlation_study.held_out has duplicated entries"):
+        load_config(_raw(correlation_study={"held_out": ["Test_motion_091", "Test_motion_091"]}))
+    if not (data_root() / "respiratory" / "interact_lark").is_dir():
+        pytest.skip("the shared IntERAct pairs are absent (set MOCOMP_DATA)")
+    with pytest.raises(ConfigError, match=r"correlation_study\.held_out\[0\] = 'nope' is not one of the IntERAct "
+                                          r"traces run; choose among \['1\.Mean_motion_1_092'"):
+        load_config(_raw(correlation_study={"held_out": ["nope"]}))
+    cfg = load_config(CONFIG)[1]
+    assert len(cfg.correlation_study.held_out) == 4
+
+
 def test_correlate_default_is_the_committed_recommendation():
     """``mocomp correlate`` defaults to the model results/resp_correlation.json recommends."""
     import inspect
