@@ -280,6 +280,8 @@ CLAIMS: list[Claim] = [
           "RMSE < σR", "strict", below_sigma("ar")),
     Claim("Y-9A-wflc", YUEN, "Fig. 9A", "WFLC below σR at every σR", "prediction", "fig9a",
           "RMSE < σR", "strict", below_sigma("wflc")),
+    Claim("Y-9A-fading-below", YUEN, "Fig. 9A", "fading AR below σR at every σR", "prediction", "fig9a",
+          "RMSE < σR", "strict", below_sigma("fading_ar")),
     Claim("Y-9A-best", YUEN, "Fig. 9A", "EKF best of the four filters, 0.3 ≤ σR ≤ 3 mm", "prediction",
           "fig9a", "EKF lowest", "at every σR", best_everywhere("ekf")),
     Claim("Y-9A-lc", YUEN, "Fig. 9A", "last cycle about σR", "prediction", "fig9a", "≈ σR",

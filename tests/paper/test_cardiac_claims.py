@@ -19,6 +19,7 @@ OPEN = {  # prediction claims that do not hold today, with the measured reason (
     "Y-9B-wflc": "the WFLC is 1.28x the EKF at ΔHR = 0 (100 trials), above the 1.2x band",
     "Y-6-added": "the simulated instrument adds ~0 mm (paper 0.14 mm)",
     "Y-54-ekf": "the EKF degrades from 0.63 to 1.96 mm for σHR 0-4 bpm",
+    "Y-9A-fading-below": "fading AR at 1.10 σR at σR = 0.3 mm (the paper lists it among the filters below σR)",
     "Y-9A-fading-lc": "fading AR (f = 0.985) above the last cycle at σR = 0.3 mm",
     "Y-11-lc": "the last cycle beats the AR on 1-2 of the 5 synthetic subjects",
 }
