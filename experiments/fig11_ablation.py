@@ -1,0 +1,305 @@
+"""What the predictors' Fig. 11 and Section 5.4 errors come from (Yuen et al. 2009, Secs. 4.2, 5.4, 7).
+
+Two measured ablations, the same traces for every predictor of a cell (common random numbers):
+
+A. Heart-rate variability of the Fig. 11 subjects, scaled.  The five synthetic subjects of
+   ``configs/fig11_rr.toml`` (``mocap.rr_synth``, the same subject keys as the study); each
+   trial's RR series has its deviations from the subject's mean RR scaled by s:
+   rr_s = mean_rr + s (rr - mean_rr), s in ``SCALES`` (s = 1: the study's variability, s = 0: a
+   fixed rate at the subject's mean).  40 s at 28 Hz, sigma_R = 1.30 mm, 30 s to initialise,
+   10 s evaluated, 1 sample ahead.  Per (subject, s): the std of the beat-to-beat heart-rate
+   change (bpm per beat, the beats simulated), and the RMSE of AR, fading AR, the paper's EKF,
+   the EKF with re-locking (``RELOCK``) and the EKF with the true rate (``ekf.known_rate``,
+   Section 7's ECG remark).  Where the RMSE crosses sigma_R, as a std of dHR, is interpolated.
+B. Section 5.4's beat-to-beat Gaussian rate, sigma_HR in ``SIGMA_HR`` around 60 bpm
+   (``mocap.traces``), sigma_R = 1.30 mm, 20 s to initialise, 20 s evaluated, 3 samples ahead
+   (107 ms, about the 89 ms of Section 5.4), the servo config's EKF parameters: the paper's EKF,
+   re-locking, and the true rate.  The difference EKF - known-rate EKF is the error due to
+   estimating the rate; the known-rate EKF's own error is the rest (noise, harmonics above m,
+   amplitude and phase process noise).
+
+For the EKF also the lost-lock rate (``ekf.lost_lock``: rate estimate > 10 % off the true
+instantaneous rate for > 2 s of the evaluated span).  Keys: ``PRNGKey(SEED)`` split as the Fig. 11
+study (subjects, trials); part B uses ``fold_in(PRNGKey(SEED), 1000 + i)`` for sigma_HR index i.
+Reduced size (``--trials``, default 40 per cell), float32.
+
+Writes ``<out>/fig11_ablation.csv`` (part, subject, scale, sigma_hr_bpm, std_dhr_bpm, predictor,
+rmse_mean_mm, rmse_sem_mm, lost_lock_rate, n) and ``<out>/fig11_ablation.md`` (the tables and the
+crossings, generated from the numbers).  Run: ``python -m mocomp.experiments.fig11_ablation
+[--trials 40] [--out results]``.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+SEED = 0
+FS = 28.0
+SIGMA = 1.3
+SCALES = (0.0, 0.25, 0.5, 1.0)
+SIGMA_HR = (0.0, 1.0, 2.0, 3.0, 4.0)
+N_SUBJECTS = 5
+# Re-locking as turned on in configs/fig11_rr.toml and configs/servo_variable_hr.toml (chosen on
+# the tuning set: synthetic subjects + nsr2db; see models/predictors/ekf/model.py).
+RELOCK = {"relock_every": 28, "relock_window": 140, "relock_tol_pct": 30}
+FIG11_EKF = {"sigma1_sq": 2.0, "sigma_omega_sq": 1.0, "q_omega": 5e-3}    # configs/fig11_rr.toml
+SERVO_EKF = {"sigma1_sq": 2.0, "sigma_omega_sq": 0.11, "q_omega": 1e-3}   # configs/servo_variable_hr.toml
+COLUMNS = ["part", "subject", "scale", "sigma_hr_bpm", "std_dhr_bpm", "predictor", "rmse_mean_mm",
+           "rmse_sem_mm", "lost_lock_rate", "n"]
+
+
+def scale_rr(rr, mean_rr, s: float):
+    """RR deviations from the subject mean scaled by s, kept inside rr_synth's [0.3, 2] s."""
+    import jax.numpy as jnp
+
+    from mocomp.mocap.rr_synth import RR_MAX_S, RR_MIN_S
+
+    return jnp.clip(mean_rr + s * (rr - mean_rr), RR_MIN_S, RR_MAX_S)
+
+
+def std_dhr(rr: np.ndarray, duration_s: float) -> float:
+    """Std of the beat-to-beat heart-rate change (bpm) of the beats in the span (Fig. 10A)."""
+    from mocomp.mocap.rr_traces import beats_in_span
+
+    d = np.concatenate([np.diff(60.0 / b) for b in beats_in_span(rr, duration_s)])
+    return float(d.std(ddof=1))
+
+
+def _ekf(static: dict, vals: dict):
+    import jax.numpy as jnp
+
+    from mocomp.models.predictors import make_predictor
+
+    pred = make_predictor("ekf", FS, harmonics=8, n_init=280, **static)
+    return pred, pred.default_params()._replace(**{k: jnp.float32(v) for k, v in {"sigma_r": SIGMA, **vals}.items()})
+
+
+def scorers(ekf_vals: dict, n_init: int, horizon: int, with_ar: bool):
+    """{name: jitted (z, y, w) -> (rmse (B,), lost (B,) or None)} of the compared predictors."""
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.models.predictors import make_predictor, rollout
+    from mocomp.models.predictors.ekf import lost_lock
+    from mocomp.models.predictors.ekf.known_rate import known_rate_rollout
+
+    start = n_init - horizon + 1
+
+    def rms(p, y):
+        return jnp.sqrt(jnp.mean((p - y[n_init:]) ** 2))
+
+    out = {}
+    if with_ar:
+        for name, fading in (("ar", 1.0), ("fading_ar", 0.985)):
+            pred = make_predictor("ar", FS, order=30)
+            params = pred.default_params()._replace(fading=jnp.float32(fading))
+            out[name] = jax.jit(jax.vmap(lambda z, y, w, pred=pred, params=params: (
+                rms(rollout(pred, params, z, n_init, horizon), y), jnp.zeros((), bool))))
+    for name, static in (("ekf", {}), ("ekf_relock", RELOCK)):
+        pred, params = _ekf(static, ekf_vals)
+        out[name] = jax.jit(jax.vmap(lambda z, y, w, pred=pred, params=params: (
+            rms(rollout(pred, params, z, n_init, horizon), y),
+            lost_lock(pred.rate_track(params, z, start), w[start:], FS, 0.1, 2.0))))
+    pred, params = _ekf({}, ekf_vals)
+    out["ekf_known_rate"] = jax.jit(jax.vmap(lambda z, y, w: (
+        rms(known_rate_rollout(pred, params, z, w, n_init, horizon), y), jnp.zeros((), bool))))
+    return out
+
+
+def _row(part, subject, scale, shr, sdhr, name, r, lost, lock: bool) -> dict:
+    r = np.asarray(r, float)
+    ok = np.isfinite(r)
+    return {"part": part, "subject": subject, "scale": scale, "sigma_hr_bpm": shr, "std_dhr_bpm": sdhr,
+            "predictor": name, "rmse_mean_mm": float(r[ok].mean()),
+            "rmse_sem_mm": float(r[ok].std(ddof=1) / math.sqrt(ok.sum())),
+            "lost_lock_rate": float(np.mean(lost)) if lock else float("nan"), "n": int(ok.sum())}
+
+
+def run_variability(trials: int, log=print) -> list[dict]:
+    """Part A: the Fig. 11 synthetic subjects with their RR variability scaled."""
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.mocap.rr_synth import DEFAULT_POPULATION, draw_subject, subject_rr
+    from mocomp.mocap.rr_traces import rr_trace, rr_trace_rate
+    from mocomp.mocap.sensor import sample_times
+    from mocomp.mocap.template import default_template
+
+    duration, n_init = 40.0, int(30.0 * FS)
+    t = sample_times(duration, FS)
+    tpl = default_template()
+    k_subj, k_trials = jax.random.split(jax.random.PRNGKey(SEED))
+    subj_keys = jax.random.split(k_subj, N_SUBJECTS)
+    fns = scorers(FIG11_EKF, n_init, 1, with_ar=True)
+    rows = []
+    for si in range(N_SUBJECTS):
+        subj = draw_subject(subj_keys[si], DEFAULT_POPULATION)
+        keys = jax.random.split(jax.random.fold_in(k_trials, si), trials)
+        for s in SCALES:
+            @jax.jit
+            @jax.vmap
+            def make(key, s=s, subj=subj):
+                k_rr, k_tr = jax.random.split(key)  # as rr_traces.synthetic_batch
+                rr = scale_rr(subject_rr(k_rr, subj, duration), subj.mean_rr_s, s)
+                y, z = rr_trace(k_tr, t, tpl, rr, jnp.float32(SIGMA))
+                return y, z, rr, rr_trace_rate(k_tr, t, rr)
+
+            y, z, rr, w = make(keys)
+            sd = std_dhr(np.asarray(rr), duration)
+            for name, fn in fns.items():
+                r, lost = fn(z, y, w)
+                rows.append(_row("A_variability", f"synthetic_{si + 1}", s, float("nan"), sd, name, r,
+                                 np.asarray(lost), name in ("ekf", "ekf_relock")))
+            log(f"A synthetic_{si + 1} s={s:g} std_dHR={sd:.2f}: " + ", ".join(
+                f"{r['predictor']} {r['rmse_mean_mm']:.3f}" for r in rows[-len(fns):]))
+    return rows
+
+
+def run_sigma_hr(trials: int, log=print) -> list[dict]:
+    """Part B: Section 5.4's Gaussian beat-to-beat rate around 60 bpm."""
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.mocap.heart import n_beats_needed, phase_from_rr, rate_from_rr, rr_gaussian
+    from mocomp.mocap.sensor import sample_times
+    from mocomp.mocap.template import default_template, position
+    from mocomp.mocap.traces import cardiac_trace, make_condition
+
+    duration, n_init, horizon = 40.0, int(20.0 * FS), 3
+    t = sample_times(duration, FS)
+    tpl = default_template()
+    fns = scorers(SERVO_EKF, n_init, horizon, with_ar=False)
+    n_beats = n_beats_needed(duration + 1.0, 60.0 + 10.0 + 5.0 * max(SIGMA_HR))
+    rows = []
+    for hi, shr in enumerate(SIGMA_HR):
+        cond = make_condition(60.0, 0.0, 30.0, shr, SIGMA)
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(SEED), 1000 + hi), trials)
+
+        @jax.jit
+        @jax.vmap
+        def make(key, cond=cond):
+            y, z = cardiac_trace(key, t, tpl, cond, n_beats)
+            # the true rate from the same draws as traces.beat_phase (k_hr -> k_phase, k_rr)
+            k_hr, _ = jax.random.split(key)
+            k_phase, k_rr = jax.random.split(k_hr)
+            u = jax.random.uniform(k_phase, (), jnp.float32)
+            rr = rr_gaussian(k_rr, n_beats, cond.bpm, cond.sigma_hr_bpm)
+            return y, z, rr, rate_from_rr(t, rr, u), phase_from_rr(t, rr, u)
+
+        y, z, rr, w, ph = make(keys)
+        if shr > 0:  # the rate belongs to these traces: the template at the RR phase is y
+            err = float(jnp.max(jnp.abs(position(tpl, ph) - y)))
+            if err > 1e-2:
+                raise RuntimeError(f"sigma_HR {shr}: reconstructed RR phase misses the trace by {err} mm")
+        sd = std_dhr(np.asarray(rr), duration)
+        for name, fn in fns.items():
+            r, lost = fn(z, y, w)
+            rows.append(_row("B_sigma_hr", "60bpm", float("nan"), shr, sd, name, r, np.asarray(lost),
+                             name in ("ekf", "ekf_relock")))
+        log(f"B sigma_HR={shr:g} std_dHR={sd:.2f}: " + ", ".join(
+            f"{r['predictor']} {r['rmse_mean_mm']:.3f} (lost {r['lost_lock_rate']:.2f})" for r in rows[-len(fns):]))
+    return rows
+
+
+def crossing(x: np.ndarray, y: np.ndarray, level: float) -> float:
+    """First x where the piecewise-linear y(x) reaches ``level`` from below (NaN if never)."""
+    for i in range(len(x) - 1):
+        if (y[i] - level) * (y[i + 1] - level) <= 0 and y[i] != y[i + 1]:
+            return float(x[i] + (level - y[i]) * (x[i + 1] - x[i]) / (y[i + 1] - y[i]))
+    return float("nan")
+
+
+def report(df) -> str:
+    """The markdown summary: the two tables and the sigma_R crossings, from ``df``."""
+    a = df[df["part"] == "A_variability"]
+    lines = ["# Fig. 11 / Section 5.4 ablation (generated by `python -m mocomp.experiments.fig11_ablation`)", "",
+             f"sigma_R = {SIGMA} mm; {int(df['n'].min())}-{int(df['n'].max())} trials per cell; float32; seed {SEED}.", "",
+             "## A. Fig. 11 synthetic subjects, RR deviations from the subject mean scaled by s", "",
+             "RMSE (mm), 1 sample ahead; lost = EKF lost-lock rate.", "",
+             "| subject | s | std dHR (bpm/beat) | AR | fading AR | EKF (lost) | EKF re-lock (lost) | EKF known rate |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (subj, s), g in a.groupby(["subject", "scale"], sort=False):
+        m = g.set_index("predictor")
+        lines.append(f"| {subj} | {s:g} | {m['std_dhr_bpm'].iloc[0]:.2f} | {m.loc['ar', 'rmse_mean_mm']:.3f} | "
+                     f"{m.loc['fading_ar', 'rmse_mean_mm']:.3f} | {m.loc['ekf', 'rmse_mean_mm']:.3f} "
+                     f"({m.loc['ekf', 'lost_lock_rate']:.2f}) | {m.loc['ekf_relock', 'rmse_mean_mm']:.3f} "
+                     f"({m.loc['ekf_relock', 'lost_lock_rate']:.2f}) | {m.loc['ekf_known_rate', 'rmse_mean_mm']:.3f} |")
+    lines += ["", "Where the RMSE reaches sigma_R, as a std of dHR per beat (interpolated in s; NaN: not "
+              "within the range), against the subject's own std dHR (s = 1):", "",
+              "| subject | std dHR at s = 1 | AR crosses at | fading AR crosses at |", "|---|---|---|---|"]
+    for subj, g in a.groupby("subject", sort=False):
+        sd = g[g["predictor"] == "ar"].sort_values("scale")
+        x = sd["std_dhr_bpm"].to_numpy()
+        cr = {p: crossing(x, g[g["predictor"] == p].sort_values("scale")["rmse_mean_mm"].to_numpy(), SIGMA)
+              for p in ("ar", "fading_ar")}
+        lines.append(f"| {subj} | {x[-1]:.2f} | {cr['ar']:.2f} | {cr['fading_ar']:.2f} |")
+    b = df[df["part"] == "B_sigma_hr"]
+    lines += ["", "## B. Section 5.4: Gaussian beat-to-beat rate around 60 bpm, 3 samples (107 ms) ahead", "",
+              "| sigma_HR (bpm) | std dHR (bpm/beat) | EKF (lost) | EKF re-lock (lost) | EKF known rate | "
+              "rate-estimation share (EKF - known) |", "|---|---|---|---|---|---|"]
+    for shr, g in b.groupby("sigma_hr_bpm", sort=True):
+        m = g.set_index("predictor")
+        e, k = m.loc["ekf", "rmse_mean_mm"], m.loc["ekf_known_rate", "rmse_mean_mm"]
+        lines.append(f"| {shr:g} | {m['std_dhr_bpm'].iloc[0]:.2f} | {e:.3f} ({m.loc['ekf', 'lost_lock_rate']:.2f}) | "
+                     f"{m.loc['ekf_relock', 'rmse_mean_mm']:.3f} ({m.loc['ekf_relock', 'lost_lock_rate']:.2f}) | "
+                     f"{k:.3f} | {e - k:.3f} |")
+    lines += ["", "## Findings (computed from the tables above)", ""] + findings(df)
+    return "\n".join(lines) + "\n"
+
+
+def findings(df) -> list[str]:
+    """Plain statements whose numbers are read from ``df`` (no typed-in values)."""
+    a, b = df[df["part"] == "A_variability"], df[df["part"] == "B_sigma_hr"]
+    rng = lambda v: f"{np.min(v):.2f}-{np.max(v):.2f}"  # noqa: E731
+    sel = lambda d, p, **kw: d[(d["predictor"] == p) & np.logical_and.reduce(  # noqa: E731
+        [d[k] == v for k, v in kw.items()] or [np.ones(len(d), bool)])]
+    ar0, ar1 = sel(a, "ar", scale=0.0)["rmse_mean_mm"], sel(a, "ar", scale=1.0)["rmse_mean_mm"]
+    sd1 = sel(a, "ar", scale=1.0)["std_dhr_bpm"]
+    cross = [crossing(g.sort_values("scale")["std_dhr_bpm"].to_numpy(), g.sort_values("scale")["rmse_mean_mm"].to_numpy(), SIGMA)
+             for _, g in sel(a, "ar").groupby("subject")]
+    known = concat_values(sel(a, "ekf_known_rate")["rmse_mean_mm"], sel(b, "ekf_known_rate")["rmse_mean_mm"])
+    below = "below" if np.max(ar0) < SIGMA else "not below"
+    explained = (np.max(ar0) < SIGMA and np.all(np.asarray(cross) < np.asarray(sd1)))
+    return [
+        f"- AR: {rng(ar0)} mm at a fixed rate (s = 0), {below} sigma_R = {SIGMA} on every subject; "
+        f"{rng(ar1)} mm at the subjects' variability (s = 1). It reaches sigma_R at a std dHR of "
+        f"{rng(cross)} bpm per beat; the subjects have {rng(sd1)}."
+        + (" Every subject's own variability lies above its crossing: the AR's Fig. 11 error above "
+           "sigma_R is the subjects' beat-to-beat variability." if explained else ""),
+        f"- EKF with the true rate: {rng(known)} mm over every cell of A and B; the rest of the EKF's "
+        f"error is rate estimation.",
+        f"- EKF (paper) lost lock at s = 1 on {rng(sel(a, 'ekf', scale=1.0)['lost_lock_rate'])} of the trials; "
+        f"with re-locking {rng(sel(a, 'ekf_relock')['lost_lock_rate'])} (A) and "
+        f"{rng(sel(b, 'ekf_relock')['lost_lock_rate'])} (B).",
+        f"- Section 5.4: EKF {rng(sel(b, 'ekf')['rmse_mean_mm'])} mm over sigma_HR {min(SIGMA_HR):g}-{max(SIGMA_HR):g} bpm, "
+        f"re-locking {rng(sel(b, 'ekf_relock')['rmse_mean_mm'])}, true rate {rng(sel(b, 'ekf_known_rate')['rmse_mean_mm'])}.",
+    ]
+
+
+def concat_values(*cols) -> np.ndarray:
+    return np.concatenate([np.asarray(c, float) for c in cols])
+
+
+def main(argv=None) -> None:
+    import pandas as pd
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=40)
+    ap.add_argument("--out", default="results")
+    a = ap.parse_args(argv)
+    if a.trials < 2:
+        ap.error(f"--trials = {a.trials}; allowed >= 2")
+    rows = run_variability(a.trials) + run_sigma_hr(a.trials)
+    df = pd.DataFrame(rows, columns=COLUMNS)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    df.to_csv(out / "fig11_ablation.csv", index=False, float_format="%.6g")
+    (out / "fig11_ablation.md").write_text(report(df))
+    print(f"wrote {out / 'fig11_ablation.csv'} and {out / 'fig11_ablation.md'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""experiments/fig11_ablation.py: its pieces against closed forms, and a tiny run that writes both
+files (the numbers of results/fig11_ablation.* come from the same code at --trials 40)."""
+import numpy as np
+import pandas as pd
+import pytest
+
+import jax.numpy as jnp
+
+from mocomp.experiments import fig11_ablation as ab
+
+
+def test_scale_rr_is_the_scaled_deviation():
+    rr = jnp.asarray([0.7, 0.9, 1.1, 0.8])
+    np.testing.assert_allclose(np.asarray(ab.scale_rr(rr, 0.85, 0.5)), 0.85 + 0.5 * (np.asarray(rr) - 0.85), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ab.scale_rr(rr, 0.85, 0.0)), 0.85, rtol=1e-6)
+    assert float(ab.scale_rr(jnp.asarray([0.2]), 0.9, 1.0)[0]) == pytest.approx(0.3)  # rr_synth's floor
+
+
+def test_std_dhr_counts_the_beats_in_the_span():
+    rr = np.array([[1.0, 0.5, 1.0, 0.5, 1.0, 0.5]])  # beats start at 0, 1, 1.5, 2.5, 3, 4
+    hr = 60 / rr[0, :5]                               # the five beats starting before 3.5 s
+    assert ab.std_dhr(rr, 3.5) == pytest.approx(np.diff(hr).std(ddof=1))
+
+
+def test_crossing_interpolates_linearly():
+    x = np.array([0.0, 1.0, 2.0])
+    assert ab.crossing(x, np.array([0.8, 1.2, 2.0]), 1.3) == pytest.approx(1.0 + 0.1 / 0.8)
+    assert np.isnan(ab.crossing(x, np.array([0.8, 1.0, 1.1]), 1.3))  # never reaches 1.3
+
+
+def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
+    monkeypatch.setattr(ab, "N_SUBJECTS", 1)
+    monkeypatch.setattr(ab, "SCALES", (0.0, 1.0))
+    monkeypatch.setattr(ab, "SIGMA_HR", (0.0, 4.0))
+    ab.main(["--trials", "2", "--out", str(tmp_path)])
+    df = pd.read_csv(tmp_path / "fig11_ablation.csv")
+    assert list(df.columns) == ab.COLUMNS
+    assert set(df["predictor"]) == {"ar", "fading_ar", "ekf", "ekf_relock", "ekf_known_rate"}
+    assert len(df) == 2 * 5 + 2 * 3 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
+    # s = 0 is a fixed rate: no beat-to-beat change
+    assert (df[(df["part"] == "A_variability") & (df["scale"] == 0)]["std_dhr_bpm"] == 0).all()
+    md = (tmp_path / "fig11_ablation.md").read_text()
+    assert "## A." in md and "## B." in md and "synthetic_1" in md
+
+
+def test_bad_trials_exit_2(tmp_path):
+    with pytest.raises(SystemExit) as e:
+        ab.main(["--trials", "1", "--out", str(tmp_path)])
+    assert e.value.code == 2 and not list(tmp_path.iterdir())
