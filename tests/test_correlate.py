@@ -241,7 +241,8 @@ def test_summary_json_beside_out_and_nothing_on_refusal(tmp_path):
 
     t, e, y = _world(n=100)
     out = tmp_path / "o.csv"
-    _, s = correlate_recording(_csv(tmp_path / "r.csv", t, e, y), model="linear", xray_every_s=2.0, out=out)
+    _, s = correlate_recording(_csv(tmp_path / "r.csv", t, e, y), model="linear", xray_every_s=2.0,
+                               fifo=10, out=out)
     back = json.loads((tmp_path / "o.json").read_text())
     assert back == json.loads(json.dumps(s)) and back["alignment"] is None and back["warnings"] == []
     lines = _lines_csv(t, e, y)
@@ -270,7 +271,7 @@ def test_non_finite_predictions_counted_exit_3_nothing_written(tmp_path, capsys,
     monkeypatch.setattr(cr, "_stream_jit", poisoned)
     t, e, y = _world(n=100)
     out = tmp_path / "o.csv"
-    assert main(["correlate", str(_csv(tmp_path / "r.csv", t, e, y)), "--xray-every", "2",
+    assert main(["correlate", str(_csv(tmp_path / "r.csv", t, e, y)), "--xray-every", "2", "--fifo", "10",
                  "--out", str(out)]) == 3
     # 3 samples x 1 target x 3 axes
     assert "9 of 300 predictions are not finite" in capsys.readouterr().err
@@ -287,8 +288,8 @@ def test_real_pair_of_unequal_lengths_is_aligned(shared_data, tmp_path):
     (tmp_path / "a_resp.txt").write_text("\n".join(external[:-1]) + "\n")
     (tmp_path / "b.txt").write_text("\n".join(internal[:-1]) + "\n")
     (tmp_path / "b_resp.txt").write_text("\n".join(external[:-1]) + "\n")
-    a, sa = correlate_recording(tmp_path / "a.txt", model="linear", xray_every_s=5.0)
-    b, sb = correlate_recording(tmp_path / "b.txt", model="linear", xray_every_s=5.0)
+    a, sa = correlate_recording(tmp_path / "a.txt", model="linear", xray_every_s=5.0, fifo=10)
+    b, sb = correlate_recording(tmp_path / "b.txt", model="linear", xray_every_s=5.0, fifo=10)
     pd.testing.assert_frame_equal(a, b)
     assert sa["alignment"]["internal_trimmed"] == 1 and sb["alignment"]["internal_trimmed"] == 0
     assert len(sa["warnings"]) == 1 and "1 internal and 0 external" in sa["warnings"][0]

@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from mocomp.mocap.breathing import make_spec, simulate_batch
-from mocomp.mocap.resp_data import interact_files
+from mocomp.mocap.resp_data import interact_files, interact_selection
 from mocomp.models.resp_comparators import METHODS
 
 from ..checkpoint import pack_rows, unpack_rows
@@ -59,8 +59,8 @@ class CorrelationConfig:
     regression_snapshots: int = field(default=50, metadata=field_range(
         3, 100000, doc="snapshots of the regression-line test (50 in the paper)"))
     held_out: tuple[str, ...] = field(default=(), metadata={
-        "doc": "IntERAct traces (file stems, among those run) kept out of design choices: the "
-               "real-pair summary gives their median apart from the others'"})
+        "doc": "IntERAct traces (file stems of real.folder's pairs) kept out of design choices: "
+               "the real-pair summary gives the median over those run apart from the others'"})
 
 
 @dataclass(frozen=True)
@@ -332,13 +332,15 @@ def _validate(cfg: RespCorrelationConfig) -> None:
         check_ir_clock(cfg.sensor, cfg.treatment)
     if cc.real:
         check_folder("real.folder", *interact_folder(cfg.real))
-        names = [p.stem for p in interact_paths(cfg.real)]
+        interact_paths(cfg.real)
+        folder, _ = interact_folder(cfg.real)
+        names = [p.stem for p in interact_selection(folder, dedupe=cfg.real.dedupe)] if folder.is_dir() else []
         if len(set(cc.held_out)) != len(cc.held_out):
             raise ConfigError(f"correlation_study.held_out has duplicated entries: {list(cc.held_out)}")
         for i, n in enumerate(cc.held_out):
             if names and n not in names:
                 raise ConfigError(f"correlation_study.held_out[{i}] = {n!r} is not one of the IntERAct "
-                                  f"traces run; choose among {names}")
+                                  f"pairs of real.folder; choose among {names}")
 
 
 def _inputs(cfg: RespCorrelationConfig) -> list:

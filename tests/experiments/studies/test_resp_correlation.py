@@ -98,7 +98,7 @@ def test_real_summary_gives_the_held_out_traces_apart():
     assert none_held.rmse_median_rest_mm == none_held.rmse_median_mm == 3.0
 
 
-def test_held_out_refused_when_not_a_trace_run_or_repeated():
+def test_held_out_refused_when_not_a_pair_or_repeated():
     from mocomp.experiments.runner import data_root
 
     with pytest.raises(ConfigError, match="correlation_study.held_out has duplicated entries"):
@@ -106,7 +106,7 @@ def test_held_out_refused_when_not_a_trace_run_or_repeated():
     if not (data_root() / "respiratory" / "interact_lark").is_dir():
         pytest.skip("the shared IntERAct pairs are absent (set MOCOMP_DATA)")
     with pytest.raises(ConfigError, match=r"correlation_study\.held_out\[0\] = 'nope' is not one of the IntERAct "
-                                          r"traces run; choose among \['1\.Mean_motion_1_092'"):
+                                          r"pairs of real\.folder; choose among \['1\.Mean_motion_1_092'"):
         load_config(_raw(correlation_study={"held_out": ["nope"]}))
     cfg = load_config(CONFIG)[1]
     assert len(cfg.correlation_study.held_out) == 4
