@@ -28,6 +28,19 @@ in-band FFT peak w_dft of Section 4.1.3, ``spectral.dominant_frequency``).  Wher
 eq. (6) on the W samples at w_dft, P(T|T) as above with N = W); otherwise the state is untouched.
 The fused kernels do not implement it and refuse it (``dispatch``).
 
+Why the filter loses lock on RR-modulated traces (measured, ``experiments/fig11_ablation.py``):
+not a slow drift after a long beat but a *subharmonic* lock.  Within 0.5-2 s of the start
+(sigma_w^2 = 1, q_omega = 5e-3 of Figs. 9B / 11) a large innovation moves omega by 20-50 % and the
+filter settles at omega/2, omega/3 or omega/4: there its harmonics 2, 4, 6, 8 (3, 6, ...) fit the
+signal's 1st-4th, a stable fixed point of the linearised update (omega x 2 is not: it loses the
+fundamental).  On the five Fig. 11 synthetic subjects (60 trials each) all 75 lost trials sit at
+or below omega/2 over the evaluated span (median ratio: 47 % near 1/2, 32 % in 0.2-0.4, 21 % lower,
+some negative) and all left the 10 % band within 2 s of the filter's start.  So the
+check needs a tolerance above the in-band FFT's own error on a 5 s window of a variable rate and
+below the nearest subharmonic (50 %): ``relock_tol_pct = 30`` with ``relock_every = 28``,
+``relock_window = 140``, chosen on synthetic subjects + nsr2db and checked on nsrdb_nn (10 %
+re-starts the filter on ordinary FFT errors: synthetic subject 2's RMSE 1.42 -> 2.77 mm).
+
 Batch backends: ``"xla"`` (the vmapped scan of ``step``) and ``"kernel"`` (the fused kernels of
 this package, ``gpu`` and ``cpu``, chosen by ``dispatch``); the backend is an argument of
 ``models.predictors.batch_rmse_checked`` / ``batch_prediction_table``, not part of the model.
