@@ -46,14 +46,14 @@ def _cmd_validate_rr(args) -> int:
 
 
 def _cmd_correlate(args) -> int:
-    from .correlate import RECOMMENDED_FIFO, RECOMMENDED_MODEL, correlate_recording
+    from .correlate import RECOMMENDED_MODEL, correlate_recording, default_fifo
 
     from .correlate import format_summary
     from .predict_csv import NonFiniteOutput
 
     check_out_file(args.out)
     model = RECOMMENDED_MODEL if args.model is None else args.model
-    fifo = RECOMMENDED_FIFO if args.fifo is None else args.fifo
+    fifo = default_fifo(model) if args.fifo is None else args.fifo
     try:
         _, summary = correlate_recording(args.internal, args.external, model=model,
                                          xray_every_s=args.xray_every, fifo=fifo, out=args.out,
@@ -225,7 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--xray-every", type=float, default=10.0, help="seconds between X-ray snapshots")
     k.add_argument("--fifo", type=int, default=None,
                    help="snapshots kept in the model (default: the recommended FIFO of "
-                        "results/resp_correlation.json, else 10)")
+                        "results/resp_correlation.json for the recommended model, the best-ranked "
+                        "one there for another, else 10)")
     k.add_argument("--delta", type=float, default=None, help="patient-motion threshold (mm); off if absent")
     k.add_argument("--vel-window", type=float, default=0.4, help="velocity window for dual models (s)")
     k.add_argument("--dtype", choices=["float32", "float64"], default="float32")

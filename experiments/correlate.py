@@ -90,6 +90,22 @@ def recommended(path: str | Path = RECOMMENDATION_JSON) -> tuple[str, int]:
 RECOMMENDED_MODEL, RECOMMENDED_FIFO = recommended()
 
 
+def default_fifo(model: str, path: str | Path = RECOMMENDATION_JSON) -> int:
+    """The FIFO size for ``model`` when none is given: the recommended one for the recommended
+    model, else the best-ranked FIFO of ``model`` in the study's ranking, else ``FALLBACK_FIFO``."""
+    rec_model, rec_fifo = recommended(path)
+    if model == rec_model:
+        return rec_fifo
+    try:
+        ranking = json.loads(Path(path).read_text())["recommended"]["ranking"]
+        fifos = [r["fifo"] for r in ranking if r["method"] == model]  # best first
+    except (OSError, ValueError, KeyError, TypeError):
+        fifos = []
+    ok = [k for k in fifos if isinstance(k, int) and not isinstance(k, bool)
+          and FIFO_RANGE[0] <= k <= FIFO_RANGE[1]]
+    return ok[0] if ok else FALLBACK_FIFO
+
+
 def load_recording(internal: str | Path, external: str | Path | None = None):
     """(t (N,), ext columns (N, E), ext (N, 3), int (N, M, 3), ext_names, int_names, source,
     alignment dict or None)."""
@@ -185,14 +201,17 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
         _load_reporting(internal, external)
     dt = float(np.median(np.diff(t)))
     duration = float(t[-1] - t[0])
-    max_every = duration / (fifo - 1)
+    est = make_estimator(model, int(fifo))
+    # The recording must hold the snapshots the beam waits for (the whole FIFO, or fewer for a
+    # model that starts early), not necessarily the whole FIFO.
+    need = first_beam_snapshots(est, int(fifo), float(xray_every_s))
+    max_every = duration / max(need - 1, 1)
     if xray_every_s < dt * (1 - 1e-6) or xray_every_s > max_every:
         raise ConfigError(f"xray_every_s = {xray_every_s:g} is out of range for this recording "
-                          f"({t.size} samples, {dt:g} s apart, {duration:g} s) and fifo = {fifo}; "
-                          f"allowed [{dt:g}, {max_every:g}] s")
+                          f"({t.size} samples, {dt:g} s apart, {duration:g} s) and fifo = {fifo} "
+                          f"(the beam needs {need} snapshots); allowed [{dt:g}, {max_every:g}] s")
     mask = snapshot_mask(t, float(xray_every_s))
     vel = backward_velocity_np(t, ext, vel_window_s)
-    est = make_estimator(model, int(fifo))
     jdt = jnp_dtype(dtype)
     model_based = model not in ("gating", "none")
     with precision(dtype):

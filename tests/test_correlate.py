@@ -3,6 +3,7 @@
 References are closed forms (an exactly linear internal/external relation, snapshot counting)
 and perturbation tests (causality: changing the future never changes the past).
 """
+import json
 import math
 
 import numpy as np
@@ -339,3 +340,36 @@ def test_drift_model_follows_a_baseline_drift_and_starts_with_its_memory(tmp_pat
     late = drift["n_snapshots"] >= 20
     assert drift["err_mm"][late].max() <= np.linalg.norm(b) * 10.0 + 1e-2
     assert plain["err_mm"][late].mean() > 2 * drift["err_mm"][late].mean()
+
+
+def test_default_fifo_follows_the_study_ranking(tmp_path):
+    """Without --fifo: the recommended FIFO for the recommended model, the best-ranked FIFO of
+    another model, the fallback for a model the ranking lacks or an unreadable file."""
+    from mocomp.experiments.correlate import FALLBACK_FIFO, default_fifo
+
+    rec = {"recommended": {"model": "lagged_drift", "fifo": 30, "ranking": [
+        {"method": "lagged_drift", "fifo": 30, "rmse_mm": 1.6}, {"method": "deformation", "fifo": 10, "rmse_mm": 2.8},
+        {"method": "deformation", "fifo": 5, "rmse_mm": 2.9}]}}
+    p = tmp_path / "r.json"
+    p.write_text(json.dumps(rec))
+    assert default_fifo("lagged_drift", p) == 30
+    assert default_fifo("deformation", p) == 10
+    assert default_fifo("quadratic", p) == FALLBACK_FIFO
+    assert default_fifo("deformation", tmp_path / "missing.json") == FALLBACK_FIFO
+
+
+def test_short_recording_needs_only_the_snapshots_the_beam_waits_for(tmp_path):
+    """A fading model's beam comes on before its FIFO is full, so a recording that holds those
+    snapshots (not the whole FIFO) is accepted; one too short for them is refused naming the need."""
+    from mocomp.experiments.correlate import first_beam_snapshots, make_estimator
+
+    est = make_estimator("lagged_drift", 30)
+    need = first_beam_snapshots(est, 30, 10.0)
+    assert need < 30
+    t, e, y = _world(n=int((need + 2) * 10 * RATE))
+    _, s = correlate_recording(_csv(tmp_path / "r.csv", t, e, y), model="lagged_drift", xray_every_s=10.0,
+                               fifo=30)
+    assert s["fifo"] == 30
+    t, e, y = _world(n=int((need - 3) * 10 * RATE))
+    with pytest.raises(ConfigError, match=f"the beam needs {need} snapshots"):
+        correlate_recording(_csv(tmp_path / "s.csv", t, e, y), model="lagged_drift", xray_every_s=10.0, fifo=30)

@@ -142,13 +142,19 @@ def _corr_row(cfg, source, trace, method, fifo, rmse, frac):
 RECOMMEND_MIN_DUTY = 0.9
 
 
-def recommend(table: pd.DataFrame) -> dict:
-    """The best (method, fifo) by mean RMSE over the real IntERAct traces (synthetic if absent),
-    among those with a finite RMSE on every trace and a mean beam-on fraction of at least
-    ``RECOMMEND_MIN_DUTY`` ('none' never), and its gain over the paper's deformation model with
-    5 snapshots."""
+def recommend(table: pd.DataFrame, held_out=()) -> dict:
+    """The best (method, fifo) by mean RMSE over the real IntERAct traces (synthetic if absent)
+    that are not ``held_out`` (the choice is made where the models were designed; the held-out
+    traces only check it), among those with a finite RMSE on every such trace and a mean beam-on
+    fraction of at least ``RECOMMEND_MIN_DUTY`` ('none' never), and its gain over the paper's
+    deformation model with 5 snapshots."""
     src = "interact" if (table["source"] == "interact").any() else "synthetic"
     sub = table[(table["source"] == src) & (table["method"] != "none")]
+    held = set(held_out) if src == "interact" else set()
+    if held and not sub["trace"].isin(held).all():
+        sub = sub[~sub["trace"].isin(held)]
+    else:
+        held = set()
     if "beam_on_fraction" not in sub:
         sub = sub.assign(beam_on_fraction=1.0)
     g = sub.groupby(["method", "fifo"])
@@ -158,8 +164,9 @@ def recommend(table: pd.DataFrame) -> dict:
     (m, k), best = agg.index[0], float(agg.iloc[0])
     ref = float(agg.get(("deformation", 5), float("nan")))
     return {"model": m, "fifo": int(k),
-            "criterion": f"lowest mean beam-on RMSE over the {src} traces (beam on >= "
-                         f"{RECOMMEND_MIN_DUTY:.0%} on average, finite on every trace)",
+            "criterion": f"lowest mean beam-on RMSE over the {src} traces"
+                         + (f" not held out ({sub['trace'].nunique()})" if held else "")
+                         + f" (beam on >= {RECOMMEND_MIN_DUTY:.0%} on average, finite on every trace)",
             "rmse_mm": best, "deformation_fifo5_rmse_mm": ref,
             "reduction_vs_deformation_fifo5": (1.0 - best / ref) if ref == ref else None,
             "ranking": [{"method": a, "fifo": int(b), "rmse_mm": float(v)} for (a, b), v in agg.items()]}
@@ -295,7 +302,7 @@ def run(cfg: RespCorrelationConfig, ctx: RunContext) -> Results:
         return Results(meta=meta)
     table = pd.DataFrame(rows, columns=CORR_COLUMNS)
     tables = {"": table}
-    meta["recommended"] = recommend(table)
+    meta["recommended"] = recommend(table, cc.held_out)
     if (table["source"] == "interact").any():
         tables["_real_summary"] = real_summary(table, cc.held_out)
         meta["held_out"] = list(cc.held_out)
