@@ -61,6 +61,25 @@ def margin_reduced(method: str = "deformation", factor: float = 0.5):
     return f
 
 
+def margin_reduced_held_out(model: str = "lagged_drift", fifo: int = 30, factor: float = 0.5):
+    """The margin claim for a model designed on part of the real pairs: on the pairs held out of
+    its design only (the study's ``held_out``), its median beam-on error below ``factor`` x the
+    error without compensation on the same pairs, with its beam-on duty cycle."""
+    def f(files):
+        t = files.table()
+        held = list(files.meta.get("held_out") or [])
+        if not held:
+            raise KeyError("the correlation study names no held-out traces")
+        t = t[(t.source == "interact") & t.trace.isin(held)]
+        m = t[(t.method == model) & (t.fifo == fifo)]
+        med, none = float(m.rmse_mean_mm.median()), float(t[t.method == "none"].rmse_mean_mm.median())
+        duty = float(m.beam_on_fraction.mean())
+        r = med / none
+        return (f"{med:.2f} vs {none:.2f} mm uncompensated (x{r:.2f}) on {m.trace.nunique()} held-out pairs, "
+                f"beam on {100 * duty:.0f} %"), bool(r < factor)
+    return f
+
+
 def study_claim(row_id: str):
     """A claim row the study wrote itself (``<name>_claims.csv``)."""
     def f(files):
@@ -75,7 +94,8 @@ SOURCES = {
     "resp_train": Source("resp_training_size.toml", ("eval.patients=20",)),  # ~2 min
     # the regression line is computed on the real pairs: synthetic patients off, two models
     "resp_corr": Source("resp_correlation.toml", ("correlation_study.synthetic=false",
-                                                  "correlation_study.models=['linear:5', 'deformation:5']")),
+                                                  "correlation_study.models=['linear:5', 'deformation:5', "
+                                                  "'lagged_drift:30', 'none:5']")),
     "resp_pm": Source("resp_patient_motion.toml", ("eval.patients=50",)),
     "resp_real": Source("resp_real.toml", ()),
     "table1": Source("table1_robot_lag.toml", ()),
@@ -121,6 +141,12 @@ CLAIMS = [
     Claim("S-pm", SCHWEIKARD, "Methods", "patient motion detected at the next X-ray check "
           "(5 mm shift, deformation model, calibrated δ)", "prediction", "resp_pm", "detected",
           "≥ 90 %", shift_detected()),
+    Claim("S-pm-lagged_drift", SCHWEIKARD, "Methods", "patient motion detected at the next X-ray check "
+          "(5 mm shift, the paper's δ rule with mocomp's lagged_drift model, calibrated δ)", "prediction",
+          "resp_pm", "detected", "≥ 90 %", shift_detected("lagged_drift")),
+    Claim("S-margin-lagged_drift", SCHWEIKARD, "Conclusion", "tracking reduces the margin for respiratory "
+          "motion substantially (IntERAct pairs held out of lagged_drift's design)", "prediction", "resp_corr",
+          "very substantial", "error < 0.5 x uncompensated", margin_reduced_held_out()),
     Claim("S-margin", SCHWEIKARD, "Conclusion", "tracking reduces the margin for respiratory motion "
           "substantially (IntERAct pairs, deformation model)", "prediction", "resp_real",
           "very substantial", "error < 0.5 x uncompensated", margin_reduced()),

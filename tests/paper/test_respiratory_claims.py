@@ -58,5 +58,8 @@ def test_negative_controls():
     t = _files("resp_pm").table()
     row = t[(t.method == "deformation") & (t.shift_mm == 5.0) & (t.delta.astype(str) == "10")]
     assert float(row.tpr_next_xray.iloc[0]) < 0.9
+    # the held-out margin test fails for no compensation, and for the paper's model at FIFO 5
+    assert not claims_resp.margin_reduced_held_out("none", 5)(_files("resp_corr"))[1]
+    assert not claims_resp.margin_reduced_held_out("deformation", 5)(_files("resp_corr"))[1]
     # the regression test fails against a paper value far from ours
     assert not claims_resp.regression_rms("interact", paper=5.0)(_files("resp_corr"))[1]
