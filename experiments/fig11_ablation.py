@@ -18,9 +18,18 @@ B. Section 5.4's beat-to-beat Gaussian rate, sigma_HR in ``SIGMA_HR`` around 60 
    estimating the rate; the known-rate EKF's own error is the rest (noise, harmonics above m,
    amplitude and phase process noise).
 
+C. The re-locking parameters (``RELOCK``), chosen on a TUNING set and checked on a HELD-OUT one:
+   tuning = the five synthetic subjects + nsr2db records nsr001-nsr005 (the RR generator was
+   calibrated on nsr2db, so both stand for the same population); held-out = nsrdb_nn series 1, 6,
+   11, 16, 21 (the Fig. 11 nsrdb set).  Grid ``RELOCK_GRID``; the rule, fixed before looking at the
+   held-out set: lowest mean lost-lock rate on the tuning set, then lowest mean RMSE.  The Fig. 11
+   set-up (the paper's EKF parameters, 1 sample ahead).  Skipped, with a note, where the records
+   are absent ($MOCOMP_DATA).
+
 For the EKF also the lost-lock rate (``ekf.lost_lock``: rate estimate > 10 % off the true
 instantaneous rate for > 2 s of the evaluated span).  Keys: ``PRNGKey(SEED)`` split as the Fig. 11
-study (subjects, trials); part B uses ``fold_in(PRNGKey(SEED), 1000 + i)`` for sigma_HR index i.
+study (subjects, trials); part B uses ``fold_in(PRNGKey(SEED), 1000 + i)`` for sigma_HR index i;
+part C's records ``fold_in(k_trials, 100 + j)`` (tuning) and ``200 + j`` (held-out).
 Reduced size (``--trials``, default 40 per cell), float32.
 
 Writes ``<out>/fig11_ablation.csv`` (part, subject, scale, sigma_hr_bpm, std_dhr_bpm, predictor,
@@ -42,11 +51,17 @@ SIGMA = 1.3
 SCALES = (0.0, 0.25, 0.5, 1.0)
 SIGMA_HR = (0.0, 1.0, 2.0, 3.0, 4.0)
 N_SUBJECTS = 5
-# Re-locking as turned on in configs/fig11_rr.toml and configs/servo_variable_hr.toml (chosen on
+# Re-locking as turned on in configs/fig11_rr.toml (chosen by part C on
 # the tuning set: synthetic subjects + nsr2db; see models/predictors/ekf/model.py).
-RELOCK = {"relock_every": 28, "relock_window": 140, "relock_tol_pct": 30}
+RELOCK = {"relock_every": 28, "relock_window": 84, "relock_tol_pct": 30}
 FIG11_EKF = {"sigma1_sq": 2.0, "sigma_omega_sq": 1.0, "q_omega": 5e-3}    # configs/fig11_rr.toml
 SERVO_EKF = {"sigma1_sq": 2.0, "sigma_omega_sq": 0.11, "q_omega": 1e-3}   # configs/servo_variable_hr.toml
+RELOCK_GRID = [{"relock_every": 28, "relock_window": 140, "relock_tol_pct": tol} for tol in (10, 20, 30, 40)] + [
+    {"relock_every": 14, "relock_window": 140, "relock_tol_pct": 30},
+    {"relock_every": 56, "relock_window": 140, "relock_tol_pct": 30},
+    {"relock_every": 28, "relock_window": 84, "relock_tol_pct": 30}]
+TUNING_RECORDS = ("nsr2db_rr", "nsr2db_rr", tuple(f"nsr00{i}_rr_secs.txt" for i in range(1, 6)))
+HELDOUT_RECORDS = ("nsrdb_nn", "auto", tuple(f"series_{i}.txt" for i in (1, 6, 11, 16, 21)))
 COLUMNS = ["part", "subject", "scale", "sigma_hr_bpm", "std_dhr_bpm", "predictor", "rmse_mean_mm",
            "rmse_sem_mm", "lost_lock_rate", "n"]
 
@@ -204,6 +219,97 @@ def run_sigma_hr(trials: int, log=print) -> list[dict]:
     return rows
 
 
+def relock_label(r: dict) -> str:
+    return "paper" if not r else f"K{r['relock_every']}_W{r['relock_window']}_tol{r['relock_tol_pct']}"
+
+
+def _fig11_sources(records, trials: int, first_index: int):
+    """[(label, (y, z, w))] of the Fig. 11 traces: synthetic subjects (records None) or real ones."""
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.mocap.rr import read_rr
+    from mocomp.mocap.rr_synth import DEFAULT_POPULATION, draw_subject
+    from mocomp.mocap.rr_traces import prepare_record, record_batch, synthetic_batch
+    from mocomp.mocap.sensor import sample_times
+    from mocomp.mocap.template import default_template
+
+    from .runner import data_root
+
+    duration = 40.0
+    t = sample_times(duration, FS)
+    tpl = default_template()
+    sigma = jnp.float32(SIGMA)
+    k_subj, k_trials = jax.random.split(jax.random.PRNGKey(SEED))
+    out = []
+    if records is None:
+        subj_keys = jax.random.split(k_subj, N_SUBJECTS)
+        for si in range(N_SUBJECTS):
+            keys = jax.random.split(jax.random.fold_in(k_trials, si), trials)
+            subj = draw_subject(subj_keys[si], DEFAULT_POPULATION)
+            y, z, _, w = jax.jit(lambda k, s=subj: synthetic_batch(k, t, tpl, s, sigma, duration, with_rate=True))(keys)
+            out.append((f"synthetic_{si + 1}", (y, z, w)))
+        return out
+    folder, fmt, files = records
+    for j, f in enumerate(files):
+        rec = prepare_record(read_rr(data_root() / folder / f, fmt, "auto", "split"), duration + 1.0 / FS)
+        keys = jax.random.split(jax.random.fold_in(k_trials, first_index + j), trials)
+        y, z, _, w = jax.jit(lambda k, rec=rec: record_batch(k, t, tpl, rec, sigma, with_rate=True))(keys)
+        out.append((f"{folder}/{f}", (y, z, w)))
+    return out
+
+
+def _relock_scores(sources, grid, log) -> list[dict]:
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.models.predictors import rollout
+    from mocomp.models.predictors.ekf import lost_lock
+
+    n_init = int(30.0 * FS)
+    rows = []
+    for r in grid:
+        pred, params = _ekf(r, FIG11_EKF)
+        fn = jax.jit(jax.vmap(lambda z, y, w, pred=pred, params=params: (
+            jnp.sqrt(jnp.mean((rollout(pred, params, z, n_init, 1) - y[n_init:]) ** 2)),
+            lost_lock(pred.rate_track(params, z, n_init), w[n_init:], FS, 0.1, 2.0))))
+        for label, (y, z, w) in sources:
+            rm, lost = fn(z, y, w)
+            rows.append({**_row("C", label, float("nan"), float("nan"), float("nan"), relock_label(r), rm,
+                                np.asarray(lost), True)})
+        log(f"C {relock_label(r)}: " + ", ".join(f"{x['subject']} {x['rmse_mean_mm']:.3f}/{x['lost_lock_rate']:.2f}"
+                                                   for x in rows[-len(sources):]))
+    return rows
+
+
+def choose(tuning_rows) -> str:
+    """The rule of part C: the re-locking variant with the lowest mean lost-lock rate over the
+    tuning subjects, then the lowest mean RMSE; exact ties go to the first in ``RELOCK_GRID``."""
+    g = tuning_rows[tuning_rows["predictor"] != "paper"].groupby("predictor", sort=False)
+    means = g[["lost_lock_rate", "rmse_mean_mm"]].mean()
+    return min(means.index, key=lambda k: (means.loc[k, "lost_lock_rate"], means.loc[k, "rmse_mean_mm"]))
+
+
+def run_relock_selection(trials: int, log=print) -> tuple[list[dict], str]:
+    """Part C: the grid on the tuning set, the rule, the chosen one (and the paper's EKF) on the
+    held-out set.  Returns (rows, chosen label); ([], "") where the records are absent."""
+    from .runner import data_root
+
+    need = [data_root() / r[0] / f for r in (TUNING_RECORDS, HELDOUT_RECORDS) for f in r[2]]
+    if not all(p.is_file() for p in need):
+        log("C skipped: the nsr2db_rr / nsrdb_nn records are not under the data root ($MOCOMP_DATA)")
+        return [], ""
+    tuning = _fig11_sources(None, trials, 0) + _fig11_sources(TUNING_RECORDS, trials, 100)
+    rows = [dict(x, part="C_tuning") for x in _relock_scores(tuning, [{}] + RELOCK_GRID, log)]
+    import pandas as pd
+
+    chosen = choose(pd.DataFrame(rows))
+    pick = [r for r in RELOCK_GRID if relock_label(r) == chosen][0]
+    held = _fig11_sources(HELDOUT_RECORDS, trials, 200)
+    rows += [dict(x, part="C_heldout") for x in _relock_scores(held, [{}, pick], log)]
+    return rows, chosen
+
+
 def crossing(x: np.ndarray, y: np.ndarray, level: float) -> float:
     """First x where the piecewise-linear y(x) reaches ``level`` from below (NaN if never)."""
     for i in range(len(x) - 1):
@@ -246,6 +352,19 @@ def report(df) -> str:
         lines.append(f"| {shr:g} | {m['std_dhr_bpm'].iloc[0]:.2f} | {e:.3f} ({m.loc['ekf', 'lost_lock_rate']:.2f}) | "
                      f"{m.loc['ekf_relock', 'rmse_mean_mm']:.3f} ({m.loc['ekf_relock', 'lost_lock_rate']:.2f}) | "
                      f"{k:.3f} | {e - k:.3f} |")
+    c = df[df["part"].isin(["C_tuning", "C_heldout"])]
+    if len(c):
+        lines += ["", "## C. Re-locking chosen on the tuning set (synthetic + nsr2db), checked on nsrdb_nn", "",
+                  "Mean over the subjects of each set: RMSE (mm) / lost-lock rate; max = the worst subject's "
+                  "lost-lock rate; below = subjects with mean RMSE < sigma_R.", "",
+                  "| set | EKF | mean RMSE | mean lost | max lost | below sigma_R |", "|---|---|---|---|---|---|"]
+        for (part, pred), g in c.groupby(["part", "predictor"], sort=False):
+            lines.append(f"| {part[2:]} | {pred} | {g['rmse_mean_mm'].mean():.3f} | {g['lost_lock_rate'].mean():.4f} | "
+                         f"{g['lost_lock_rate'].max():.3f} | {int((g['rmse_mean_mm'] < SIGMA).sum())}/{len(g)} |")
+        chosen = choose(c[c["part"] == "C_tuning"])
+        same = chosen == relock_label(RELOCK)
+        lines += ["", f"Chosen by the rule: {chosen}; the configs use {relock_label(RELOCK)}"
+                  + ("." if same else " (DIFFERENT: revisit RELOCK and the configs).")]
     lines += ["", "## Findings (computed from the tables above)", ""] + findings(df)
     return "\n".join(lines) + "\n"
 
@@ -292,7 +411,7 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     if a.trials < 2:
         ap.error(f"--trials = {a.trials}; allowed >= 2")
-    rows = run_variability(a.trials) + run_sigma_hr(a.trials)
+    rows = run_variability(a.trials) + run_sigma_hr(a.trials) + run_relock_selection(a.trials)[0]
     df = pd.DataFrame(rows, columns=COLUMNS)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

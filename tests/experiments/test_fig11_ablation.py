@@ -22,6 +22,16 @@ def test_std_dhr_counts_the_beats_in_the_span():
     assert ab.std_dhr(rr, 3.5) == pytest.approx(np.diff(hr).std(ddof=1))
 
 
+def test_choose_breaks_ties_by_grid_order():
+    rows = pd.DataFrame({"predictor": ["paper", "b", "a", "b", "a"], "lost_lock_rate": [0.5, 0.0, 0.0, 0.0, 0.0],
+                         "rmse_mean_mm": [2.0, 1.0, 1.0, 1.0, 1.0]})
+    assert ab.choose(rows) == "b"
+    rows.loc[2, "rmse_mean_mm"] = 0.9
+    assert ab.choose(rows) == "a"
+    rows.loc[1, "lost_lock_rate"] = -1.0  # a lower lost-lock rate wins over RMSE
+    assert ab.choose(rows) == "b"
+
+
 def test_crossing_interpolates_linearly():
     x = np.array([0.0, 1.0, 2.0])
     assert ab.crossing(x, np.array([0.8, 1.2, 2.0]), 1.3) == pytest.approx(1.0 + 0.1 / 0.8)
@@ -32,6 +42,10 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     monkeypatch.setattr(ab, "N_SUBJECTS", 1)
     monkeypatch.setattr(ab, "SCALES", (0.0, 1.0))
     monkeypatch.setattr(ab, "SIGMA_HR", (0.0, 4.0))
+    monkeypatch.setattr(ab, "RELOCK_GRID", [ab.RELOCK])
+    monkeypatch.setattr(ab, "TUNING_RECORDS", ab.TUNING_RECORDS[:2] + (ab.TUNING_RECORDS[2][:1],))
+    monkeypatch.setattr(ab, "HELDOUT_RECORDS", ab.HELDOUT_RECORDS[:2] + (ab.HELDOUT_RECORDS[2][:1],))
+    monkeypatch.setenv("MOCOMP_DATA", str(tmp_path / "no_data"))  # part C skipped: no records
     ab.main(["--trials", "2", "--out", str(tmp_path)])
     df = pd.read_csv(tmp_path / "fig11_ablation.csv")
     assert list(df.columns) == ab.COLUMNS
@@ -47,3 +61,28 @@ def test_bad_trials_exit_2(tmp_path):
     with pytest.raises(SystemExit) as e:
         ab.main(["--trials", "1", "--out", str(tmp_path)])
     assert e.value.code == 2 and not list(tmp_path.iterdir())
+
+
+def test_relock_selection_rule_and_split(shared_data, monkeypatch):
+    """Part C on one synthetic subject + one tuning and one held-out record, 2 trials: the chosen
+    variant is the grid's lowest (lost lock, RMSE) on the tuning rows, and the held-out rows are
+    only the paper's EKF and the chosen one, on records the tuning set does not hold."""
+    monkeypatch.setattr(ab, "N_SUBJECTS", 1)
+    grid = [ab.RELOCK, {"relock_every": 28, "relock_window": 140, "relock_tol_pct": 10}]
+    monkeypatch.setattr(ab, "RELOCK_GRID", grid)
+    monkeypatch.setattr(ab, "TUNING_RECORDS", ab.TUNING_RECORDS[:2] + (ab.TUNING_RECORDS[2][:1],))
+    monkeypatch.setattr(ab, "HELDOUT_RECORDS", ab.HELDOUT_RECORDS[:2] + (ab.HELDOUT_RECORDS[2][:1],))
+    rows, chosen = ab.run_relock_selection(2, log=lambda m: None)
+    df = pd.DataFrame(rows)
+    tun = df[df["part"] == "C_tuning"]
+    best = None
+    for r in grid:  # plain loop: lowest (mean lost, mean RMSE), first of the grid on a tie
+        g = tun[tun["predictor"] == ab.relock_label(r)]
+        score = (g["lost_lock_rate"].mean(), g["rmse_mean_mm"].mean())
+        if best is None or score < best[0]:
+            best = (score, ab.relock_label(r))
+    assert chosen == best[1]
+    assert len(tun) == 2 * (1 + len(grid))  # paper + grid on 1 synthetic + 1 record
+    held = df[df["part"] == "C_heldout"]
+    assert set(held["predictor"]) == {"paper", chosen}
+    assert not set(held["subject"]) & set(df[df["part"] == "C_tuning"]["subject"])

@@ -38,8 +38,9 @@ or below omega/2 over the evaluated span (median ratio: 47 % near 1/2, 32 % in 0
 some negative) and all left the 10 % band within 2 s of the filter's start.  So the
 check needs a tolerance above the in-band FFT's own error on a 5 s window of a variable rate and
 below the nearest subharmonic (50 %): ``relock_tol_pct = 30`` with ``relock_every = 28``,
-``relock_window = 140``, chosen on synthetic subjects + nsr2db and checked on nsrdb_nn (10 %
-re-starts the filter on ordinary FFT errors: synthetic subject 2's RMSE 1.42 -> 2.77 mm).
+``relock_window = 84``, chosen on synthetic subjects + nsr2db and checked on nsrdb_nn
+(``experiments/fig11_ablation.py`` part C; 10 % re-starts the filter on ordinary FFT errors:
+synthetic subject 2's RMSE 1.41 -> 2.92 mm).
 
 Batch backends: ``"xla"`` (the vmapped scan of ``step``) and ``"kernel"`` (the fused kernels of
 this package, ``gpu`` and ``cpu``, chosen by ``dispatch``); the backend is an argument of
