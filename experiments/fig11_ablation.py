@@ -26,13 +26,20 @@ C. The re-locking parameters (``RELOCK``), chosen on a TUNING set and checked on
    set-up (the paper's EKF parameters, 1 sample ahead).  Skipped, with a note, where the records
    are absent ($MOCOMP_DATA).
 
+D. The committed Fig. 11 record sets (``results/<set>_trials.npz``, the lost-lock flag of every
+   trial): each trial's RR window is regenerated from the study's own keys and marked *irregular*
+   where one of its beats lies more than 40 % above or 35 % below the window's median interval (a
+   missed / removed beat, a pause, or a premature beat and its compensatory pause).  Per record: the
+   trials, the irregular ones, the lost ones and how many of those are irregular.  Written to
+   ``<out>/fig11_lock_irregular.csv``; the sets read are ``LOCK_SETS`` (skipped where absent).
+
 For the EKF also the lost-lock rate (``ekf.lost_lock``: rate estimate > 10 % off the true
 instantaneous rate for > 2 s of the evaluated span).  Keys: ``PRNGKey(SEED)`` split as the Fig. 11
 study (subjects, trials); part B uses ``fold_in(PRNGKey(SEED), 1000 + i)`` for sigma_HR index i;
 part C's records ``fold_in(k_trials, 100 + j)`` (tuning) and ``200 + j`` (held-out).
 Reduced size (``--trials``, default 40 per cell), float32.
 
-Writes ``<out>/fig11_ablation.csv`` (part, subject, scale, sigma_hr_bpm, std_dhr_bpm, predictor,
+Writes ``<out>/fig11_ablation.csv`` (parts A-C: part, subject, scale, sigma_hr_bpm, std_dhr_bpm, predictor,
 rmse_mean_mm, rmse_sem_mm, lost_lock_rate, n) and ``<out>/fig11_ablation.md`` (the tables and the
 crossings, generated from the numbers).  Run: ``python -m mocomp.experiments.fig11_ablation
 [--trials 40] [--out results]``.
@@ -62,6 +69,9 @@ RELOCK_GRID = [{"relock_every": 28, "relock_window": 140, "relock_tol_pct": tol}
     {"relock_every": 28, "relock_window": 84, "relock_tol_pct": 30}]
 TUNING_RECORDS = ("nsr2db_rr", "nsr2db_rr", tuple(f"nsr00{i}_rr_secs.txt" for i in range(1, 6)))
 HELDOUT_RECORDS = ("nsrdb_nn", "auto", tuple(f"series_{i}.txt" for i in (1, 6, 11, 16, 21)))
+IRREGULAR_HI, IRREGULAR_LO = 1.4, 0.65  # x the window's median RR (fixed once, not varied)
+LOCK_SETS = ("fig11_rr_nsrdb", "fig11_rr_nsr2db", "fig11_rr_wfdb")
+IRREGULAR_COLUMNS = ["study", "subject", "trials", "irregular_trials", "lost", "lost_irregular"]
 COLUMNS = ["part", "subject", "scale", "sigma_hr_bpm", "std_dhr_bpm", "predictor", "rmse_mean_mm",
            "rmse_sem_mm", "lost_lock_rate", "n"]
 
@@ -310,6 +320,68 @@ def run_relock_selection(trials: int, log=print) -> tuple[list[dict], str]:
     return rows, chosen
 
 
+def irregular(rr_window: np.ndarray, duration_s: float) -> np.ndarray:
+    """Per trial: a beat of the span more than IRREGULAR_HI x or less than IRREGULAR_LO x the
+    median interval of its own span."""
+    from mocomp.mocap.rr_traces import beats_in_span
+
+    out = []
+    for b in beats_in_span(rr_window, duration_s):
+        med = np.median(b)
+        out.append(bool(np.any((b > IRREGULAR_HI * med) | (b < IRREGULAR_LO * med))))
+    return np.asarray(out)
+
+
+def run_irregular(results: Path, log=print) -> list[dict]:
+    """Part D on the committed record sets: lost-lock trials with and without an irregular beat."""
+    import json
+
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.mocap.rr import read_rr
+    from mocomp.mocap.rr_traces import prepare_record, record_batch
+    from mocomp.mocap.sensor import sample_times
+    from mocomp.mocap.template import default_template
+
+    from .runner import data_root
+
+    rows = []
+    for name in LOCK_SETS:
+        meta_p, trials_p = results / f"{name}.json", results / f"{name}_trials.npz"
+        if not (meta_p.is_file() and trials_p.is_file()):
+            log(f"D skipped {name}: no committed result")
+            continue
+        cfg = json.loads(meta_p.read_text())["config"]
+        sub, ev = cfg["subjects"], cfg["eval"]
+        folder = data_root() / sub["folder"]
+        if not folder.is_dir():
+            log(f"D skipped {name}: {sub['folder']} is not under the data root")
+            continue
+        from .studies.fig11 import SubjectsConfig, record_paths
+
+        sc = SubjectsConfig(folder=str(folder), files=tuple(sub["files"]), format=sub["format"],
+                            units=sub["units"], out_of_range=sub["out_of_range"], n=sub["n"])
+        duration = ev["init_s"] + ev["eval_s"]
+        fs = cfg["sensor"]["rate_hz"]
+        t = sample_times(duration, fs)
+        tpl = default_template()
+        _, k_trials = jax.random.split(jax.random.PRNGKey(cfg["seed"]))  # as the study
+        flags = np.load(trials_p)
+        for si, path in enumerate(record_paths(sc)):
+            series = read_rr(path, sc.format, sc.units, sc.out_of_range)
+            rec = prepare_record(series, duration + 1.0 / fs)
+            keys = jax.random.split(jax.random.fold_in(k_trials, si), ev["trials"])
+            rr = jax.jit(lambda k, rec=rec: record_batch(k, t, tpl, rec, jnp.float32(cfg["sensor"]["sigma_mm"]))[2])(keys)
+            irr = irregular(np.asarray(rr), duration)
+            label = Path(series.source).name
+            lost = flags[f"{label}/ekf/lost_lock"].astype(bool)
+            rows.append({"study": name, "subject": label, "trials": int(lost.size), "irregular_trials": int(irr.sum()),
+                         "lost": int(lost.sum()), "lost_irregular": int((lost & irr).sum())})
+            log(f"D {name} {label}: {rows[-1]}")
+    return rows
+
+
 def crossing(x: np.ndarray, y: np.ndarray, level: float) -> float:
     """First x where the piecewise-linear y(x) reaches ``level`` from below (NaN if never)."""
     for i in range(len(x) - 1):
@@ -318,7 +390,7 @@ def crossing(x: np.ndarray, y: np.ndarray, level: float) -> float:
     return float("nan")
 
 
-def report(df) -> str:
+def report(df, irr=None) -> str:
     """The markdown summary: the two tables and the sigma_R crossings, from ``df``."""
     a = df[df["part"] == "A_variability"]
     lines = ["# Fig. 11 / Section 5.4 ablation (generated by `python -m mocomp.experiments.fig11_ablation`)", "",
@@ -365,6 +437,17 @@ def report(df) -> str:
         same = chosen == relock_label(RELOCK)
         lines += ["", f"Chosen by the rule: {chosen}; the configs use {relock_label(RELOCK)}"
                   + ("." if same else " (DIFFERENT: revisit RELOCK and the configs).")]
+    if irr is not None and len(irr):
+        lines += ["", "## D. The committed Fig. 11 record sets: which trials lose lock", "",
+                  f"Irregular: a beat > {IRREGULAR_HI} x or < {IRREGULAR_LO} x the median RR of its 40 s window.", "",
+                  "| set | record | trials | irregular | lost | lost and irregular |", "|---|---|---|---|---|---|"]
+        for r in irr.itertuples():
+            lines.append(f"| {r.study} | {r.subject} | {r.trials} | {r.irregular_trials} | {r.lost} | {r.lost_irregular} |")
+        reg = int((irr["trials"] - irr["irregular_trials"]).sum())
+        lost_reg = int((irr["lost"] - irr["lost_irregular"]).sum())
+        lines += ["", f"Lost on {int(irr['lost'].sum())} of {int(irr['trials'].sum())} trials: "
+                  f"{int(irr['lost_irregular'].sum())} of the {int(irr['irregular_trials'].sum())} with an irregular beat, "
+                  f"{lost_reg} of the {reg} without."]
     lines += ["", "## Findings (computed from the tables above)", ""] + findings(df)
     return "\n".join(lines) + "\n"
 
@@ -408,16 +491,19 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--out", default="results")
+    ap.add_argument("--results", default="results", help="where the committed Fig. 11 record sets are (part D)")
     a = ap.parse_args(argv)
     if a.trials < 2:
         ap.error(f"--trials = {a.trials}; allowed >= 2")
     rows = run_variability(a.trials) + run_sigma_hr(a.trials) + run_relock_selection(a.trials)[0]
+    irr = pd.DataFrame(run_irregular(Path(a.results)), columns=IRREGULAR_COLUMNS)
     df = pd.DataFrame(rows, columns=COLUMNS)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     df.to_csv(out / "fig11_ablation.csv", index=False, float_format="%.6g")
-    (out / "fig11_ablation.md").write_text(report(df))
-    print(f"wrote {out / 'fig11_ablation.csv'} and {out / 'fig11_ablation.md'}")
+    irr.to_csv(out / "fig11_lock_irregular.csv", index=False)
+    (out / "fig11_ablation.md").write_text(report(df, irr))
+    print(f"wrote {out / 'fig11_ablation.csv'}, {out / 'fig11_lock_irregular.csv'} and {out / 'fig11_ablation.md'}")
 
 
 if __name__ == "__main__":

@@ -32,6 +32,14 @@ def test_choose_breaks_ties_by_grid_order():
     assert ab.choose(rows) == "b"
 
 
+def test_irregular_marks_pauses_and_premature_beats():
+    regular = [0.8, 0.82, 0.79, 0.81, 0.8, 0.78, 0.8]
+    pause = [0.8, 0.82, 1.6, 0.81, 0.8, 0.78, 0.8]       # 2 x the median: a missed beat
+    premature = [0.8, 0.82, 0.45, 1.1, 0.8, 0.78, 0.8]  # < 0.65 x the median
+    got = ab.irregular(np.array([regular, pause, premature]), 5.0)
+    assert got.tolist() == [False, True, True]
+
+
 def test_crossing_interpolates_linearly():
     x = np.array([0.0, 1.0, 2.0])
     assert ab.crossing(x, np.array([0.8, 1.2, 2.0]), 1.3) == pytest.approx(1.0 + 0.1 / 0.8)
@@ -46,7 +54,8 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     monkeypatch.setattr(ab, "TUNING_RECORDS", ab.TUNING_RECORDS[:2] + (ab.TUNING_RECORDS[2][:1],))
     monkeypatch.setattr(ab, "HELDOUT_RECORDS", ab.HELDOUT_RECORDS[:2] + (ab.HELDOUT_RECORDS[2][:1],))
     monkeypatch.setenv("MOCOMP_DATA", str(tmp_path / "no_data"))  # part C skipped: no records
-    ab.main(["--trials", "2", "--out", str(tmp_path)])
+    ab.main(["--trials", "2", "--out", str(tmp_path), "--results", str(tmp_path / "none")])
+    assert pd.read_csv(tmp_path / "fig11_lock_irregular.csv").empty  # part D: no committed sets there
     df = pd.read_csv(tmp_path / "fig11_ablation.csv")
     assert list(df.columns) == ab.COLUMNS
     assert set(df["predictor"]) == {"ar", "fading_ar", "ekf", "ekf_relock", "ekf_known_rate"}
@@ -86,3 +95,22 @@ def test_relock_selection_rule_and_split(shared_data, monkeypatch):
     held = df[df["part"] == "C_heldout"]
     assert set(held["predictor"]) == {"paper", chosen}
     assert not set(held["subject"]) & set(df[df["part"] == "C_tuning"]["subject"])
+
+
+
+def test_irregular_reads_a_result_set(shared_data, tmp_path, monkeypatch):
+    """Part D on a constructed result set (its JSON config and lost-lock flags) over a real record:
+    one row per record, the counts bounded by each other, every lost trial counted."""
+    import json
+
+    cfg = {"seed": 0, "sensor": {"rate_hz": 28.0, "sigma_mm": 1.3}, "eval": {"init_s": 30.0, "eval_s": 10.0, "trials": 6},
+           "subjects": {"folder": "nsr2db_rr", "files": ["nsr003_rr_secs.txt"], "format": "nsr2db_rr", "units": "auto",
+                        "out_of_range": "split", "n": 1}}
+    (tmp_path / "fake.json").write_text(json.dumps({"config": cfg}))
+    np.savez(tmp_path / "fake_trials.npz", **{"nsr003_rr_secs.txt/ekf/lost_lock": np.array([1, 0, 1, 0, 0, 1], bool)})
+    monkeypatch.setattr(ab, "LOCK_SETS", ("fake", "absent"))
+    rows = ab.run_irregular(tmp_path, log=lambda m: None)
+    assert len(rows) == 1
+    x = rows[0]
+    assert (x["study"], x["subject"], x["trials"], x["lost"]) == ("fake", "nsr003_rr_secs.txt", 6, 3)
+    assert 0 <= x["lost_irregular"] <= min(3, x["irregular_trials"]) and x["irregular_trials"] <= 6
