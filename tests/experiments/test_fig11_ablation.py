@@ -56,6 +56,9 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     monkeypatch.setenv("MOCOMP_DATA", str(tmp_path / "no_data"))  # part C skipped: no records
     ab.main(["--trials", "2", "--out", str(tmp_path), "--results", str(tmp_path / "none")])
     assert pd.read_csv(tmp_path / "fig11_lock_irregular.csv").empty  # part D: no committed sets there
+    modes = pd.read_csv(tmp_path / "fig11_lock_modes.csv")             # part E: one subject
+    assert list(modes.columns) == ab.LOCK_MODE_COLUMNS and len(modes) == 1
+    assert modes["near_half"].iloc[0] + modes["below_0.4"].iloc[0] + modes["other"].iloc[0] == modes["lost"].iloc[0]
     df = pd.read_csv(tmp_path / "fig11_ablation.csv")
     assert list(df.columns) == ab.COLUMNS
     assert set(df["predictor"]) == {"ar", "fading_ar", "ekf", "ekf_relock", "ekf_known_rate"}

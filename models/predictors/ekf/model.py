@@ -29,18 +29,20 @@ eq. (6) on the W samples at w_dft, P(T|T) as above with N = W); otherwise the st
 The fused kernels do not implement it and refuse it (``dispatch``).
 
 Why the filter loses lock on RR-modulated traces (measured, ``experiments/fig11_ablation.py``):
-not a slow drift after a long beat but a *subharmonic* lock.  Within 0.5-2 s of the start
-(sigma_w^2 = 1, q_omega = 5e-3 of Figs. 9B / 11) a large innovation moves omega by 20-50 % and the
+not a slow drift but a *subharmonic* lock.  Within the first second after the start
+(sigma_w^2 = 1, q_omega = 5e-3 of Figs. 9B / 11) the first innovations move omega by 20-50 % and the
 filter settles at omega/2, omega/3 or omega/4: there its harmonics 2, 4, 6, 8 (3, 6, ...) fit the
 signal's 1st-4th, a stable fixed point of the linearised update (omega x 2 is not: it loses the
-fundamental).  On the five Fig. 11 synthetic subjects (60 trials each) all 75 lost trials sit at
-or below omega/2 over the evaluated span (median ratio: 47 % near 1/2, 32 % in 0.2-0.4, 21 % lower,
-some negative) and all left the 10 % band within 2 s of the filter's start.  So the
-check needs a tolerance above the in-band FFT's own error on a 5 s window of a variable rate and
+fundamental).  On the five Fig. 11 synthetic subjects (40 trials each, ``fig11_ablation`` part E)
+all 47 lost trials sit at or below omega/2 over the evaluated span (median ratio: 23 in 0.4-0.6,
+24 below 0.4) and every one first left the 10 % band within 0.4 s of the filter's start.  So the
+check needs a tolerance above the in-band FFT's own error on a 3-5 s window of a variable rate and
 below the nearest subharmonic (50 %): ``relock_tol_pct = 30`` with ``relock_every = 28``,
 ``relock_window = 84``, chosen on synthetic subjects + nsr2db and checked on nsrdb_nn
 (``experiments/fig11_ablation.py`` part C; 10 % re-starts the filter on ordinary FFT errors:
-synthetic subject 2's RMSE 1.41 -> 2.92 mm).
+synthetic subject 2's RMSE 1.41 -> 2.92 mm).  What still loses lock on the real records is a
+window with an irregular beat (a missed or removed beat, a pause, a premature beat: part D): the
+long beat pulls omega down into the same lock, which the next checks undo only after more than 2 s.
 
 Batch backends: ``"xla"`` (the vmapped scan of ``step``) and ``"kernel"`` (the fused kernels of
 this package, ``gpu`` and ``cpu``, chosen by ``dispatch``); the backend is an argument of
