@@ -2,8 +2,6 @@
 predictor end-to-end with the compliant pad and every plot redrawn from the written files, the
 variable-rate config, zero delay and noise, and a run killed with SIGKILL then resumed."""
 import math
-import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +11,6 @@ import pytest
 from mocomp.experiments.config import ConfigError
 from mocomp.experiments.runner import load_config, plot_result, run_study
 from mocomp.models.predictors import PREDICTORS
-from cli_process import mocomp
 
 ROOT = Path(__file__).resolve().parents[3]
 CONFIGS = ROOT / "configs"
@@ -185,35 +182,10 @@ order = 10
 """
 
 
-def _mocomp(args):
-    return mocomp(args)
-
-
-def test_sigkill_then_resume_gives_the_uninterrupted_csv(tmp_path):
-    """Killed with SIGKILL after some of its 7 pieces, then resumed: the CSV is byte-identical to
-    an uninterrupted run's, the saved pieces are reused and the work folder is gone."""
-    cfg = tmp_path / "rs_servo.toml"
-    cfg.write_text(RESUME_CONFIG)
-    ref = _mocomp(["run", str(cfg), "--out", str(tmp_path / "ref")])
-    assert ref.wait(timeout=300) == 0
-    run = _mocomp(["run", str(cfg), "--out", str(tmp_path / "run")])
-    work = tmp_path / "run" / "_work" / "rs_servo"
-    deadline = time.time() + 240
-    while time.time() < deadline and len(list(work.glob("h*.npz"))) < 2 and run.poll() is None:
-        time.sleep(0.05)
-    run.send_signal(signal.SIGKILL)
-    run.wait(timeout=30)
-    done = sorted(p.name for p in work.glob("h*.npz"))
-    assert 2 <= len(done) < 7, "the run must be killed part-way"
-    assert not (tmp_path / "run" / "rs_servo.csv").exists()
-    again = _mocomp(["run", str(cfg), "--out", str(tmp_path / "run"), "--resume"])
-    assert again.wait(timeout=300) == 0
-    assert (tmp_path / "ref" / "rs_servo.csv").read_bytes() == (tmp_path / "run" / "rs_servo.csv").read_bytes()
-    assert not work.exists()  # finished: pieces gone
-
-
 def test_resume_reuses_the_saved_pieces(tmp_path, monkeypatch):
-    """In process: a run stopped after two pieces resumes by reusing exactly those."""
+    """In process: a run stopped after two pieces resumes by reusing exactly those, and its CSV
+    is byte-identical to an uninterrupted run's (the SIGKILL path of the same run skeleton is
+    tested with the sweep, fig11, resp_tracking and tune_predictor studies)."""
     from mocomp.experiments.checkpoint import ChunkStore
 
     real = ChunkStore.load_or_compute
@@ -231,6 +203,7 @@ def test_resume_reuses_the_saved_pieces(tmp_path, monkeypatch):
         saved.append(key)
         return arrays, reused
 
+    run_study(cfg, tmp_path / "ref", log=lambda m: None)
     monkeypatch.setattr(ChunkStore, "load_or_compute", stop_after_two)
     with pytest.raises(Stop):
         run_study(cfg, tmp_path, log=lambda m: None)
@@ -245,3 +218,5 @@ def test_resume_reuses_the_saved_pieces(tmp_path, monkeypatch):
     assert [k for k, _ in seen] == ["h00_b00", "h00_s00_ar", "h00_s00_last_cycle", "h00_s01_ar",
                                     "h00_s01_last_cycle", "h00_s02_ar", "h00_s02_last_cycle"]
     assert [k for k, reused in seen if reused] == saved == ["h00_b00", "h00_s00_ar"]
+    assert (tmp_path / "ref" / "rs_servo.csv").read_bytes() == (tmp_path / "rs_servo.csv").read_bytes()
+    assert not (tmp_path / "_work" / "rs_servo").exists()  # finished: pieces gone
