@@ -63,11 +63,24 @@ SIGMA = 1.3
 SCALES = (0.0, 0.25, 0.5, 1.0)
 SIGMA_HR = (0.0, 1.0, 2.0, 3.0, 4.0)
 N_SUBJECTS = 5
-# Re-locking as turned on in configs/fig11_rr.toml (chosen by part C on
-# the tuning set: synthetic subjects + nsr2db; see models/predictors/ekf/model.py).
-RELOCK = {"relock_every": 28, "relock_window": 84, "relock_tol_pct": 30}
-FIG11_EKF = {"sigma1_sq": 2.0, "sigma_omega_sq": 1.0, "q_omega": 5e-3}    # configs/fig11_rr.toml
-SERVO_EKF = {"sigma1_sq": 2.0, "sigma_omega_sq": 0.11, "q_omega": 1e-3}   # configs/servo_variable_hr.toml
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+RELOCK_KEYS = ("relock_every", "relock_window", "relock_tol_pct")
+EKF_KEYS = ("sigma1_sq", "sigma_omega_sq", "q_omega")
+
+
+def config_ekf(name: str, keys: tuple[str, ...]) -> dict:
+    """The ``keys`` of ``[predictors.ekf]`` in ``configs/<name>`` (read, not copied)."""
+    from .runner import read_toml
+
+    ekf = read_toml(CONFIGS / name)["predictors"]["ekf"]
+    return {k: ekf[k] for k in keys}
+
+
+# Re-locking as turned on in configs/fig11_rr.toml (chosen by part C on the tuning set: synthetic
+# subjects + nsr2db; see models/predictors/ekf/model.py), and the two studies' EKF parameters.
+RELOCK = config_ekf("fig11_rr.toml", RELOCK_KEYS)
+FIG11_EKF = config_ekf("fig11_rr.toml", EKF_KEYS)
+SERVO_EKF = config_ekf("servo_variable_hr.toml", EKF_KEYS)
 RELOCK_GRID = [{"relock_every": 28, "relock_window": 140, "relock_tol_pct": tol} for tol in (10, 20, 30, 40)] + [
     {"relock_every": 14, "relock_window": 140, "relock_tol_pct": 30},
     {"relock_every": 56, "relock_window": 140, "relock_tol_pct": 30},
@@ -466,9 +479,10 @@ def report(df, irr=None, modes=None) -> str:
             lines.append(f"| {part[2:]} | {pred} | {g['rmse_mean_mm'].mean():.3f} | {g['lost_lock_rate'].mean():.4f} | "
                          f"{g['lost_lock_rate'].max():.3f} | {int((g['rmse_mean_mm'] < SIGMA).sum())}/{len(g)} |")
         chosen = choose(c[c["part"] == "C_tuning"])
-        same = chosen == relock_label(RELOCK)
-        lines += ["", f"Chosen by the rule: {chosen}; the configs use {relock_label(RELOCK)}"
-                  + ("." if same else " (DIFFERENT: revisit RELOCK and the configs).")]
+        used = {relock_label(config_ekf(n, RELOCK_KEYS)) for n in ("fig11_rr.toml", "servo_variable_hr.toml")}
+        same = used == {chosen}
+        lines += ["", f"Chosen by the rule: {chosen}; the configs use {', '.join(sorted(used))}"
+                  + ("." if same else " (DIFFERENT: revisit the configs).")]
     if irr is not None and len(irr):
         lines += ["", "## D. The committed Fig. 11 record sets: which trials lose lock", "",
                   f"Irregular: a beat > {IRREGULAR_HI} x or < {IRREGULAR_LO} x the median RR of its 40 s window.", "",

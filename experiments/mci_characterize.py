@@ -131,18 +131,17 @@ def characterize(out_dir: str | Path = "results", f3db_hz: float = 20.6, delay_m
     freqs = np.unique(np.concatenate([np.logspace(0, math.log10(300.0), n_freqs),
                                       np.linspace(0.7, 1.4, 15) * f3db_hz]))  # dense at the corner
     linear = servo._replace(phys=servo.phys._replace(pot_lsb=jnp.zeros_like(servo.phys.pot_lsb)))
-    readings = {"": (servo, k_fr, k_step), "_no_noise": (servo, None, None), "_linear": (linear, None, None)}
-    for suffix, (sv, kf, ks) in readings.items():
-        g = frequency_response(run, sv, freqs, dt, kf, n_rep)
+    readings = {"": (servo, k_fr, k_step, f"pot noise, mean of {n_rep}"),
+                "_no_noise": (servo, None, None, "no pot noise"),
+                "_linear": (linear, None, None, "no quantisation, no noise")}
+    gains = {}
+    for suffix, (sv, kf, ks, how) in readings.items():
+        g = gains[suffix] = frequency_response(run, sv, freqs, dt, kf, n_rep)
         f3 = mci.minus3db_hz(freqs, g)
         band = (freqs >= 2 * f3) & (freqs <= 8 * f3)
         slope = float(np.polyfit(np.log10(freqs[band]), 20 * np.log10(np.abs(g[band])), 1)[0])
-        how = (f"pot noise, mean of {n_rep}" if kf is not None else
-               "no pot noise" if suffix == "_no_noise" else "no quantisation, no noise")
         add(f"f_3db_hz{suffix}", f3, "Hz", f"swept sine 0.2 mm, LS gain, log-linear interpolation; {how}")
         add(f"rolloff_db_per_decade{suffix}", slope, "dB/decade", f"LS slope of |T| over [2, 8] x f_-3dB; {how}")
-        if not suffix:
-            g_main, f3_main = g, f3
         small, big = step_responses(run, sv, np.array([0.2, 20.0]) * mci.MM, ks, n_rep)
         small = small[50:] / (0.2 * mci.MM)
         overshoot = max(0.0, float(small.max() - 1.0) * 100)
@@ -152,9 +151,10 @@ def characterize(out_dir: str | Path = "results", f3db_hz: float = 20.6, delay_m
             vel, acc = np.diff(big) / dt, np.diff(big, 2) / dt ** 2
             add("step_rise_10_90_ms", rise * 1e3, "ms", f"0.2 mm step; {how}")
             add("peak_speed_mm_s", float(np.abs(vel).max() / mci.MM), "mm/s",
-                "20 mm step (force/back-EMF limited), one run")
-            add("peak_accel_m_s2", float(np.abs(acc).max()), "m/s^2", "20 mm step (force limited), one run")
-    g, f3 = g_main, f3_main
+                f"20 mm step (force/back-EMF limited); {how}")
+            add("peak_accel_m_s2", float(np.abs(acc).max()), "m/s^2", f"20 mm step (force limited); {how}")
+    g = gains[""]
+    f3 = mci.minus3db_hz(freqs, g)
 
     # Stationary error with potentiometer noise.
     n_trials, n_hold, settle = 8, 3000, 500

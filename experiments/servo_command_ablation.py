@@ -24,7 +24,6 @@ from pathlib import Path
 
 WINDOWS = ("lanczos", "hold", "hold_centred")
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "servo_3dus.toml"
-PAPER_ADDED_MM = 0.14  # Section 6, printed beside the result (never used to compute it)
 COLUMNS = ["window", "sigma_mm", "pred_rmse_mm", "command_rmse_mm", "mci_rmse_mm", "added_by_mci_mm",
            "added_by_mci_std_mm", "n"]
 
@@ -53,17 +52,20 @@ def run(trials: int = 10, work: Path | None = None, log=None):
 
 
 def markdown(df, trials: int) -> str:
+    from .servo_pipeline import PAPER
+
+    paper = PAPER["added_by_mci_mm"][1.30]  # Section 6, printed beside the result only
     lines = ["# Section 6: the error the MCI adds, by command path (ablation)", "",
              f"`python -m mocomp.experiments.servo_command_ablation --trials {trials} --out results` "
              "(configs/servo_3dus.toml, EKF, free space, seed 0; RMSE in mm, mean over trials; "
-             f"paper: {PAPER_ADDED_MM} mm added at every σR).", "",
+             f"paper: {paper} mm added at every σR).", "",
              "| command path | σR (mm) | prediction | MCI | added by the MCI |", "|---|---|---|---|---|"]
     for r in df.itertuples():
         lines.append(f"| {r.window} | {r.sigma_mm:.2f} | {r.pred_rmse_mm:.3f} | {r.mci_rmse_mm:.3f} | "
                      f"{r.added_by_mci_mm:+.3f} ± {r.added_by_mci_std_mm:.3f} |")
     mean = df.groupby("window", sort=False).added_by_mci_mm.mean()
     lines += ["", "Mean added error over the three noise levels: "
-              + ", ".join(f"{w} {v:+.3f} mm" for w, v in mean.items()) + f" (paper +{PAPER_ADDED_MM}).", "",
+              + ", ".join(f"{w} {v:+.3f} mm" for w, v in mean.items()) + f" (paper +{paper}).", "",
               "With W-S interpolation the MCI (20.6 Hz, 14 ms, compensated by the 82 ms horizon) "
               "follows the command so closely that it adds nothing; a plain hold adds the error of its "
               "half-sample lag; a centred hold's staircase is smoothed by the MCI, which then removes "
