@@ -32,6 +32,15 @@ def test_choose_breaks_ties_by_grid_order():
     assert ab.choose(rows) == "b"
 
 
+def test_choose_puts_the_worst_subject_first():
+    # b: mean lost 0.005 but one subject at 0.01; a: mean 0.0075 with no subject above 0.0075
+    rows = pd.DataFrame({"predictor": ["b", "a", "b", "a"], "lost_lock_rate": [0.0, 0.0075, 0.01, 0.0075],
+                         "rmse_mean_mm": [1.0, 1.2, 1.0, 1.2]})
+    assert ab.choose(rows) == "a"
+    rows.loc[3, "lost_lock_rate"] = 0.02  # now a's worst subject is worse than b's
+    assert ab.choose(rows) == "b"
+
+
 def test_irregular_marks_pauses_and_premature_beats():
     regular = [0.8, 0.82, 0.79, 0.81, 0.8, 0.78, 0.8]
     pause = [0.8, 0.82, 1.6, 0.81, 0.8, 0.78, 0.8]       # 2 x the median: a missed beat
@@ -51,6 +60,7 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     monkeypatch.setattr(ab, "SCALES", (0.0, 1.0))
     monkeypatch.setattr(ab, "SIGMA_HR", (0.0, 4.0))
     monkeypatch.setattr(ab, "RELOCK_GRID", [ab.RELOCK])
+    monkeypatch.setattr(ab, "Q_OMEGA_SCAN", (1e-3, 2e-2))
     monkeypatch.setattr(ab, "TUNING_RECORDS", ab.TUNING_RECORDS[:2] + (ab.TUNING_RECORDS[2][:1],))
     monkeypatch.setattr(ab, "HELDOUT_RECORDS", ab.HELDOUT_RECORDS[:2] + (ab.HELDOUT_RECORDS[2][:1],))
     monkeypatch.setenv("MOCOMP_DATA", str(tmp_path / "no_data"))  # part C skipped: no records
@@ -62,22 +72,38 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     df = pd.read_csv(tmp_path / "fig11_ablation.csv")
     assert list(df.columns) == ab.COLUMNS
     assert set(df["predictor"]) == {"ar", "fading_ar", "ekf", "ekf_relock", "ekf_known_rate"}
-    assert len(df) == 2 * 5 + 2 * 3 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
+    assert len(df) == 2 * 5 + 2 * 3 + 2 * 2 * 3 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
+    # B2 at q_omega = 1e-3 is part B itself (the servo config's q_omega): the same traces, the same numbers
+    b = df[df["part"] == "B_sigma_hr"].set_index(["sigma_hr_bpm", "predictor"])["rmse_mean_mm"]
+    b2 = df[(df["part"] == "B2_q_omega") & (df["subject"] == "q_omega=0.001")].set_index(["sigma_hr_bpm", "predictor"])
+    np.testing.assert_allclose(b2["rmse_mean_mm"].sort_index(), b.sort_index(), rtol=1e-6)
     # s = 0 is a fixed rate: no beat-to-beat change
     assert (df[(df["part"] == "A_variability") & (df["scale"] == 0)]["std_dhr_bpm"] == 0).all()
     md = (tmp_path / "fig11_ablation.md").read_text()
-    assert "## A." in md and "## B." in md and "synthetic_1" in md
+    assert "## A." in md and "## B." in md and "### B2." in md and "synthetic_1" in md and "q_omega = " in md
 
 
-def test_bad_trials_exit_2(tmp_path):
+@pytest.mark.parametrize("args", [["--trials", "1"], ["--select-trials", "1"], ["--parts", "AX"], ["--parts", ""]])
+def test_bad_arguments_exit_2(tmp_path, args):
     with pytest.raises(SystemExit) as e:
-        ab.main(["--trials", "1", "--out", str(tmp_path)])
+        ab.main(args + ["--out", str(tmp_path)])
     assert e.value.code == 2 and not list(tmp_path.iterdir())
+
+
+def test_parts_subset_writes_only_those(tmp_path, monkeypatch):
+    monkeypatch.setattr(ab, "N_SUBJECTS", 1)
+    monkeypatch.setattr(ab, "SIGMA_HR", (0.0, 4.0))
+    monkeypatch.setattr(ab, "Q_OMEGA_SCAN", (1e-3,))
+    ab.main(["--trials", "2", "--parts", "B", "--out", str(tmp_path), "--results", str(tmp_path / "none")])
+    df = pd.read_csv(tmp_path / "fig11_ablation.csv")
+    assert set(df["part"]) == {"B_sigma_hr", "B2_q_omega"} and pd.read_csv(tmp_path / "fig11_lock_modes.csv").empty
+    md = (tmp_path / "fig11_ablation.md").read_text()
+    assert "## B." in md and "## C." not in md and "## E." not in md and "Findings" not in md
 
 
 def test_relock_selection_rule_and_split(shared_data, monkeypatch):
     """Part C on one synthetic subject + one tuning and one held-out record, 2 trials: the chosen
-    variant is the grid's lowest (lost lock, RMSE) on the tuning rows, and the held-out rows are
+    variant is the grid's lowest (worst lost lock, mean lost lock, RMSE) on the tuning rows, and the held-out rows are
     only the paper's EKF and the chosen one, on records the tuning set does not hold."""
     monkeypatch.setattr(ab, "N_SUBJECTS", 1)
     grid = [ab.RELOCK, {"relock_every": 28, "relock_window": 140, "relock_tol_pct": 10}]
@@ -88,9 +114,9 @@ def test_relock_selection_rule_and_split(shared_data, monkeypatch):
     df = pd.DataFrame(rows)
     tun = df[df["part"] == "C_tuning"]
     best = None
-    for r in grid:  # plain loop: lowest (mean lost, mean RMSE), first of the grid on a tie
+    for r in grid:  # plain loop: lowest (worst lost, mean lost, mean RMSE), first of the grid on a tie
         g = tun[tun["predictor"] == ab.relock_label(r)]
-        score = (g["lost_lock_rate"].mean(), g["rmse_mean_mm"].mean())
+        score = (g["lost_lock_rate"].max(), g["lost_lock_rate"].mean(), g["rmse_mean_mm"].mean())
         if best is None or score < best[0]:
             best = (score, ab.relock_label(r))
     assert chosen == best[1]

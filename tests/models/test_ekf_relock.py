@@ -152,3 +152,33 @@ def test_relock_is_differentiable():
 
     g = jax.grad(lambda q: rmse(ekf, p._replace(q_omega=q), z, z, 840, 1))(p.q_omega)
     assert np.isfinite(float(g))
+
+
+def test_relock_check_is_a_branch_under_vmap_and_matches_each_trace():
+    """The rate check runs only when due: under vmap its ``cond`` keeps an unbatched predicate (the
+    schedule is shared), and the batched rollout equals each trace's own rollout (to float32 rounding)."""
+    from mocomp.models.predictors import rollout
+
+    ekf, p = _ekf(jnp.float32, relock_every=14, relock_window=140)
+    p = p._replace(sigma_r=jnp.float32(1.3))
+    z = jnp.stack([_jump_trace(jnp.float32, key=k)[0] for k in range(3)])
+    run = jax.vmap(lambda zz: rollout(ekf, p, zz, 840, 1))
+    jaxpr = jax.make_jaxpr(run)(z)
+    conds = [e for e in _eqns(jaxpr.jaxpr) if e.primitive.name == "cond"]
+    assert conds and all(not hasattr(e.invars[0].aval, "shape") or e.invars[0].aval.shape == () for e in conds)
+    batched = np.asarray(jax.jit(run)(z))
+    single = np.stack([np.asarray(jax.jit(lambda zz: rollout(ekf, p, zz, 840, 1))(z[i])) for i in range(3)])
+    # float32: batched and single-trace XLA code round differently (1e-5 mm here); a wrong
+    # re-initialisation moves predictions by millimetres
+    np.testing.assert_allclose(batched, single, atol=1e-3)
+
+
+def _eqns(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs nested in it (scan bodies, cond branches)."""
+    for e in jaxpr.eqns:
+        yield e
+        for v in e.params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None:
+                    yield from _eqns(inner if hasattr(inner, "eqns") else inner.jaxpr)

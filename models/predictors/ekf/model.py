@@ -37,12 +37,13 @@ fundamental).  On the five Fig. 11 synthetic subjects (40 trials each, ``fig11_a
 all 47 lost trials sit at or below omega/2 over the evaluated span (median ratio: 23 in 0.4-0.6,
 24 below 0.4) and every one first left the 10 % band within 0.4 s of the filter's start.  So the
 check needs a tolerance above the in-band FFT's own error on a 3-5 s window of a variable rate and
-below the nearest subharmonic (50 %): ``relock_tol_pct = 30`` with ``relock_every = 28``,
-``relock_window = 84``, chosen on synthetic subjects + nsr2db and checked on nsrdb_nn
-(``experiments/fig11_ablation.py`` part C; 10 % re-starts the filter on ordinary FFT errors:
-synthetic subject 2's RMSE 1.41 -> 2.92 mm).  What still loses lock on the real records is a
-window with an irregular beat (a missed or removed beat, a pause, a premature beat: part D): the
-long beat pulls omega down into the same lock, which the next checks undo only after more than 2 s.
+below the nearest subharmonic (50 %): ``relock_tol_pct = 30`` with ``relock_every = 14``,
+``relock_window = 140``, chosen on synthetic subjects + nsr2db (300 trials each, the lowest
+worst-subject lost-lock rate) and checked on nsrdb_nn (``experiments/fig11_ablation.py`` part C;
+10 % re-starts the filter on ordinary FFT errors: synthetic subject 2's RMSE 1.41 -> 2.92 mm).
+What still loses lock on the real records is a window with an irregular beat or a fast rate
+change (a missed or removed beat, a pause, a premature beat, a slowing to half the rate within two
+beats: part D): omega swings far from the rate for 2-4 s until a check re-initialises it.
 
 Batch backends: ``"xla"`` (the vmapped scan of ``step``) and ``"kernel"`` (the fused kernels of
 this package, ``gpu`` and ``cpu``, chosen by ``dispatch``); the backend is an argument of
@@ -240,12 +241,18 @@ class FourierEKF:
         it fails the start of Section 4.1.3 (eq. (6) at w_dft, P(T|T)) on the buffer's samples."""
         m = self.harmonics
         due = state.count >= self.relock_every
-        w_dft, off = self.rate_check(state.buf, state.x[m + 1])
-        c0, a, b = fourier_lstsq(state.buf, w_dft, m, 1.0 / self.rate_hz)
-        fresh = self.state_from_fit(params, self.relock_window, w_dft, c0, a, b)
-        redo = due & off
-        return EKFState(x=jnp.where(redo, fresh.x, state.x), cov=jnp.where(redo, fresh.cov, state.cov),
-                        buf=state.buf, count=jnp.where(due, 0, state.count).astype(jnp.int32))
+
+        def check(st: EKFState):
+            w_dft, off = self.rate_check(st.buf, st.x[m + 1])
+            c0, a, b = fourier_lstsq(st.buf, w_dft, m, 1.0 / self.rate_hz)
+            fresh = self.state_from_fit(params, self.relock_window, w_dft, c0, a, b)
+            return jnp.where(off, fresh.x, st.x), jnp.where(off, fresh.cov, st.cov)
+
+        # A branch, not a select: ``count`` starts as a constant and depends on nothing else, so
+        # under vmap it stays unbatched and the FFT + least squares run only every K samples
+        # (about 7x faster at K = 14, bit-identical; tests/models/test_ekf_relock.py).
+        x, cov = jax.lax.cond(due, check, lambda st: (st.x, st.cov), state)
+        return EKFState(x=x, cov=cov, buf=state.buf, count=jnp.where(due, 0, state.count).astype(jnp.int32))
 
     def kernel_rmse_checked(self, params: EKFParams, z: jax.Array, y: jax.Array, n_init: int,
                             horizon: int):
