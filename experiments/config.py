@@ -12,7 +12,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from mocomp.models.predictors import PREDICTORS, option_specs
+from mocomp.models.predictors import PREDICTORS, make_predictor, option_specs
 
 from .schema import ConfigError, check_value, coerce, field_choices, field_range  # noqa: F401
 
@@ -91,6 +91,10 @@ def parse_predictor(name: str, data: Any) -> PredictorConfig:
         value = coerce(kp, value, int if spec.kind == "static" else float)
         check_value(kp, value, {"range": spec.range})
         (static if spec.kind == "static" else params)[key] = value
+    try:  # the model's own cross-option checks (e.g. relock_window <= n_init; fused with re-locking)
+        make_predictor(name, 1.0, **static)
+    except (ValueError, KeyError) as e:
+        raise ConfigError(f"{path}: {e.args[0] if e.args else e}") from None
     return PredictorConfig(name=name, static=tuple(sorted(static.items())),
                            params=tuple(sorted(params.items())))
 

@@ -159,6 +159,10 @@ def _validate(cfg: Fig11Config) -> None:
             raise ConfigError(f"{key}: {missing} not found in subjects.folder = {s.folder!r}")
     if not cfg.predictors:
         raise ConfigError("predictors must hold at least one predictor table, e.g. [predictors.ekf]")
+    for p in cfg.predictors:  # run flags this study cannot honour are refused, not ignored
+        if dict(p.static).get("fused"):
+            raise ConfigError(f"predictors.{p.name}.fused = true: this study reports the EKF's lost-lock rate "
+                              f"from the XLA filter's rate track, which the fused kernels do not give; allowed: false")
     validate_study(cfg.study())
 
 

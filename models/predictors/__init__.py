@@ -66,8 +66,11 @@ def make_predictor(name: str, rate_hz: float, **static) -> Predictor:
     unknown = set(static) - allowed
     if unknown:
         raise KeyError(f"{name}: unknown option(s) {sorted(unknown)}; allowed {sorted(allowed)}")
-    model = {k: v for k, v in static.items() if k not in run}
-    return cls(rate_hz=float(rate_hz), **defaults, **model)
+    model = cls(rate_hz=float(rate_hz), **defaults, **{k: v for k, v in static.items() if k not in run})
+    refusal = getattr(model, "kernel_refusal", None)
+    if backend_for(name, static) == "kernel" and refusal is not None and refusal():
+        raise ValueError(refusal())  # a run flag the model cannot honour: refused here, not at run time
+    return model
 
 
 def __getattr__(attr: str):

@@ -138,6 +138,9 @@ def test_kernels_refuse_relock():
     ekf = make_predictor("ekf", FS, relock_every=28)
     with pytest.raises(ValueError, match="relock_every = 28 is not implemented in the fused"):
         dispatch.kernel_module(ekf)
+    with pytest.raises(ValueError, match="relock_every = 28 is not implemented in the fused"):
+        make_predictor("ekf", FS, relock_every=28, fused=True)  # the run flag: refused when built
+    assert make_predictor("ekf", FS, fused=True).kernel_refusal() is None
 
 
 def test_relock_window_bounds():

@@ -18,9 +18,9 @@ def kernel_module(ekf: FourierEKF):
 
     The kernels hold no re-locking (``relock_every > 0``): such a filter is refused, not run
     without it."""
-    if ekf.relock_every:
-        raise ValueError(f"ekf: relock_every = {ekf.relock_every} is not implemented in the fused "
-                         f"kernels; set fused = false (the XLA filter) or relock_every = 0")
+    reason = ekf.kernel_refusal()
+    if reason:
+        raise ValueError(reason)
     if not ekf.structured:
         return None
     platform = jax.default_backend()

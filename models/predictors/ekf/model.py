@@ -138,6 +138,13 @@ class FourierEKF:
         if self.relock_every < 0:
             raise ValueError(f"ekf: relock_every = {self.relock_every}; allowed >= 0 (0: off)")
 
+    def kernel_refusal(self) -> str | None:
+        """Why the fused kernels cannot run this filter (None: they can)."""
+        if self.relock_every:
+            return (f"ekf: relock_every = {self.relock_every} is not implemented in the fused kernels; "
+                    f"set fused = false (the XLA filter) or relock_every = 0")
+        return None
+
     @property
     def dim(self) -> int:
         return 2 * self.harmonics + 2

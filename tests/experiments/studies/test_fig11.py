@@ -38,6 +38,10 @@ def _raw(**tables):
     (_raw(eval={"trials": 0}), r"eval.trials = 0 is out of range"),
     (_raw(motion={}), r"unknown top-level key\(s\) \['motion'\]"),
     (_raw(predictors={"kalman": {}}), "unknown predictor 'kalman'"),
+    # run flags and cross-option checks of the model, refused at the boundary (not at run time)
+    (_raw(predictors={"ekf": {"fused": True}}), r"predictors.ekf.fused = true: .*lost-lock rate.*allowed: false"),
+    (_raw(predictors={"ekf": {"fused": True, "relock_every": 14}}), r"predictors.ekf: .*relock_every = 14 is not implemented in the fused"),
+    (_raw(predictors={"ekf": {"relock_every": 14, "relock_window": 400}}), r"predictors.ekf: .*relock_window = 400 exceeds n_init = 280"),
 ])
 def test_config_errors_name_the_key(raw, match):
     with pytest.raises(ConfigError, match=match):
