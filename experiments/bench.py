@@ -5,7 +5,7 @@
 Prints a table and writes ``<out>/predictors_<platform>_<dtype>.csv``.  One trace-step is one
 measurement absorbed by one trace's filter (plus its prediction and error).  Each predictor runs
 as a sweep runs it (``models.predictors.batch_rmse_checked``: a vmapped XLA scan; ``ekf_fused`` is
-the same EKF through its fused kernel (Pallas/Triton on a GPU, C++ on the CPU), ``ekf_dense`` with the dense F P F^T).  Times are the best of ``--repeat`` runs after the compile (lowering + compile + first
+the same EKF through its fused kernel (Pallas/Triton on a GPU, C++ on the CPU), ``ekf_dense`` with the dense F P F^T, ``ekf_relock`` with re-locking as in configs/fig11_rr.toml).  Times are the best of ``--repeat`` runs after the compile (lowering + compile + first
 call, reported apart); batches above ``--chunk`` run chunk by chunk (e.g. 10^6 as 10 x 10^5),
 timed over one pass.  Memory: ``xla_mem_mb`` is XLA's account of the executable (arguments +
 outputs + temporaries), ``device_peak_mb`` the GPU allocator's peak so far in the process.
@@ -33,8 +33,10 @@ from mocomp.mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from mocomp.models.predictors import PREDICTORS, backend_for, batch_rmse_checked, make_predictor  # noqa: E402
 
 
-# extra rows: the EKF through its fused kernel (GPU: Triton, CPU: C++), and the dense F P F^T form
-VARIANTS = {"ekf_fused": ("ekf", {"fused": True}), "ekf_dense": ("ekf", {"structured": False})}
+# extra rows: the EKF through its fused kernel (GPU: Triton, CPU: C++), the dense F P F^T form, and
+# the EKF with re-locking as configs/fig11_rr.toml runs it (a rate check every 14 samples)
+VARIANTS = {"ekf_fused": ("ekf", {"fused": True}), "ekf_dense": ("ekf", {"structured": False}),
+            "ekf_relock": ("ekf", {"relock_every": 14, "relock_window": 140, "relock_tol_pct": 30})}
 
 
 def device_peak_mb() -> float:

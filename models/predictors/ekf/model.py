@@ -257,7 +257,7 @@ class FourierEKF:
 
         # A branch, not a select: ``count`` starts as a constant and depends on nothing else, so
         # under vmap it stays unbatched and the FFT + least squares run only every K samples
-        # (about 7x faster at K = 14, bit-identical; tests/models/test_ekf_relock.py).
+        # (``mocomp bench predictors`` row ekf_relock; tests/models/test_ekf_relock.py).
         x, cov = jax.lax.cond(due, check, lambda st: (st.x, st.cov), state)
         return EKFState(x=x, cov=cov, buf=state.buf, count=jnp.where(due, 0, state.count).astype(jnp.int32))
 
