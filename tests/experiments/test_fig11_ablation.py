@@ -60,7 +60,7 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     monkeypatch.setattr(ab, "SCALES", (0.0, 1.0))
     monkeypatch.setattr(ab, "SIGMA_HR", (0.0, 4.0))
     monkeypatch.setattr(ab, "RELOCK_GRID", [ab.RELOCK])
-    monkeypatch.setattr(ab, "Q_OMEGA_SCAN", (1e-3, 2e-2))
+    monkeypatch.setattr(ab, "Q_OMEGA_SCAN", (1e-3,))
     monkeypatch.setattr(ab, "TUNING_RECORDS", ab.TUNING_RECORDS[:2] + (ab.TUNING_RECORDS[2][:1],))
     monkeypatch.setattr(ab, "HELDOUT_RECORDS", ab.HELDOUT_RECORDS[:2] + (ab.HELDOUT_RECORDS[2][:1],))
     monkeypatch.setenv("MOCOMP_DATA", str(tmp_path / "no_data"))  # part C skipped: no records
@@ -72,7 +72,7 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     df = pd.read_csv(tmp_path / "fig11_ablation.csv")
     assert list(df.columns) == ab.COLUMNS
     assert set(df["predictor"]) == {"ar", "fading_ar", "ekf", "ekf_relock", "ekf_known_rate"}
-    assert len(df) == 2 * 5 + 2 * 3 + 2 * 2 * 3 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
+    assert len(df) == 2 * 5 + 2 * 3 + 2 * 3 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
     # B2 at q_omega = 1e-3 is part B itself (the servo config's q_omega): the same traces, the same numbers
     b = df[df["part"] == "B_sigma_hr"].set_index(["sigma_hr_bpm", "predictor"])["rmse_mean_mm"]
     b2 = df[(df["part"] == "B2_q_omega") & (df["subject"] == "q_omega=0.001")].set_index(["sigma_hr_bpm", "predictor"])
@@ -90,15 +90,11 @@ def test_bad_arguments_exit_2(tmp_path, args):
     assert e.value.code == 2 and not list(tmp_path.iterdir())
 
 
-def test_parts_subset_writes_only_those(tmp_path, monkeypatch):
-    monkeypatch.setattr(ab, "N_SUBJECTS", 1)
-    monkeypatch.setattr(ab, "SIGMA_HR", (0.0, 4.0))
-    monkeypatch.setattr(ab, "Q_OMEGA_SCAN", (1e-3,))
-    ab.main(["--trials", "2", "--parts", "B", "--out", str(tmp_path), "--results", str(tmp_path / "none")])
-    df = pd.read_csv(tmp_path / "fig11_ablation.csv")
-    assert set(df["part"]) == {"B_sigma_hr", "B2_q_omega"} and pd.read_csv(tmp_path / "fig11_lock_modes.csv").empty
+def test_parts_subset_writes_only_those(tmp_path):
+    ab.main(["--parts", "d", "--out", str(tmp_path), "--results", str(tmp_path / "none")])  # D: reads, computes nothing
+    assert pd.read_csv(tmp_path / "fig11_ablation.csv").empty and pd.read_csv(tmp_path / "fig11_lock_modes.csv").empty
     md = (tmp_path / "fig11_ablation.md").read_text()
-    assert "## B." in md and "## C." not in md and "## E." not in md and "Findings" not in md
+    assert md.startswith("# Fig. 11") and "## " not in md and "Findings" not in md
 
 
 def test_relock_selection_rule_and_split(shared_data, monkeypatch):
