@@ -19,7 +19,9 @@ Result set (``<name>`` = the config's name):
                        and the maximum absolute error (mean, std); for the EKF the trials that
                        lost lock (``lost_lock_n``, ``lost_lock_rate``: the rate estimate more than
                        10 % away from the true instantaneous heart rate for more than 2 s of the
-                       evaluated span; NaN for the other predictors);
+                       evaluated span; ``lost_lock_ci95_hi``: the exact (Clopper-Pearson) upper
+                       bound of its two-sided 95 % interval, what a "< 1 %" claim must be read
+                       against at this many trials; NaN for the other predictors);
   <name>_ordering.csv  per subject, whether the paper's ordering of the predictors holds;
   <name>_trials.npz    per-trial errors; <name>.json; plot <name>.png (Fig. 11 A and B).
 The ``source`` column names a real record by its path relative to the data root.
@@ -52,7 +54,7 @@ PAPER_PREDICTORS = {
 
 RESULT_COLUMNS = ["study", "subject", "source", "predictor", "rmse_mean_mm", "rmse_std_mm",
                   "rmse_sem_mm", "maxabs_mean_mm", "maxabs_std_mm", "n", "n_diverged", "lost_lock_n",
-                  "lost_lock_rate", "sigma_mm", "horizon", "seed", "dtype"]
+                  "lost_lock_rate", "lost_lock_ci95_hi", "sigma_mm", "horizon", "seed", "dtype"]
 LOCK_TOL, LOCK_S = 0.10, 2.0  # lost lock: rate estimate > 10 % off the true rate for > 2 s
 SUBJECT_COLUMNS = ["subject", "source", "mean_hr_bpm", "std_hr_bpm", "min_hr_bpm", "max_hr_bpm",
                    "std_dhr_bpm", "n_beats"]
@@ -314,6 +316,7 @@ def run(cfg: Fig11Config, ctx: RunContext) -> Results:
                          "maxabs_mean_mm": mm, "maxabs_std_mm": ms, "n": n, "n_diverged": nd,
                          "lost_lock_n": np.nan if lost is None else int(lost.sum()),
                          "lost_lock_rate": np.nan if lost is None else float(lost.mean()),
+                         "lost_lock_ci95_hi": np.nan if lost is None else rate_upper_95(int(lost.sum()), lost.size),
                          "sigma_mm": sen.sigma_mm, "horizon": study.total_horizon,
                          "seed": cfg.seed, "dtype": cfg.dtype})
             msg.append(f"{name}={rm:.3f}" + ("" if lost is None else f" (lost lock {lost.mean():.1%})"))
@@ -330,6 +333,14 @@ def run(cfg: Fig11Config, ctx: RunContext) -> Results:
                    meta={"columns": RESULT_COLUMNS, "subject_columns": SUBJECT_COLUMNS, "keys": keys},
                    summary=table[["subject", "predictor", "rmse_mean_mm", "rmse_std_mm",
                                   "maxabs_mean_mm", "n", "n_diverged", "lost_lock_rate"]])
+
+
+def rate_upper_95(k: int, n: int) -> float:
+    """Upper end of the two-sided 95 % Clopper-Pearson interval of a rate of k events in n trials:
+    the p at which P(X <= k | n, p) = 0.025 (1 for k = n)."""
+    from scipy.stats import beta
+
+    return 1.0 if k >= n else float(beta.ppf(0.975, k + 1, n - k))
 
 
 def ordering(table: pd.DataFrame, trials: dict) -> pd.DataFrame:

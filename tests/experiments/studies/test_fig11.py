@@ -145,6 +145,12 @@ def test_tiny_run_writes_the_result_set(tmp_path):
         assert row.rmse_std_mm == pytest.approx(r.std(ddof=1), rel=1e-5)
         assert row.rmse_sem_mm == pytest.approx(r.std(ddof=1) / np.sqrt(6), rel=1e-5)
         assert row.maxabs_mean_mm == pytest.approx(m.mean(), rel=1e-5)
+        if row.predictor == "ekf":
+            lost = trials[f"{row.subject}/ekf/lost_lock"]
+            assert row.lost_lock_n == lost.sum() and row.lost_lock_rate == pytest.approx(lost.mean())
+            assert row.lost_lock_rate < row.lost_lock_ci95_hi <= 1
+        else:
+            assert np.isnan(row.lost_lock_ci95_hi)
     meta = json.loads((tmp_path / "tiny.json").read_text())
     assert meta["kind"] == "fig11" and meta["inputs"] == {} and meta["columns"][0] == "study"
     (tmp_path / "tiny.png").unlink()
@@ -182,6 +188,26 @@ def test_wfdb_record_inputs_are_its_annotation_and_header(shared_data, monkeypat
     _, cfg = load_config(_raw(subjects={"folder": "nsr2db_wfdb", "format": "wfdb", "n": 2}))
     names = sorted(p.name for p in STUDY.inputs(cfg))
     assert names == ["nsr001.ecg", "nsr001.hea", "nsr004.ecg", "nsr004.hea"]
+
+
+def _binom_cdf(k: int, n: int, p: float) -> float:
+    from math import comb
+
+    return sum(comb(n, i) * p ** i * (1 - p) ** (n - i) for i in range(k + 1))
+
+
+@pytest.mark.parametrize("k, n", [(0, 300), (3, 300), (9, 3600), (1, 6), (6, 6)])
+def test_lost_lock_upper_bound_is_clopper_pearson(k, n):
+    """Against a plain bisection on the binomial CDF: the p with P(X <= k) = 0.025 (to 1e-9)."""
+    from mocomp.experiments.studies.fig11 import rate_upper_95
+
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _binom_cdf(k, n, mid) > 0.025 else (lo, mid)
+    assert rate_upper_95(k, n) == pytest.approx(1.0 if k == n else lo, abs=1e-9)
+    if k == 0:
+        assert rate_upper_95(k, n) == pytest.approx(1 - 0.025 ** (1 / n), rel=1e-9)  # closed form
 
 
 def test_ordering_flags():
