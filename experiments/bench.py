@@ -31,12 +31,13 @@ from mocomp.mocap.sensor import sample_times  # noqa: E402
 from mocomp.mocap.template import default_template  # noqa: E402
 from mocomp.mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from mocomp.models.predictors import PREDICTORS, backend_for, batch_rmse_checked, make_predictor  # noqa: E402
+from mocomp.experiments.fig11_ablation import RELOCK  # noqa: E402  (read from configs/fig11_rr.toml)
 
 
 # extra rows: the EKF through its fused kernel (GPU: Triton, CPU: C++), the dense F P F^T form, and
-# the EKF with re-locking as configs/fig11_rr.toml runs it (a rate check every 14 samples)
+# the EKF with re-locking as configs/fig11_rr.toml runs it (its [predictors.ekf] relock_* keys)
 VARIANTS = {"ekf_fused": ("ekf", {"fused": True}), "ekf_dense": ("ekf", {"structured": False}),
-            "ekf_relock": ("ekf", {"relock_every": 14, "relock_window": 140, "relock_tol_pct": 30})}
+            "ekf_relock": ("ekf", dict(RELOCK))}
 
 
 def device_peak_mb() -> float:

@@ -72,18 +72,26 @@ RECOMMENDATION_JSON = Path(__file__).resolve().parents[1] / "results" / "resp_co
 FALLBACK_MODEL, FALLBACK_FIFO = "linear", 10
 
 
+def _valid_fifo(fifo) -> bool:
+    return isinstance(fifo, int) and not isinstance(fifo, bool) and FIFO_RANGE[0] <= fifo <= FIFO_RANGE[1]
+
+
+def _recommendation(path: str | Path) -> dict:
+    """The ``recommended`` entry of ``path`` ({} when the file is absent or unreadable)."""
+    try:
+        rec = json.loads(Path(path).read_text())["recommended"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return rec if isinstance(rec, dict) else {}
+
+
 def recommended(path: str | Path = RECOMMENDATION_JSON) -> tuple[str, int]:
     """(model, fifo) that ``path``'s ``recommended`` names, or (``FALLBACK_MODEL``,
     ``FALLBACK_FIFO``) when the file is absent or unreadable, or its entry is not a registered
     model with a fifo in ``FIFO_RANGE``."""
-    try:
-        rec = json.loads(Path(path).read_text())["recommended"]
-        model, fifo = rec["model"], rec["fifo"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return FALLBACK_MODEL, FALLBACK_FIFO
-    ok = (model in METHODS and isinstance(fifo, int) and not isinstance(fifo, bool)
-          and FIFO_RANGE[0] <= fifo <= FIFO_RANGE[1])
-    return (model, fifo) if ok else (FALLBACK_MODEL, FALLBACK_FIFO)
+    rec = _recommendation(path)
+    model, fifo = rec.get("model"), rec.get("fifo")
+    return (model, fifo) if model in METHODS and _valid_fifo(fifo) else (FALLBACK_MODEL, FALLBACK_FIFO)
 
 
 #: The model the respiratory studies recommend (computed from ``RECOMMENDATION_JSON`` on import).
@@ -97,13 +105,10 @@ def default_fifo(model: str, path: str | Path = RECOMMENDATION_JSON) -> int:
     if model == rec_model:
         return rec_fifo
     try:
-        ranking = json.loads(Path(path).read_text())["recommended"]["ranking"]
-        fifos = [r["fifo"] for r in ranking if r["method"] == model]  # best first
-    except (OSError, ValueError, KeyError, TypeError):
+        fifos = [r["fifo"] for r in _recommendation(path).get("ranking", []) if r["method"] == model]  # best first
+    except (KeyError, TypeError):
         fifos = []
-    ok = [k for k in fifos if isinstance(k, int) and not isinstance(k, bool)
-          and FIFO_RANGE[0] <= k <= FIFO_RANGE[1]]
-    return ok[0] if ok else FALLBACK_FIFO
+    return next((k for k in fifos if _valid_fifo(k)), FALLBACK_FIFO)
 
 
 def load_recording(internal: str | Path, external: str | Path | None = None):

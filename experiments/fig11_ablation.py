@@ -25,8 +25,8 @@ C. The re-locking parameters (``RELOCK``), chosen on a TUNING set and checked on
    calibrated on nsr2db, so both stand for the same population); held-out = nsrdb_nn series 1, 6,
    11, 16, 21 (the Fig. 11 nsrdb set).  Grid ``RELOCK_GRID``; the rule, fixed before looking at the
    held-out set: lowest worst-subject lost-lock rate on the tuning set, then lowest mean lost-lock
-   rate, then lowest mean RMSE.  ``--select-trials`` trials per subject (default 300, as the
-   committed Fig. 11 sets, so that a rate of 1 % is resolved).  The Fig. 11 set-up (the paper's
+   rate, then lowest mean RMSE.  ``--select-trials`` trials per subject (default 300, the
+   synthetic Fig. 11 set's size; the committed real-record sets have 1000).  The Fig. 11 set-up (the paper's
    EKF parameters, 1 sample ahead).  Skipped, with a note, where the records are absent
    ($MOCOMP_DATA).  The grid's first eight (windows of 84-140 samples, the rule without the
    worst-subject term, 40 trials) chose K28_W84_tol30; the committed sets then lost lock on 2 % of
@@ -143,10 +143,7 @@ def scorers(ekf_vals: dict, n_init: int, horizon: int, with_ar: bool):
     import jax.numpy as jnp
 
     from mocomp.models.predictors import make_predictor, rollout
-    from mocomp.models.predictors.ekf import lost_lock
     from mocomp.models.predictors.ekf.known_rate import known_rate_rollout
-
-    start = n_init - horizon + 1
 
     def rms(p, y):
         return jnp.sqrt(jnp.mean((p - y[n_init:]) ** 2))
@@ -159,14 +156,21 @@ def scorers(ekf_vals: dict, n_init: int, horizon: int, with_ar: bool):
             out[name] = jax.jit(jax.vmap(lambda z, y, w, pred=pred, params=params: (
                 rms(rollout(pred, params, z, n_init, horizon), y), jnp.zeros((), bool))))
     for name, static in (("ekf", {}), ("ekf_relock", RELOCK)):
-        pred, params = _ekf(static, ekf_vals)
-        out[name] = jax.jit(jax.vmap(lambda z, y, w, pred=pred, params=params: (
-            rms(rollout(pred, params, z, n_init, horizon), y),
-            lost_lock(pred.rate_track(params, z, start), w[start:], FS, 0.1, 2.0))))
+        out[name] = ekf_scorer(static, ekf_vals, n_init, horizon)
     pred, params = _ekf({}, ekf_vals)
     out["ekf_known_rate"] = jax.jit(jax.vmap(lambda z, y, w: (
         rms(known_rate_rollout(pred, params, z, w, n_init, horizon), y), jnp.zeros((), bool))))
     return out
+
+
+def ekf_scorer(static: dict, ekf_vals: dict, n_init: int, horizon: int):
+    """(z, y, w) -> (RMSE (B,), lost lock (B,)) of an EKF with ``static`` options, as the Fig. 11
+    study scores it (``studies.fig11.error_fn`` and ``lock_fn``)."""
+    from .studies.fig11 import error_fn, lock_fn
+
+    pred, params = _ekf(static, ekf_vals)
+    err, lock = error_fn(pred, n_init, horizon), lock_fn(pred, n_init, horizon, FS)
+    return lambda z, y, w: (err(params, z, y)[0], lock(params, z, w))
 
 
 def _row(part, subject, scale, shr, sdhr, name, r, lost, lock: bool) -> dict:
@@ -321,23 +325,14 @@ def _fig11_sources(records, trials: int, first_index: int):
 
 
 def _relock_scores(sources, grid, log) -> list[dict]:
-    import jax
-    import jax.numpy as jnp
-
-    from mocomp.models.predictors import rollout
-    from mocomp.models.predictors.ekf import lost_lock
-
     n_init = int(30.0 * FS)
     rows = []
     for r in grid:
-        pred, params = _ekf(r, FIG11_EKF)
-        fn = jax.jit(jax.vmap(lambda z, y, w, pred=pred, params=params: (
-            jnp.sqrt(jnp.mean((rollout(pred, params, z, n_init, 1) - y[n_init:]) ** 2)),
-            lost_lock(pred.rate_track(params, z, n_init), w[n_init:], FS, 0.1, 2.0))))
+        fn = ekf_scorer(r, FIG11_EKF, n_init, 1)
         for label, (y, z, w) in sources:
             rm, lost = fn(z, y, w)
-            rows.append({**_row("C", label, float("nan"), float("nan"), float("nan"), relock_label(r), rm,
-                                np.asarray(lost), True)})
+            rows.append(_row("C", label, float("nan"), float("nan"), float("nan"), relock_label(r), rm,
+                             np.asarray(lost), True))
         log(f"C {relock_label(r)}: " + ", ".join(f"{x['subject']} {x['rmse_mean_mm']:.3f}/{x['lost_lock_rate']:.2f}"
                                                    for x in rows[-len(sources):]))
     return rows
@@ -443,6 +438,8 @@ def run_lock_modes(trials: int, log=print) -> list[dict]:
 
     from mocomp.models.predictors.ekf import lost_lock
 
+    from .studies.fig11 import LOCK_S, LOCK_TOL
+
     pred, params = _ekf({}, FIG11_EKF)
     n0, n_init = pred.n_init, int(30.0 * FS)
     track = jax.jit(jax.vmap(lambda z: pred.rate_track(params, z, n0)))
@@ -450,9 +447,9 @@ def run_lock_modes(trials: int, log=print) -> list[dict]:
     for label, (y, z, w) in _fig11_sources(None, trials, 0):
         wh = np.asarray(track(z), float)
         wt = np.asarray(w, float)[:, n0:]
-        lost = np.asarray(lost_lock(wh[:, n_init - n0:], wt[:, n_init - n0:], FS, 0.1, 2.0))
+        lost = np.asarray(lost_lock(wh[:, n_init - n0:], wt[:, n_init - n0:], FS, LOCK_TOL, LOCK_S))
         ratio = np.median(wh[:, n_init - n0:] / wt[:, n_init - n0:], axis=1)[lost]
-        exit_s = [np.argmax(np.abs(wh[i] / wt[i] - 1) > 0.1) / FS for i in np.flatnonzero(lost)]
+        exit_s = [np.argmax(np.abs(wh[i] / wt[i] - 1) > LOCK_TOL) / FS for i in np.flatnonzero(lost)]
         rows.append({"subject": label, "trials": int(lost.size), "lost": int(lost.sum()),
                      "near_half": int(((ratio >= 0.4) & (ratio <= 0.6)).sum()), "below_0.4": int((ratio < 0.4).sum()),
                      "other": int(((ratio > 0.6) | np.isnan(ratio)).sum()),

@@ -67,9 +67,10 @@ def make_predictor(name: str, rate_hz: float, **static) -> Predictor:
     if unknown:
         raise KeyError(f"{name}: unknown option(s) {sorted(unknown)}; allowed {sorted(allowed)}")
     model = cls(rate_hz=float(rate_hz), **defaults, **{k: v for k, v in static.items() if k not in run})
-    refusal = getattr(model, "kernel_refusal", None)
-    if backend_for(name, static) == "kernel" and refusal is not None and refusal():
-        raise ValueError(refusal())  # a run flag the model cannot honour: refused here, not at run time
+    if backend_for(name, static) == "kernel":  # a run flag the model cannot honour: refused here
+        reason = getattr(model, "kernel_refusal", lambda: None)()
+        if reason:
+            raise ValueError(reason)
     return model
 
 

@@ -122,7 +122,6 @@ def test_relock_selection_rule_and_split(shared_data, monkeypatch):
     assert not set(held["subject"]) & set(df[df["part"] == "C_tuning"]["subject"])
 
 
-
 def test_irregular_reads_a_result_set(shared_data, tmp_path, monkeypatch):
     """Part D on a constructed result set (its JSON config and lost-lock flags) over a real record:
     one row per record, the counts bounded by each other, every lost trial counted."""
