@@ -365,7 +365,9 @@ CLAIMS: list[Claim] = [
           mci_quantity("stationary_error_pot_mm", 0.009, 0.15)),
     Claim("Y-3-rolloff", YUEN, "Sec. 3, Fig. 6", "MCI roll-off above the bandwidth", "prediction", "mci",
           "-40 dB/decade", "±15 %", mci_quantity("rolloff_db_per_decade", -40.0, 0.15, diagnostics=True)),
-    Claim("Y-3-overshoot", YUEN, "Sec. 3", "MCI overdamped, no overshoot (0.2 mm step)", "prediction",
+    # An input: the gains place four real poles (models.mci.fit_pid_gains), the paper's
+    # "overdamped" built in; the check is that the 12-bit reading and its noise add none.
+    Claim("Y-3-overshoot", YUEN, "Sec. 3", "MCI overdamped, no overshoot (0.2 mm step)", "input",
           "mci", "0 %", "≤ 1 %", mci_quantity("step_overshoot_pct", 0.0, 1.0, diagnostics=True)),
     Claim("Y-3-speed", YUEN, "Sec. 3", "MCI peak speed", "input", "mci", "290 mm/s", "±5 %",
           mci_quantity("peak_speed_mm_s", 290.0, 0.05)),

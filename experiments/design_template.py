@@ -10,8 +10,16 @@ phi_i of a 12-harmonic series to those targets by minimising
     + ordering penalties (r1 > r2 > r4 > r3, r4 > r5 > ... > r12; r_{i+1} >= 0.4 r_i)
 
 from several random starts (Powell), and prints the coefficients and statistics.  Run:
-``python -m mocomp.experiments.design_template``.  The printed coefficients are what
-``mocap.template._DEFAULT_AMP/_DEFAULT_PHASE`` hold (rounded to 4 digits).
+``python -m mocomp.experiments.design_template``.
+
+The problem is under-determined: four targets and inequality penalties for 24 unknowns, so many
+coefficient sets reach an objective of ~1e-25, and which one Powell returns from the same seed
+depends on the NumPy / SciPy build (the committed ``mocap.template._DEFAULT_AMP/_DEFAULT_PHASE``
+came from the first run, rounded to 4 digits; NumPy 2.4 / SciPy 1.17 return another exact
+solution).  The template is therefore fixed by the committed numbers, not by re-running this
+script; ``objective(committed_parameters())`` checks that they meet the targets
+(tests/mocap/test_mocap.py, with the statistics measured independently by
+``mocap.template.cycle_statistics``).
 """
 from __future__ import annotations
 
@@ -54,6 +62,13 @@ def objective(p):
     for k in range(M - 1):  # no harmonic vanishes: each at least 40 % of the next lower one
         j += 10 * max(0.0, np.log(0.4 * r[k] / r[k + 1])) ** 2
     return j
+
+
+def committed_parameters() -> np.ndarray:
+    """The default template's coefficients in the optimiser's parametrisation (log r, phi)."""
+    from mocomp.mocap.template import _DEFAULT_AMP, _DEFAULT_PHASE
+
+    return np.concatenate([np.log(_DEFAULT_AMP), _DEFAULT_PHASE])
 
 
 def design(seed: int = 0, restarts: int = 8):

@@ -11,9 +11,14 @@ discrete loop is only drawn for comparison in the Bode plot):
   below one count);
   -3 dB point by log-linear interpolation; roll-off = least-squares slope of |T| in dB per decade
   over two octaves above the corner (2 to 8 times f_-3dB);
-* step: a 0.2 mm step (linear range), the mean of ``n_rep`` noisy runs (one count is 6.6 % of
-  it, the true position's noise about 3 %): overshoot, 10-90 % rise time; a 20 mm step (force- and
-  back-EMF-limited) for the peak speed and acceleration (paper: 290 mm/s, 17.5 m/s^2);
+* step: a 0.2 mm step (linear range), the mean of ``n_rep_step`` noisy runs (one count is 6.6 %
+  of it, one run's true-position noise about 1 %): overshoot = (peak - final value) / step, the
+  final value the mean of the last 100 ms (the textbook definition), and 10-90 % rise time; a
+  20 mm step (force- and back-EMF-limited) for the peak speed and acceleration (paper: 290 mm/s,
+  17.5 m/s^2).  The peak of a noisy mean is biased up by the noise left in it (the largest of
+  ~550 noisy samples): with 16 runs that bias alone was 3 % of the step, whatever the damping.
+  So ``n_rep_step`` = 2048 and the residual is reported (``step_noise_floor_pct``: the std of the
+  mean response over its settled last 200 ms), so that a reader can see what the figure resolves;
 * stationary error: zero command with potentiometer noise, RMS of the error the potentiometer
   reports (command - measurement, as the paper measures it) and of the true position;
 * mitral tracking at 60 bpm: the lag tau minimising RMS(q(t) - r(t - tau)) (fractional lag by a
@@ -90,6 +95,13 @@ def frequency_response(run, servo, freqs: np.ndarray, dt: float, key, n_rep: int
     return g / reps
 
 
+def overshoot_pct(y: np.ndarray, tail: int = 100) -> float:
+    """Percent overshoot of a step response normalised to a unit step: (peak - final) / step,
+    the final value the mean of the last ``tail`` samples (0 where the peak is the final value)."""
+    y = np.asarray(y, float)
+    return max(0.0, float(y.max() - y[-tail:].mean()) * 100)
+
+
 def step_responses(run, servo, steps: np.ndarray, key, n_rep: int, n_step: int = 600,
                    at: int = 50) -> np.ndarray:
     """Mean true-position response to each step of ``steps`` (m) applied at sample ``at``, over
@@ -105,7 +117,7 @@ def step_responses(run, servo, steps: np.ndarray, key, n_rep: int, n_step: int =
 
 def characterize(out_dir: str | Path = "results", f3db_hz: float = 20.6, delay_ms: float = 14.0,
                  bpm: float = 60.0, seed: int = 0, n_freqs: int = 36, n_rep: int = 16,
-                 pot_lsb_mm: float = mci.POT_LSB_MM, force_droop: float = mci.FORCE_DROOP) -> pd.DataFrame:
+                 n_rep_step: int = 2048, pot_lsb_mm: float = mci.POT_LSB_MM, force_droop: float = mci.FORCE_DROOP) -> pd.DataFrame:
     """Fit the MCI servo (gains + command latency), measure it in MJX, write the results.  The
     instrument carries the Section 3 non-idealities (quantised potentiometer reading, force-constant
     droop; ``models.mci``) unless ``pot_lsb_mm`` / ``force_droop`` are 0."""
@@ -142,17 +154,21 @@ def characterize(out_dir: str | Path = "results", f3db_hz: float = 20.6, delay_m
         slope = float(np.polyfit(np.log10(freqs[band]), 20 * np.log10(np.abs(g[band])), 1)[0])
         add(f"f_3db_hz{suffix}", f3, "Hz", f"swept sine 0.2 mm, LS gain, log-linear interpolation; {how}")
         add(f"rolloff_db_per_decade{suffix}", slope, "dB/decade", f"LS slope of |T| over [2, 8] x f_-3dB; {how}")
-        small, big = step_responses(run, sv, np.array([0.2, 20.0]) * mci.MM, ks, n_rep)
+        small, big = step_responses(run, sv, np.array([0.2, 20.0]) * mci.MM, ks, n_rep_step)
         small = small[50:] / (0.2 * mci.MM)
-        overshoot = max(0.0, float(small.max() - 1.0) * 100)
-        add(f"step_overshoot_pct{suffix}", overshoot, "%", f"0.2 mm step, (max - step) / step; {how}")
+        overshoot = overshoot_pct(small)
+        how_step = how.replace(f"mean of {n_rep}", f"mean of {n_rep_step}")
+        add(f"step_overshoot_pct{suffix}", overshoot, "%",
+            f"0.2 mm step, (peak - final) / step, final = mean of the last 100 ms; {how_step}")
         if not suffix:
+            add("step_noise_floor_pct", float(small[-200:].std() * 100), "%",
+                f"0.2 mm step, std of the mean response over its last 200 ms; {how_step}")
             rise = (np.argmax(small >= 0.9) - np.argmax(small >= 0.1)) * dt
             vel, acc = np.diff(big) / dt, np.diff(big, 2) / dt ** 2
-            add("step_rise_10_90_ms", rise * 1e3, "ms", f"0.2 mm step; {how}")
+            add("step_rise_10_90_ms", rise * 1e3, "ms", f"0.2 mm step; {how_step}")
             add("peak_speed_mm_s", float(np.abs(vel).max() / mci.MM), "mm/s",
-                f"20 mm step (force/back-EMF limited); {how}")
-            add("peak_accel_m_s2", float(np.abs(acc).max()), "m/s^2", f"20 mm step (force limited); {how}")
+                f"20 mm step (force/back-EMF limited); {how_step}")
+            add("peak_accel_m_s2", float(np.abs(acc).max()), "m/s^2", f"20 mm step (force limited); {how_step}")
     g = gains[""]
     f3 = mci.minus3db_hz(freqs, g)
 

@@ -48,10 +48,25 @@ def test_noise_average_converges_and_dithers_the_reading(servo):
 
 
 def test_table_has_every_reading(tmp_path):
-    t = mc.characterize(out_dir=tmp_path, n_freqs=10, n_rep=2).set_index("quantity")
+    t = mc.characterize(out_dir=tmp_path, n_freqs=10, n_rep=2, n_rep_step=8).set_index("quantity")
     for q in ("f_3db_hz", "rolloff_db_per_decade", "step_overshoot_pct"):
         for suffix in ("", "_no_noise", "_linear"):
             assert np.isfinite(t.loc[q + suffix, "value"]), q + suffix
     assert abs(t.loc["f_3db_hz_linear", "value"] - 20.6) <= 0.02 * 20.6  # the fit's target
     assert t.loc["step_overshoot_pct_linear", "value"] < 1.0             # overdamped (Section 3)
     assert (tmp_path / "mci_characteristics.json").exists() and (tmp_path / "mci_bode.png").exists()
+
+
+def test_overshoot_against_the_second_order_closed_form():
+    """(peak - final) / step of y = 1 - e^{-z w t} (cos w_d t + z / sqrt(1 - z^2) sin w_d t) is
+    exp(-pi z / sqrt(1 - z^2)) (16.3 % at z = 0.5); an overdamped response has none; a final value
+    off the command (a quantised loop settling half a count high) is not overshoot."""
+    t = np.arange(0.0, 1.0, 1e-3)
+    w = 2 * np.pi * 10.0
+    for z in (0.3, 0.5, 0.7):
+        wd = w * np.sqrt(1 - z * z)
+        y = 1 - np.exp(-z * w * t) * (np.cos(wd * t) + z / np.sqrt(1 - z * z) * np.sin(wd * t))
+        assert abs(mc.overshoot_pct(y) - 100 * np.exp(-np.pi * z / np.sqrt(1 - z * z))) < 0.05
+    y_over = 1 - np.exp(-w * t) * (1 + w * t)          # critically damped
+    assert mc.overshoot_pct(y_over) < 1e-6
+    assert mc.overshoot_pct(1.03 * y_over) < 1e-6     # settled 3 % high: no overshoot
