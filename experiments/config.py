@@ -25,6 +25,9 @@ class MotionConfig:
         "template", "cycle_csv", "trace_csv",
         doc="template: built-in; cycle_csv: one recorded cycle (t, position); trace_csv: a whole trace"))
     csv: str = field(default="", metadata={"doc": "path of the CSV for cycle_csv / trace_csv"})
+    template: str = field(default="default", metadata=field_choices(
+        "default", "nyquist9",
+        doc="built-in template (source = template): default (12 harmonics) or nyquist9 (9 harmonics)"))
     bpm: float = field(default=60.0, metadata=field_range(20.0, 240.0, doc="heart rate (bpm)"))
     delta_bpm: float = field(default=0.0, metadata=field_range(-60.0, 60.0, doc="step change of rate (bpm)"))
     step_time_s: float = field(default=30.0, metadata=field_range(0.0, 1e5, doc="time of the step (s)"))

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from mocomp.mocap.io import read_columns
-from mocomp.mocap.template import default_template, fit_cycle
+from mocomp.mocap.template import fit_cycle, named_template
 from mocomp.mocap.traces import cardiac_batch, make_condition, recorded_batch
 from mocomp.models.predictors import batch_rmse_checked, make_predictor, rmse
 
@@ -83,7 +83,7 @@ class TraceSource:
             cols = read_columns(m.csv, ("t", "position"), min_rows=26, uniform=True)
             self.tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), fit_cycle(cols["t"], cols["position"]))
         else:
-            self.tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
+            self.tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), named_template(m.template))
 
     def __call__(self, keys, cond_cfg, t):
         m, s = cond_cfg.motion, cond_cfg.sensor

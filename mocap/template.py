@@ -7,7 +7,11 @@ acceleration about 3.8 m/s^2, major components at the 1st, 2nd and 4th harmonic 
 5.2 Hz) with amplitudes decreasing with frequency, and a rapid recoil in ventricular relaxation
 that covers most of the travel in about 100 ms.  ``cycle_statistics`` measures these numbers;
 ``experiments/design_template.py`` documents how the coefficients were found (a least-squares fit
-of the amplitudes and phases to those targets).
+of the amplitudes and phases to those targets).  ``nyquist9`` is the same design with 9 harmonics,
+all that a 24 Hz recording at 76 bpm can hold (Section 2); it is an option (``motion.template``),
+not the default: on it the Fig. 9A errors of the AR and fading AR filters for sigma_R >= 0.9 mm
+are 2-5 % higher (results/fig9a_noise_nyquist9.csv beside results/fig9a_noise.csv), beyond the
+2 % that a change of the default may cost any Fig. 9 number.
 
 A user may give a CSV of one recorded cycle instead: ``fit_cycle`` turns it into a template of
 the same form, which heart-rate control then compresses and dilates like the default.
@@ -34,9 +38,28 @@ _DEFAULT_PHASE = (-1.6451, -2.9472, 0.3053, -0.2788, -0.7813, 2.9359, -1.6883, -
                   2.9895, 0.339, 0.2826)
 
 
+# The same design with 9 harmonics (``python -m mocomp.experiments.design_template --harmonics 9``):
+# what the paper's recording can hold -- 24 Hz at 76 bpm puts the Nyquist frequency between the
+# 9th and 10th harmonic -- with the same targets and constraints.
+_NYQUIST9_AMP = (7.8981, 3.2029, 1.2812, 1.5699, 1.066, 0.6288, 0.3753, 0.3128, 0.1332)
+_NYQUIST9_PHASE = (2.7533, -1.1393, 1.1105, -2.7014, 1.295, 0.142, 0.6233, 1.8551, 3.1158)
+
+#: Built-in templates by name: (amplitudes, phases).  ``default`` is used unless a config names
+#: another (``motion.template``).
+TEMPLATES = {"default": (_DEFAULT_AMP, _DEFAULT_PHASE), "nyquist9": (_NYQUIST9_AMP, _NYQUIST9_PHASE)}
+
+
+def named_template(name: str = "default", dtype=jnp.float32) -> CycleTemplate:
+    """A built-in template of ``TEMPLATES``."""
+    if name not in TEMPLATES:
+        raise ValueError(f"template {name!r} is not built in; choose one of {sorted(TEMPLATES)}")
+    amp, phase = TEMPLATES[name]
+    return CycleTemplate(offset=jnp.zeros((), dtype), amp=jnp.asarray(amp, dtype),
+                         phase=jnp.asarray(phase, dtype))
+
+
 def default_template(dtype=jnp.float32) -> CycleTemplate:
-    return CycleTemplate(offset=jnp.zeros((), dtype), amp=jnp.asarray(_DEFAULT_AMP, dtype),
-                         phase=jnp.asarray(_DEFAULT_PHASE, dtype))
+    return named_template("default", dtype)
 
 
 def position(tpl: CycleTemplate, phase: jax.Array) -> jax.Array:

@@ -6,7 +6,7 @@ import pytest
 
 from mocomp.mocap.heart import phase_from_rr, phase_step, rr_gaussian
 from mocomp.mocap.sensor import add_noise, delay_samples, sample_times
-from mocomp.mocap.template import cycle_statistics, default_template, fit_cycle, position
+from mocomp.mocap.template import cycle_statistics, default_template, fit_cycle, named_template, position
 from mocomp.mocap.traces import cardiac_batch, make_condition
 
 
@@ -56,19 +56,21 @@ def test_cycle_statistics_agrees_with_generated_trace():
     assert stats["travel_mm"] == pytest.approx(np.ptp(y), rel=2e-3)
 
 
-def test_committed_template_meets_the_design_targets():
+@pytest.mark.parametrize("name", ["default", "nyquist9"])
+def test_committed_template_meets_the_design_targets(name):
     """Section 2 statistics at 76 bpm (experiments/design_template.py), measured by finite
     differences (``cycle_statistics``, not the design's analytic derivatives): 20 mm travel,
     210 mm/s, 3.8 m/s^2 within 1 % (the coefficients are rounded to 4 digits), at least 80 % of
     the travel within 100 ms; the design objective itself below 1e-4."""
     from mocomp.experiments import design_template as dt
 
-    stats = cycle_statistics(default_template(jnp.float64), 76.0)
+    stats = cycle_statistics(named_template(name, jnp.float64), 76.0)
     assert stats["travel_mm"] == pytest.approx(20.0, rel=0.01)
     assert stats["peak_speed_mm_s"] == pytest.approx(210.0, rel=0.01)
     assert stats["peak_accel_m_s2"] == pytest.approx(3.8, rel=0.01)
     assert stats["recoil_fraction_in_window"] >= 0.8 * 0.99
-    assert dt.objective(dt.committed_parameters()) < 1e-4
+    assert dt.objective(dt.committed_parameters(name)) < 1e-4
+    assert len(stats["harmonic_amp_mm"]) == {"default": 12, "nyquist9": 9}[name]
 
 
 def test_fixed_rate_phase_advances_2pi_per_beat():

@@ -173,3 +173,27 @@ def test_user_cycle_and_trace_csv_sources(tmp_path):
                                                                      "csv": str(tmp_path / "short.csv")}}),
                   tmp_path / "short_out", log=_quiet)
     assert not (tmp_path / "short_out").exists()  # refused before anything was written
+
+
+def test_builtin_template_choice(tmp_path):
+    """``motion.template = "nyquist9"`` drives the sweep with the 9-harmonic template: the same
+    numbers as that template given as a recorded cycle (fitted with 12 harmonics, the 10th-12th
+    then zero up to the fit's rounding); another name is refused with the choices (exit 2)."""
+    import jax.numpy as jnp
+
+    from mocomp.mocap.template import named_template, position
+
+    ph = np.linspace(0, 2 * np.pi, 100, endpoint=False)
+    y = np.asarray(position(named_template("nyquist9"), jnp.asarray(ph)))
+    pd.DataFrame({"t": ph / (2 * np.pi), "position": y}).to_csv(tmp_path / "cycle9.csv", index=False)
+    small = {"eval": {"init_s": 12.0, "eval_s": 3.0, "trials": 4}, "predictors": {"ekf": {}, "ar": {"order": 10}},
+             "sweep": {"param": "sensor.sigma_mm", "values": [0.3]}}
+    t9 = run_study(parse_config({**small, "name": "t9", "motion": {"template": "nyquist9"}}), tmp_path, log=_quiet)
+    cyc = run_study(parse_config({**small, "name": "c9", "motion": {"source": "cycle_csv",
+                                                                    "csv": str(tmp_path / "cycle9.csv")}}),
+                    tmp_path, log=_quiet)
+    t12 = run_study(parse_config({**small, "name": "t12"}), tmp_path, log=_quiet)
+    np.testing.assert_allclose(t9["rmse_mean_mm"], cyc["rmse_mean_mm"], atol=2e-3)
+    assert np.all(np.abs(t9["rmse_mean_mm"].to_numpy() - t12["rmse_mean_mm"].to_numpy()) > 5e-3)
+    with pytest.raises(ConfigError, match="motion.template.*nyquist9"):
+        parse_config({**small, "name": "bad", "motion": {"template": "nyquist8"}})
