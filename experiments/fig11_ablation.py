@@ -37,7 +37,10 @@ D. The committed Fig. 11 record sets (``results/<set>_trials.npz``, the lost-loc
    trial): each trial's RR window is regenerated from the study's own keys and marked *irregular*
    where one of its beats lies more than 40 % above or 35 % below the window's median interval (a
    missed / removed beat, a pause, or a premature beat and its compensatory pause).  Per record: the
-   trials, the irregular ones, the lost ones and how many of those are irregular.  Written to
+   trials, the irregular ones, the lost ones and how many of those are irregular, and beside them
+   the lost-lock flags of an ideal ECG's rate (the last completed RR interval, stored by the study)
+   and how many trials both lose: a causal rate that knows every past beat exactly still loses lock
+   where the rate changes faster than one beat reveals.  Written to
    ``<out>/fig11_lock_irregular.csv``; the sets read are ``LOCK_SETS`` (skipped where absent).
 
 E. Where the paper's EKF goes when it loses lock: on the Fig. 11 synthetic subjects (the traces of
@@ -106,7 +109,8 @@ HELDOUT_RECORDS = ("nsrdb_nn", "auto", tuple(f"series_{i}.txt" for i in (1, 6, 1
 Q_OMEGA_SCAN = (1e-3, 5e-3, 2e-2, 1e-1)  # (rad/s)^2 per sample: Fig. 9A's, Fig. 9B's, and above
 IRREGULAR_HI, IRREGULAR_LO = 1.4, 0.65  # x the window's median RR (fixed once, not varied)
 LOCK_SETS = ("fig11_rr_nsrdb", "fig11_rr_nsr2db", "fig11_rr_wfdb")
-IRREGULAR_COLUMNS = ["study", "subject", "trials", "irregular_trials", "lost", "lost_irregular"]
+IRREGULAR_COLUMNS = ["study", "subject", "trials", "irregular_trials", "lost", "lost_irregular", "ecg_lost",
+                     "lost_and_ecg_lost"]
 COLUMNS = ["part", "subject", "scale", "sigma_hr_bpm", "std_dhr_bpm", "predictor", "rmse_mean_mm",
            "rmse_sem_mm", "lost_lock_rate", "n"]
 
@@ -423,8 +427,10 @@ def run_irregular(results: Path, log=print) -> list[dict]:
             irr = irregular(np.asarray(rr), duration)
             label = Path(series.source).name
             lost = flags[f"{label}/ekf/lost_lock"].astype(bool)
+            ecg = flags[f"{label}/ecg_last_rr/lost_lock"].astype(bool)
             rows.append({"study": name, "subject": label, "trials": int(lost.size), "irregular_trials": int(irr.sum()),
-                         "lost": int(lost.sum()), "lost_irregular": int((lost & irr).sum())})
+                         "lost": int(lost.sum()), "lost_irregular": int((lost & irr).sum()),
+                         "ecg_lost": int(ecg.sum()), "lost_and_ecg_lost": int((lost & ecg).sum())})
             log(f"D {name} {label}: {rows[-1]}")
     return rows
 
@@ -491,14 +497,19 @@ def report(df, irr=None, modes=None) -> str:
     if irr is not None and len(irr):
         lines += ["", "## D. The committed Fig. 11 record sets: which trials lose lock", "",
                   f"Irregular: a beat > {IRREGULAR_HI} x or < {IRREGULAR_LO} x the median RR of its 40 s window.", "",
-                  "| set | record | trials | irregular | lost | lost and irregular |", "|---|---|---|---|---|---|"]
+                  "Ideal ECG: the rate of the last completed RR interval (exact R peaks, "
+                  "`mocap.heart.last_beat_rate`) under the same lost-lock test.", "",
+                  "| set | record | trials | irregular | lost | lost and irregular | ideal ECG lost | lost by both |",
+                  "|---|---|---|---|---|---|---|---|"]
         for r in irr.itertuples():
-            lines.append(f"| {r.study} | {r.subject} | {r.trials} | {r.irregular_trials} | {r.lost} | {r.lost_irregular} |")
+            lines.append(f"| {r.study} | {r.subject} | {r.trials} | {r.irregular_trials} | {r.lost} | {r.lost_irregular} "
+                         f"| {r.ecg_lost} | {r.lost_and_ecg_lost} |")
         reg = int((irr["trials"] - irr["irregular_trials"]).sum())
         lost_reg = int((irr["lost"] - irr["lost_irregular"]).sum())
         lines += ["", f"Lost on {int(irr['lost'].sum())} of {int(irr['trials'].sum())} trials: "
                   f"{int(irr['lost_irregular'].sum())} of the {int(irr['irregular_trials'].sum())} with an irregular beat, "
-                  f"{lost_reg} of the {reg} without."]
+                  f"{lost_reg} of the {reg} without.  An ideal ECG's rate loses lock on {int(irr['ecg_lost'].sum())} "
+                  f"of the trials, {int(irr['lost_and_ecg_lost'].sum())} of them among the EKF's lost ones."]
     if modes is not None and len(modes):
         lines += ["", "## E. Where the paper's EKF sits when it loses lock (Fig. 11 synthetic subjects)", "",
                   "Lost trials by the median of omega_hat / omega_true over the evaluated span; first exit: "

@@ -52,6 +52,18 @@ def rate_from_rr(t: jax.Array, rr_s: jax.Array, offset: jax.Array | float = 0.0)
     return TWO_PI / rr_s[j]
 
 
+def last_beat_rate(t: jax.Array, rr_s: jax.Array, offset: jax.Array | float = 0.0) -> jax.Array:
+    """The heart rate (rad/s) an ideal ECG reports at times ``t`` of ``phase_from_rr``: 2*pi over
+    the last completed interval, rr_{j-1} inside beat j (exact R-peak times, no detection delay;
+    rr_0 inside the first beat, whose start precedes the trace).  A causal reference for rate
+    tracking (Yuen et al. 2009, Section 7: "ECG information could be used to obtain direct
+    measurements of heart rate")."""
+    rr_s = jnp.asarray(rr_s)
+    beat_t = jnp.concatenate([jnp.zeros((1,), rr_s.dtype), jnp.cumsum(rr_s)]) - offset * rr_s[0]
+    j = jnp.clip(jnp.searchsorted(beat_t, t, side="right") - 1, 0, rr_s.shape[0] - 1)
+    return TWO_PI / rr_s[jnp.maximum(j - 1, 0)]
+
+
 def phase_step(t: jax.Array, bpm0: float, delta_bpm: jax.Array | float, t_step: float,
                phase0: jax.Array | float = 0.0) -> jax.Array:
     """Phase for a rate of ``bpm0`` until ``t_step`` and ``bpm0 + delta_bpm`` after it.

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .heart import phase_from_rr, rate_from_rr
+from .heart import last_beat_rate, phase_from_rr, rate_from_rr
 from .rr import RRSeries, window_starts
 from .rr_synth import SubjectParams, subject_rr
 from .sensor import add_noise
@@ -57,6 +57,15 @@ def rr_trace_rate(key: jax.Array, t: jax.Array, rr_s: jax.Array) -> jax.Array:
     (the same phase offset)."""
     k_off, _ = jax.random.split(key)
     return rate_from_rr(t, rr_s.astype(t.dtype), jax.random.uniform(k_off, (), t.dtype))
+
+
+def trace_ecg_rate(key: jax.Array, t: jax.Array, rr_s: jax.Array) -> jax.Array:
+    """The ideal-ECG rate (``heart.last_beat_rate``, rad/s) at ``t`` of the trace that
+    ``record_batch`` / ``synthetic_batch`` draw from ``key`` with the intervals ``rr_s`` (the
+    same phase offset); vmappable over (key, rr_s)."""
+    _, k_tr = jax.random.split(key)
+    k_off, _ = jax.random.split(k_tr)
+    return last_beat_rate(t, rr_s.astype(t.dtype), jax.random.uniform(k_off, (), t.dtype))
 
 
 def record_window(key: jax.Array, rr: jax.Array, starts: jax.Array, n_beats: int) -> jax.Array:

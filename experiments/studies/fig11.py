@@ -57,7 +57,7 @@ RESULT_COLUMNS = ["study", "subject", "source", "predictor", "rmse_mean_mm", "rm
                   "lost_lock_rate", "lost_lock_ci95_hi", "sigma_mm", "horizon", "seed", "dtype"]
 LOCK_TOL, LOCK_S = 0.10, 2.0  # lost lock: rate estimate > 10 % off the true rate for > 2 s
 SUBJECT_COLUMNS = ["subject", "source", "mean_hr_bpm", "std_hr_bpm", "min_hr_bpm", "max_hr_bpm",
-                   "std_dhr_bpm", "n_beats"]
+                   "std_dhr_bpm", "n_beats", "ecg_lost_lock_n", "ecg_lost_lock_rate"]
 
 
 @dataclass(frozen=True)
@@ -199,6 +199,25 @@ def lock_fn(pred, n_init: int, horizon: int, rate_hz: float):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
+def ecg_lock_fn(t, n_init: int, horizon: int, rate_hz: float):
+    """Jitted per-trial lost-lock flag of the rate an ideal ECG reports (the last completed RR
+    interval, ``mocap.heart.last_beat_rate``) over the EKF's evaluated span, for the traces drawn
+    from ``keys`` with intervals ``rr`` and true rate ``w``: what part of the lost-lock rate the
+    definition itself charges to a causal estimator that knows every past beat exactly."""
+    import jax
+
+    from mocomp.mocap.rr_traces import trace_ecg_rate
+    from mocomp.models.predictors.ekf import lost_lock
+
+    start = n_init - horizon + 1
+
+    def flags(keys, rr, w):
+        ecg = jax.vmap(trace_ecg_rate, in_axes=(0, None, 0))(keys, t, rr)
+        return lost_lock(ecg[:, start:], w[:, start:], rate_hz, LOCK_TOL, LOCK_S)
+
+    return jax.jit(flags)
+
+
 def hr_stats(rr_used: list[np.ndarray]) -> dict:
     """Fig. 10: heart rate 60 / RR of every simulated beat, and its beat-to-beat changes."""
     hr = [60.0 / r for r in rr_used]
@@ -265,6 +284,7 @@ def run(cfg: Fig11Config, ctx: RunContext) -> Results:
     locks = {name: lock_fn(pred, n_init, study.total_horizon, fs) for name, pred, _ in setups
              if hasattr(pred, "rate_track")}
     sources = _sources(cfg, ctx, duration, fs, k_subj)
+    ecg_lost = ecg_lock_fn(t, n_init, study.total_horizon, fs)
     synth_fn = jax.jit(lambda k, subj: synthetic_batch(k, t, tpl, subj, sigma, duration, with_rate=True))
     n_chunks = math.ceil(ev.trials / ev.chunk)
     ctx.expect(len(sources) * n_chunks)
@@ -281,7 +301,8 @@ def run(cfg: Fig11Config, ctx: RunContext) -> Results:
         def compute(lo, make=make, keys=keys):
             y, z, rr, w = make(keys[lo:lo + ev.chunk])
             beats = beats_in_span(np.asarray(rr), duration)
-            out = {"beats": np.concatenate(beats), "beat_counts": np.array([len(b) for b in beats])}
+            out = {"beats": np.concatenate(beats), "beat_counts": np.array([len(b) for b in beats]),
+                   "ecg_lost_lock": ecg_lost(keys[lo:lo + ev.chunk], rr, w)}
             for name, _, params in setups:
                 out[f"{name}/rmse"], out[f"{name}/maxabs"] = fns[name](params, z, y)
                 if name in locks:
@@ -289,19 +310,23 @@ def run(cfg: Fig11Config, ctx: RunContext) -> Results:
             return out
 
         per = {name: ([], [], []) for name, _, _ in setups}
-        used = []
+        used, ecg = [], []
         for lo in range(0, ev.trials, ev.chunk):
             hi = min(ev.trials, lo + ev.chunk)
             chunk = ctx.piece(f"s{si:04d}_t{lo:09d}", lambda: compute(lo),
                               f"subject {si + 1}/{len(sources)} {label} trials {lo}-{hi - 1}")
             used += np.split(chunk["beats"], np.cumsum(chunk["beat_counts"])[:-1])
+            ecg.append(chunk["ecg_lost_lock"])
             for name, _, _ in setups:
                 per[name][0].append(chunk[f"{name}/rmse"])
                 per[name][1].append(chunk[f"{name}/maxabs"])
                 if name in locks:
                     per[name][2].append(chunk[f"{name}/lost_lock"])
         hr = hr_stats(used)
-        subj_rows.append({"subject": label, "source": source, **hr})
+        ecg = np.concatenate(ecg).astype(bool)
+        trials[f"{label}/ecg_last_rr/lost_lock"] = ecg
+        subj_rows.append({"subject": label, "source": source, **hr, "ecg_lost_lock_n": int(ecg.sum()),
+                          "ecg_lost_lock_rate": float(ecg.mean())})
         msg = []
         for name, _, _ in setups:
             r, m = np.concatenate(per[name][0]), np.concatenate(per[name][1])
@@ -321,7 +346,8 @@ def run(cfg: Fig11Config, ctx: RunContext) -> Results:
                          "seed": cfg.seed, "dtype": cfg.dtype})
             msg.append(f"{name}={rm:.3f}" + ("" if lost is None else f" (lost lock {lost.mean():.1%})"))
         ctx.log(f"[{cfg.name}] subject {si + 1}/{len(sources)} {label}: HR {hr['mean_hr_bpm']:.1f} "
-                f"+- {hr['std_hr_bpm']:.1f} bpm; RMSE " + " ".join(msg))
+                f"+- {hr['std_hr_bpm']:.1f} bpm; RMSE " + " ".join(msg)
+                + f"; ideal-ECG rate lost lock {ecg.mean():.1%}")
     table = pd.DataFrame(rows, columns=RESULT_COLUMNS)
     subjects = pd.DataFrame(subj_rows, columns=SUBJECT_COLUMNS)
     keys = {"seed": cfg.seed, "trials": ev.trials, "chunk": ev.chunk,

@@ -131,10 +131,12 @@ def test_irregular_reads_a_result_set(shared_data, tmp_path, monkeypatch):
            "subjects": {"folder": "nsr2db_rr", "files": ["nsr003_rr_secs.txt"], "format": "nsr2db_rr", "units": "auto",
                         "out_of_range": "split", "n": 1}}
     (tmp_path / "fake.json").write_text(json.dumps({"config": cfg}))
-    np.savez(tmp_path / "fake_trials.npz", **{"nsr003_rr_secs.txt/ekf/lost_lock": np.array([1, 0, 1, 0, 0, 1], bool)})
+    np.savez(tmp_path / "fake_trials.npz", **{"nsr003_rr_secs.txt/ekf/lost_lock": np.array([1, 0, 1, 0, 0, 1], bool),
+                                              "nsr003_rr_secs.txt/ecg_last_rr/lost_lock": np.array([1, 1, 0, 0, 0, 0], bool)})
     monkeypatch.setattr(ab, "LOCK_SETS", ("fake", "absent"))
     rows = ab.run_irregular(tmp_path, log=lambda m: None)
     assert len(rows) == 1
     x = rows[0]
     assert (x["study"], x["subject"], x["trials"], x["lost"]) == ("fake", "nsr003_rr_secs.txt", 6, 3)
     assert 0 <= x["lost_irregular"] <= min(3, x["irregular_trials"]) and x["irregular_trials"] <= 6
+    assert (x["ecg_lost"], x["lost_and_ecg_lost"]) == (2, 1)

@@ -6,7 +6,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from mocomp.mocap.heart import phase_from_knots, rate_from_rr
+from mocomp.mocap.heart import last_beat_rate, phase_from_knots, rate_from_rr
 from mocomp.mocap.template import default_template, position
 from mocomp.models.predictors import make_predictor
 from mocomp.models.predictors.ekf import EKFState, lost_lock
@@ -37,6 +37,44 @@ def test_rate_from_rr_matches_numpy(dtype):
         ref[k] = 2 * np.pi / rr[j]
     got = np.asarray(rate_from_rr(jnp.asarray(t, dtype), jnp.asarray(rr, dtype), offset))
     np.testing.assert_allclose(got, ref, rtol=1e-5 if dtype == jnp.float32 else 1e-12)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_last_beat_rate_matches_numpy(dtype):
+    """The ideal-ECG rate: 2 pi / rr_{j-1} inside beat j, 2 pi / rr_0 in the first (plain loop)."""
+    rng = np.random.default_rng(2)
+    rr = rng.uniform(0.6, 1.2, 30)
+    offset = 0.61
+    t = np.arange(0, 20, 1 / FS)
+    beat_t = np.concatenate([[0.0], np.cumsum(rr)]) - offset * rr[0]
+    ref = np.empty_like(t)
+    for k, tk in enumerate(t):
+        j = 0
+        while j + 1 < rr.size and beat_t[j + 1] <= tk:
+            j += 1
+        ref[k] = 2 * np.pi / rr[max(j - 1, 0)]
+    got = np.asarray(last_beat_rate(jnp.asarray(t, dtype), jnp.asarray(rr, dtype), offset))
+    np.testing.assert_allclose(got, ref, rtol=1e-5 if dtype == jnp.float32 else 1e-12)
+
+
+def test_trace_ecg_rate_is_the_true_rate_one_beat_late():
+    """For the traces ``record_batch`` draws, ``trace_ecg_rate`` takes over, at every beat, the
+    true rate of the beat before (same phase offset), and equals it in the first beat."""
+    from mocomp.mocap.rr_traces import RecordWindows, record_batch, trace_ecg_rate
+    from mocomp.mocap.template import default_template
+
+    rr_rec = jnp.asarray(np.random.default_rng(3).uniform(0.55, 1.25, 80), jnp.float32)
+    rec = RecordWindows(rr_rec, jnp.arange(0, 40, dtype=jnp.int32), 30, "")
+    t = jnp.arange(0, 15, 1 / FS, dtype=jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(0), 6)
+    _, _, rr, w = record_batch(keys, t, default_template(), rec, 1.0, with_rate=True)
+    ecg = np.asarray(jax.vmap(trace_ecg_rate, in_axes=(0, None, 0))(keys, t, rr))
+    w = np.asarray(w)
+    for wi, ei in zip(w, ecg):
+        change = np.flatnonzero(np.diff(wi) != 0) + 1   # first samples of beats 1, 2, ...
+        assert change.size >= 10
+        np.testing.assert_array_equal(ei[:change[0]], wi[:change[0]])
+        np.testing.assert_array_equal(ei[change], wi[change - 1])
 
 
 def test_lost_lock_matches_numpy_runs():

@@ -151,6 +151,10 @@ def test_tiny_run_writes_the_result_set(tmp_path):
             assert row.lost_lock_rate < row.lost_lock_ci95_hi <= 1
         else:
             assert np.isnan(row.lost_lock_ci95_hi)
+    for row in subjects.itertuples():
+        ecg = trials[f"{row.subject}/ecg_last_rr/lost_lock"]
+        assert ecg.size == 6 and row.ecg_lost_lock_n == ecg.sum()
+        assert row.ecg_lost_lock_rate == pytest.approx(ecg.mean())
     meta = json.loads((tmp_path / "tiny.json").read_text())
     assert meta["kind"] == "fig11" and meta["inputs"] == {} and meta["columns"][0] == "study"
     (tmp_path / "tiny.png").unlink()
@@ -280,3 +284,34 @@ def test_sigkill_then_resume_gives_the_uninterrupted_csvs(tmp_path):
     for f in ("f11_kill.csv", "f11_kill_subjects.csv", "f11_kill_ordering.csv"):
         assert (tmp_path / "ref" / f).read_bytes() == (tmp_path / "run" / f).read_bytes(), f
     assert not work.exists()
+
+
+def test_ideal_ecg_reference_loses_lock_only_where_the_rate_outruns_a_beat():
+    """The ideal-ECG rate (the last completed RR) is off by the change of every beat: a steady
+    rate keeps lock, one step 0.6 -> 1.0 s is off for one 1.0 s beat (< 2 s: kept), alternating
+    0.6 / 1.0 s beats are off all the time (lost)."""
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.experiments.studies.fig11 import ecg_lock_fn
+    from mocomp.mocap.heart import rate_from_rr
+    from mocomp.mocap.rr_traces import trace_ecg_rate
+
+    fs, n_init = 28.0, 280
+    t = jnp.arange(0, 20.0, 1 / fs, dtype=jnp.float32)
+    steady = np.full(40, 0.8)
+    step = np.concatenate([np.full(22, 0.6), np.full(18, 1.0)])
+    alt = np.tile([0.6, 1.0], 20)
+    rr = jnp.asarray(np.stack([steady, step, alt]), jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+
+    def true_rate(key, rr_i):  # the rate of the trace drawn from ``key``: same offset as trace_ecg_rate
+        _, k_tr = jax.random.split(key)
+        k_off, _ = jax.random.split(k_tr)
+        return rate_from_rr(t, rr_i, jax.random.uniform(k_off, (), t.dtype))
+
+    w = jax.vmap(true_rate)(keys, rr)
+    ecg = jax.vmap(trace_ecg_rate, in_axes=(0, None, 0))(keys, t, rr)
+    assert np.any(np.asarray(ecg) != np.asarray(w))
+    lost = np.asarray(ecg_lock_fn(t, n_init, 1, fs)(keys, rr, w))
+    assert lost.tolist() == [False, False, True]
