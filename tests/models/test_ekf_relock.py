@@ -23,7 +23,10 @@ def _x64():
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_rate_from_rr_matches_numpy(dtype):
+@pytest.mark.parametrize("fn,late", [(rate_from_rr, 0), (last_beat_rate, 1)], ids=["true", "ideal_ecg"])
+def test_beat_rates_match_numpy(fn, late, dtype):
+    """2 pi / rr_j inside beat j (the true rate) and 2 pi / rr_{j-1} (the ideal ECG's, rr_0 in the
+    first beat), against a plain loop over samples."""
     rng = np.random.default_rng(1)
     rr = rng.uniform(0.6, 1.2, 30)
     offset = 0.37
@@ -34,26 +37,8 @@ def test_rate_from_rr_matches_numpy(dtype):
         j = 0
         while j + 1 < rr.size and beat_t[j + 1] <= tk:
             j += 1
-        ref[k] = 2 * np.pi / rr[j]
-    got = np.asarray(rate_from_rr(jnp.asarray(t, dtype), jnp.asarray(rr, dtype), offset))
-    np.testing.assert_allclose(got, ref, rtol=1e-5 if dtype == jnp.float32 else 1e-12)
-
-
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_last_beat_rate_matches_numpy(dtype):
-    """The ideal-ECG rate: 2 pi / rr_{j-1} inside beat j, 2 pi / rr_0 in the first (plain loop)."""
-    rng = np.random.default_rng(2)
-    rr = rng.uniform(0.6, 1.2, 30)
-    offset = 0.61
-    t = np.arange(0, 20, 1 / FS)
-    beat_t = np.concatenate([[0.0], np.cumsum(rr)]) - offset * rr[0]
-    ref = np.empty_like(t)
-    for k, tk in enumerate(t):
-        j = 0
-        while j + 1 < rr.size and beat_t[j + 1] <= tk:
-            j += 1
-        ref[k] = 2 * np.pi / rr[max(j - 1, 0)]
-    got = np.asarray(last_beat_rate(jnp.asarray(t, dtype), jnp.asarray(rr, dtype), offset))
+        ref[k] = 2 * np.pi / rr[max(j - late, 0)]
+    got = np.asarray(fn(jnp.asarray(t, dtype), jnp.asarray(rr, dtype), offset))
     np.testing.assert_allclose(got, ref, rtol=1e-5 if dtype == jnp.float32 else 1e-12)
 
 
