@@ -9,8 +9,10 @@ A. Heart-rate variability of the Fig. 11 subjects, scaled.  The five synthetic s
    fixed rate at the subject's mean).  40 s at 28 Hz, sigma_R = 1.30 mm, 30 s to initialise,
    10 s evaluated, 1 sample ahead.  Per (subject, s): the std of the beat-to-beat heart-rate
    change (bpm per beat, the beats simulated), and the RMSE of AR, fading AR, the paper's EKF,
-   the EKF with re-locking (``RELOCK``) and the EKF with the true rate (``ekf.known_rate``,
-   Section 7's ECG remark).  Where the RMSE crosses sigma_R, as a std of dHR, is interpolated.
+   the EKF with re-locking (``RELOCK``), the EKF with the true rate (``ekf.known_rate``: the
+   current beat's rate, which no causal sensor gives) and the same filter fed the rate an ideal ECG
+   reports (the last completed RR interval, ``mocap.heart.last_beat_rate``: Section 7's ECG
+   remark taken causally).  Where the RMSE crosses sigma_R, as a std of dHR, is interpolated.
 B. Section 5.4's beat-to-beat Gaussian rate, sigma_HR in ``SIGMA_HR`` around 60 bpm
    (``mocap.traces``), sigma_R = 1.30 mm, 20 s to initialise, 20 s evaluated, 3 samples ahead
    (107 ms, about the 89 ms of Section 5.4), the servo config's EKF parameters: the paper's EKF,
@@ -142,7 +144,8 @@ def _ekf(static: dict, vals: dict):
 
 
 def scorers(ekf_vals: dict, n_init: int, horizon: int, with_ar: bool):
-    """{name: jitted (z, y, w) -> (rmse (B,), lost (B,) or None)} of the compared predictors."""
+    """{name: jitted (z, y, w, e) -> (rmse (B,), lost (B,))} of the compared predictors; ``w`` the
+    true rate, ``e`` the rate an ideal ECG reports (the last completed RR; ``ekf_ecg_rate`` only)."""
     import jax
     import jax.numpy as jnp
 
@@ -157,13 +160,16 @@ def scorers(ekf_vals: dict, n_init: int, horizon: int, with_ar: bool):
         for name, fading in (("ar", 1.0), ("fading_ar", 0.985)):
             pred = make_predictor("ar", FS, order=30)
             params = pred.default_params()._replace(fading=jnp.float32(fading))
-            out[name] = jax.jit(jax.vmap(lambda z, y, w, pred=pred, params=params: (
+            out[name] = jax.jit(jax.vmap(lambda z, y, w, e, pred=pred, params=params: (
                 rms(rollout(pred, params, z, n_init, horizon), y), jnp.zeros((), bool))))
     for name, static in (("ekf", {}), ("ekf_relock", RELOCK)):
-        out[name] = ekf_scorer(static, ekf_vals, n_init, horizon)
+        fn = ekf_scorer(static, ekf_vals, n_init, horizon)
+        out[name] = lambda z, y, w, e, fn=fn: fn(z, y, w)
     pred, params = _ekf({}, ekf_vals)
-    out["ekf_known_rate"] = jax.jit(jax.vmap(lambda z, y, w: (
+    known = jax.jit(jax.vmap(lambda z, y, w: (
         rms(known_rate_rollout(pred, params, z, w, n_init, horizon), y), jnp.zeros((), bool))))
+    out["ekf_known_rate"] = lambda z, y, w, e: known(z, y, w)
+    out["ekf_ecg_rate"] = lambda z, y, w, e: known(z, y, e)
     return out
 
 
@@ -192,7 +198,7 @@ def run_variability(trials: int, log=print) -> list[dict]:
     import jax.numpy as jnp
 
     from mocomp.mocap.rr_synth import DEFAULT_POPULATION, draw_subject, subject_rr
-    from mocomp.mocap.rr_traces import rr_trace, rr_trace_rate
+    from mocomp.mocap.rr_traces import rr_trace, rr_trace_rate, trace_ecg_rate
     from mocomp.mocap.sensor import sample_times
     from mocomp.mocap.template import default_template
 
@@ -213,12 +219,12 @@ def run_variability(trials: int, log=print) -> list[dict]:
                 k_rr, k_tr = jax.random.split(key)  # as rr_traces.synthetic_batch
                 rr = scale_rr(subject_rr(k_rr, subj, duration), subj.mean_rr_s, s)
                 y, z = rr_trace(k_tr, t, tpl, rr, jnp.float32(SIGMA))
-                return y, z, rr, rr_trace_rate(k_tr, t, rr)
+                return y, z, rr, rr_trace_rate(k_tr, t, rr), trace_ecg_rate(key, t, rr)
 
-            y, z, rr, w = make(keys)
+            y, z, rr, w, e = make(keys)
             sd = std_dhr(np.asarray(rr), duration)
             for name, fn in fns.items():
-                r, lost = fn(z, y, w)
+                r, lost = fn(z, y, w, e)
                 rows.append(_row("A_variability", f"synthetic_{si + 1}", s, float("nan"), sd, name, r,
                                  np.asarray(lost), name in ("ekf", "ekf_relock")))
             log(f"A synthetic_{si + 1} s={s:g} std_dHR={sd:.2f}: " + ", ".join(
@@ -233,7 +239,7 @@ def run_sigma_hr(trials: int, log=print, ekf_vals: dict | None = None, sigma_hr=
     import jax
     import jax.numpy as jnp
 
-    from mocomp.mocap.heart import n_beats_needed, phase_from_rr, rate_from_rr, rr_gaussian
+    from mocomp.mocap.heart import last_beat_rate, n_beats_needed, phase_from_rr, rate_from_rr, rr_gaussian
     from mocomp.mocap.sensor import sample_times
     from mocomp.mocap.template import default_template, position
     from mocomp.mocap.traces import cardiac_trace, make_condition
@@ -259,16 +265,16 @@ def run_sigma_hr(trials: int, log=print, ekf_vals: dict | None = None, sigma_hr=
             k_phase, k_rr = jax.random.split(k_hr)
             u = jax.random.uniform(k_phase, (), jnp.float32)
             rr = rr_gaussian(k_rr, n_beats, cond.bpm, cond.sigma_hr_bpm)
-            return y, z, rr, rate_from_rr(t, rr, u), phase_from_rr(t, rr, u)
+            return y, z, rr, rate_from_rr(t, rr, u), phase_from_rr(t, rr, u), last_beat_rate(t, rr, u)
 
-        y, z, rr, w, ph = make(keys)
+        y, z, rr, w, ph, e = make(keys)
         if shr > 0:  # the rate belongs to these traces: the template at the RR phase is y
             err = float(jnp.max(jnp.abs(position(tpl, ph) - y)))
             if err > 1e-2:
                 raise RuntimeError(f"sigma_HR {shr}: reconstructed RR phase misses the trace by {err} mm")
         sd = std_dhr(np.asarray(rr), duration)
         for name, fn in fns.items():
-            r, lost = fn(z, y, w)
+            r, lost = fn(z, y, w, e)
             rows.append(_row(part, label, float("nan"), shr, sd, name, r, np.asarray(lost),
                              name in ("ekf", "ekf_relock")))
         log(f"{part} {label} sigma_HR={shr:g} std_dHR={sd:.2f}: " + ", ".join(
@@ -528,14 +534,16 @@ def report_ab(df) -> list[str]:
     a = df[df["part"] == "A_variability"]
     lines = ["", "## A. Fig. 11 synthetic subjects, RR deviations from the subject mean scaled by s", "",
              "RMSE (mm), 1 sample ahead; lost = EKF lost-lock rate.", "",
-             "| subject | s | std dHR (bpm/beat) | AR | fading AR | EKF (lost) | EKF re-lock (lost) | EKF known rate |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| subject | s | std dHR (bpm/beat) | AR | fading AR | EKF (lost) | EKF re-lock (lost) | EKF known rate "
+             "| EKF ideal-ECG rate |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for (subj, s), g in a.groupby(["subject", "scale"], sort=False):
         m = g.set_index("predictor")
         lines.append(f"| {subj} | {s:g} | {m['std_dhr_bpm'].iloc[0]:.2f} | {m.loc['ar', 'rmse_mean_mm']:.3f} | "
                      f"{m.loc['fading_ar', 'rmse_mean_mm']:.3f} | {m.loc['ekf', 'rmse_mean_mm']:.3f} "
                      f"({m.loc['ekf', 'lost_lock_rate']:.2f}) | {m.loc['ekf_relock', 'rmse_mean_mm']:.3f} "
-                     f"({m.loc['ekf_relock', 'lost_lock_rate']:.2f}) | {m.loc['ekf_known_rate', 'rmse_mean_mm']:.3f} |")
+                     f"({m.loc['ekf_relock', 'lost_lock_rate']:.2f}) | {m.loc['ekf_known_rate', 'rmse_mean_mm']:.3f} | "
+                     f"{m.loc['ekf_ecg_rate', 'rmse_mean_mm']:.3f} |")
     lines += ["", "Where the RMSE reaches sigma_R, as a std of dHR per beat (interpolated in s; NaN: not "
               "within the range), against the subject's own std dHR (s = 1):", "",
               "| subject | std dHR at s = 1 | AR crosses at | fading AR crosses at |", "|---|---|---|---|"]
@@ -548,13 +556,13 @@ def report_ab(df) -> list[str]:
     b = df[df["part"] == "B_sigma_hr"]
     lines += ["", "## B. Section 5.4: Gaussian beat-to-beat rate around 60 bpm, 3 samples (107 ms) ahead", "",
               "| sigma_HR (bpm) | std dHR (bpm/beat) | EKF (lost) | EKF re-lock (lost) | EKF known rate | "
-              "rate-estimation share (EKF - known) |", "|---|---|---|---|---|---|"]
+              "rate-estimation share (EKF - known) | EKF ideal-ECG rate |", "|---|---|---|---|---|---|---|"]
     for shr, g in b.groupby("sigma_hr_bpm", sort=True):
         m = g.set_index("predictor")
         e, k = m.loc["ekf", "rmse_mean_mm"], m.loc["ekf_known_rate", "rmse_mean_mm"]
         lines.append(f"| {shr:g} | {m['std_dhr_bpm'].iloc[0]:.2f} | {e:.3f} ({m.loc['ekf', 'lost_lock_rate']:.2f}) | "
                      f"{m.loc['ekf_relock', 'rmse_mean_mm']:.3f} ({m.loc['ekf_relock', 'lost_lock_rate']:.2f}) | "
-                     f"{k:.3f} | {e - k:.3f} |")
+                     f"{k:.3f} | {e - k:.3f} | {m.loc['ekf_ecg_rate', 'rmse_mean_mm']:.3f} |")
     b2 = df[df["part"] == "B2_q_omega"]
     if len(b2):
         hi = b2["sigma_hr_bpm"].max()
@@ -596,7 +604,13 @@ def findings(df) -> list[str]:
         + (" Every subject's own variability lies above its crossing: the AR's Fig. 11 error above "
            "sigma_R is the subjects' beat-to-beat variability." if explained else ""),
         f"- EKF with the true rate: {rng(known)} mm over every cell of A and B; the rest of the EKF's "
-        f"error is rate estimation.",
+        f"error is rate estimation. Fed the ideal ECG's rate instead (the last completed beat's, the "
+        f"causal reading of Section 7) it gives {rng(sel(a, 'ekf_ecg_rate', scale=1.0)['rmse_mean_mm'])} mm in A "
+        f"at s = 1 (re-locking EKF {rng(sel(a, 'ekf_relock', scale=1.0)['rmse_mean_mm'])}) and "
+        f"{rng(sel(b, 'ekf_ecg_rate')['rmse_mean_mm'])} mm in B (the paper's EKF "
+        f"{rng(sel(b, 'ekf')['rmse_mean_mm'])}): the last beat's rate, imposed, is worse than the "
+        f"filter's own estimate (in B, with independent per-beat rates, it says nothing about the "
+        f"current beat).",
         f"- EKF (paper) lost lock at s = 1 on {rng(sel(a, 'ekf', scale=1.0)['lost_lock_rate'])} of the trials; "
         f"with re-locking {rng(sel(a, 'ekf_relock')['lost_lock_rate'])} (A) and "
         f"{rng(sel(b, 'ekf_relock')['lost_lock_rate'])} (B).",
@@ -628,7 +642,19 @@ def main(argv=None) -> None:
     ap.add_argument("--select-trials", type=int, default=300, help="trials per subject of part C")
     ap.add_argument("--parts", default="ABCDE", help="the parts to run (letters of A-E)")
     ap.add_argument("--results", default="results", help="where the committed Fig. 11 record sets are (part D)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="only rewrite <out>/fig11_ablation.md from the CSVs already in <out>")
     a = ap.parse_args(argv)
+    if a.report_only:
+        out = Path(a.out)
+        try:
+            df, irr, modes = (pd.read_csv(out / f) for f in ("fig11_ablation.csv", "fig11_lock_irregular.csv",
+                                                             "fig11_lock_modes.csv"))
+        except (FileNotFoundError, pd.errors.EmptyDataError) as e:
+            ap.error(f"--report-only needs the CSVs of a run in --out: {e}")
+        (out / "fig11_ablation.md").write_text(report(df, irr, modes))
+        print(f"wrote {out / 'fig11_ablation.md'}")
+        return
     if a.trials < 2:
         ap.error(f"--trials = {a.trials}; allowed >= 2")
     if a.select_trials < 2:

@@ -71,8 +71,15 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     assert modes["near_half"].iloc[0] + modes["below_0.4"].iloc[0] + modes["other"].iloc[0] == modes["lost"].iloc[0]
     df = pd.read_csv(tmp_path / "fig11_ablation.csv")
     assert list(df.columns) == ab.COLUMNS
-    assert set(df["predictor"]) == {"ar", "fading_ar", "ekf", "ekf_relock", "ekf_known_rate"}
-    assert len(df) == 2 * 5 + 2 * 3 + 2 * 3 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
+    assert set(df["predictor"]) == {"ar", "fading_ar", "ekf", "ekf_relock", "ekf_known_rate", "ekf_ecg_rate"}
+    assert len(df) == 2 * 6 + 2 * 4 + 2 * 4 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
+    # at a fixed rate the ideal ECG reports the true rate: the two known-rate filters agree exactly
+    fixed = df[((df["part"] == "A_variability") & (df["scale"] == 0)) | ((df["part"] == "B_sigma_hr") & (df["sigma_hr_bpm"] == 0))]
+    for _, g in fixed.groupby(["part"]):
+        m = g.set_index("predictor")["rmse_mean_mm"]
+        assert m["ekf_ecg_rate"] == m["ekf_known_rate"]
+    varied = df[(df["part"] == "B_sigma_hr") & (df["sigma_hr_bpm"] == 4.0)].set_index("predictor")["rmse_mean_mm"]
+    assert varied["ekf_ecg_rate"] != varied["ekf_known_rate"]
     # B2 at q_omega = 1e-3 is part B itself (the servo config's q_omega): the same traces, the same numbers
     b = df[df["part"] == "B_sigma_hr"].set_index(["sigma_hr_bpm", "predictor"])["rmse_mean_mm"]
     b2 = df[(df["part"] == "B2_q_omega") & (df["subject"] == "q_omega=0.001")].set_index(["sigma_hr_bpm", "predictor"])
@@ -81,9 +88,13 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     assert (df[(df["part"] == "A_variability") & (df["scale"] == 0)]["std_dhr_bpm"] == 0).all()
     md = (tmp_path / "fig11_ablation.md").read_text()
     assert "## A." in md and "## B." in md and "### B2." in md and "synthetic_1" in md and "q_omega = " in md
+    (tmp_path / "fig11_ablation.md").unlink()      # --report-only redraws the same report from the CSVs
+    ab.main(["--report-only", "--out", str(tmp_path)])
+    assert (tmp_path / "fig11_ablation.md").read_text() == md
 
 
-@pytest.mark.parametrize("args", [["--trials", "1"], ["--select-trials", "1"], ["--parts", "AX"], ["--parts", ""]])
+@pytest.mark.parametrize("args", [["--trials", "1"], ["--select-trials", "1"], ["--parts", "AX"], ["--parts", ""],
+                                  ["--report-only"]])
 def test_bad_arguments_exit_2(tmp_path, args):
     with pytest.raises(SystemExit) as e:
         ab.main(args + ["--out", str(tmp_path)])
