@@ -47,9 +47,14 @@ def rate_from_rr(t: jax.Array, rr_s: jax.Array, offset: jax.Array | float = 0.0)
     """True instantaneous heart rate (rad/s) at times ``t`` of ``phase_from_rr``: 2*pi / rr_j
     inside beat j (the slope of the phase), the first/last interval's rate outside the beats."""
     rr_s = jnp.asarray(rr_s)
+    return TWO_PI / rr_s[beat_index(t, rr_s, offset)]
+
+
+def beat_index(t: jax.Array, rr_s: jax.Array, offset: jax.Array | float = 0.0) -> jax.Array:
+    """Index j of the beat of ``phase_from_rr`` holding each time of ``t`` (clipped to the
+    intervals given)."""
     beat_t = jnp.concatenate([jnp.zeros((1,), rr_s.dtype), jnp.cumsum(rr_s)]) - offset * rr_s[0]
-    j = jnp.clip(jnp.searchsorted(beat_t, t, side="right") - 1, 0, rr_s.shape[0] - 1)
-    return TWO_PI / rr_s[j]
+    return jnp.clip(jnp.searchsorted(beat_t, t, side="right") - 1, 0, rr_s.shape[0] - 1)
 
 
 def last_beat_rate(t: jax.Array, rr_s: jax.Array, offset: jax.Array | float = 0.0) -> jax.Array:
@@ -59,9 +64,7 @@ def last_beat_rate(t: jax.Array, rr_s: jax.Array, offset: jax.Array | float = 0.
     tracking (Yuen et al. 2009, Section 7: "ECG information could be used to obtain direct
     measurements of heart rate")."""
     rr_s = jnp.asarray(rr_s)
-    beat_t = jnp.concatenate([jnp.zeros((1,), rr_s.dtype), jnp.cumsum(rr_s)]) - offset * rr_s[0]
-    j = jnp.clip(jnp.searchsorted(beat_t, t, side="right") - 1, 0, rr_s.shape[0] - 1)
-    return TWO_PI / rr_s[jnp.maximum(j - 1, 0)]
+    return TWO_PI / rr_s[jnp.maximum(beat_index(t, rr_s, offset) - 1, 0)]
 
 
 def phase_step(t: jax.Array, bpm0: float, delta_bpm: jax.Array | float, t_step: float,
