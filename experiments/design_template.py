@@ -13,7 +13,7 @@ minimising
 from several random starts (Powell), and prints the coefficients and statistics.  Run:
 ``python -m mocomp.experiments.design_template``.
 
-The problem is under-determined: four targets and inequality penalties for 24 unknowns, so many
+The problem is under-determined: four targets and inequality penalties for 2m unknowns, so many
 coefficient sets reach an objective of ~1e-25, and which one Powell returns from the same seed
 depends on the NumPy / SciPy build (the committed ``mocap.template._DEFAULT_AMP/_DEFAULT_PHASE``
 came from the first run, rounded to 4 digits; NumPy 2.4 / SciPy 1.17 return another exact

@@ -433,10 +433,12 @@ def run_irregular(results: Path, log=print) -> list[dict]:
             irr = irregular(np.asarray(rr), duration)
             label = Path(series.source).name
             lost = flags[f"{label}/ekf/lost_lock"].astype(bool)
-            ecg = flags[f"{label}/ecg_last_rr/lost_lock"].astype(bool)
+            k_ecg = f"{label}/ecg_last_rr/lost_lock"   # absent from result sets made before it was stored
+            ecg = flags[k_ecg].astype(bool) if k_ecg in flags.files else None
             rows.append({"study": name, "subject": label, "trials": int(lost.size), "irregular_trials": int(irr.sum()),
                          "lost": int(lost.sum()), "lost_irregular": int((lost & irr).sum()),
-                         "ecg_lost": int(ecg.sum()), "lost_and_ecg_lost": int((lost & ecg).sum())})
+                         "ecg_lost": np.nan if ecg is None else int(ecg.sum()),
+                         "lost_and_ecg_lost": np.nan if ecg is None else int((lost & ecg).sum())})
             log(f"D {name} {label}: {rows[-1]}")
     return rows
 

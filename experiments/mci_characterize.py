@@ -12,7 +12,7 @@ discrete loop is only drawn for comparison in the Bode plot):
   -3 dB point by log-linear interpolation; roll-off = least-squares slope of |T| in dB per decade
   over two octaves above the corner (2 to 8 times f_-3dB);
 * step: a 0.2 mm step (linear range), the mean of ``n_rep_step`` noisy runs (one count is 6.6 %
-  of it, one run's true-position noise about 1 %): overshoot = (peak - final value) / step, the
+  of it, one run's true-position noise about 3 %): overshoot = (peak - final value) / step, the
   final value the mean of the last 100 ms (the textbook definition), and 10-90 % rise time; a
   20 mm step (force- and back-EMF-limited) for the peak speed and acceleration (paper: 290 mm/s,
   17.5 m/s^2).  The peak of a noisy mean is biased up by the noise left in it (the largest of
