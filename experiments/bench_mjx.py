@@ -1,4 +1,4 @@
-"""Benchmark: throughput of the MJX rollouts (issue 8), batched over traces, compile separately.
+"""Benchmark: throughput of the MJX rollouts, batched over traces, compile separately.
 
     python -m mocomp.experiments.bench_mjx [--systems mci servo arm arm_step] [--batch 1 16 256] [--seconds 2]
                                     [--dtype float32] [--repeat 3] [--out results/bench]

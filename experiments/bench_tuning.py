@@ -1,4 +1,4 @@
-"""What ``jax.checkpoint`` costs and saves for gradients through long filter scans (issue 7).
+"""What ``jax.checkpoint`` costs and saves for gradients through long filter scans.
 
 The EKF (8 harmonics) on 40 s traces at 28 Hz: 1120 samples, 280 to start the filter, 560 filtered
 before the 280 scored 3-sample-ahead predictions -- ~1100 filter steps per trace in the gradient.

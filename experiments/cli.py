@@ -117,8 +117,14 @@ def _cmd_list(args) -> int:
     for name, entry in CORRELATION_MODELS.items():
         print(f"  {name:22s} {entry.doc}")
     print("predictors ([predictors.<name>]):")
-    for name, (cls, _) in sorted(PREDICTORS.items()):
-        print(f"  {name:22s} {(cls.__doc__ or '').strip().splitlines()[0]}")
+    for name, (cls, kw) in sorted(PREDICTORS.items()):
+        defaults = ", ".join(f"{k.removeprefix('default_')} = {v}" for k, v in kw.items() if k != "name")
+        print(f"  {name:22s} {(cls.__doc__ or '').strip().splitlines()[0]}" + (f" ({defaults})" if defaults else ""))
+    from mocomp.mocap.template import TEMPLATES
+
+    print("cycle templates (sweep studies: motion.template):")
+    for name, (amp, _) in TEMPLATES.items():
+        print(f"  {name:22s} {len(amp)}-harmonic mitral-annulus cycle (mocap.template)")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""What the two gradient-tuning studies share (issue 7; ``studies/tune_predictor.py``,
+"""What the two gradient-tuning studies share (``studies/tune_predictor.py``,
 ``studies/tune_servo.py``): the optimiser section of their configs, the ``[predictors.<name>]``
 / ``[predictor]`` table with its ``tune = [...]`` list, one optimisation as a resumable piece
 (``optimize_piece``: the optimizer state is saved every ``optim.save_every`` steps and an

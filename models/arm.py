@@ -53,7 +53,7 @@ Parameters (``KR240``; every one an input except T):
   velocity loop w_v = 4 Kv = 80 rad/s (critically damped pair), no velocity feed-forward
   (k_ff = 0): the classical following error V / Kv = 50 ms.  The generator's inner loops run at the
   servo's bandwidth (k_vel = Kv, k_acc = w_v).  These are class values, not KUKA-published ones.
-* Latencies: IR tracking 60 Hz (the paper's IGT FlashPoint 5000 class; the issue's "60+ Hz"),
+* Latencies: IR tracking 60 Hz (the paper's IGT FlashPoint 5000 class; "60+ Hz"),
   KUKA RSI command cycle 12 ms (IPO mode; 4 ms in IPO_FAST).
 
 The closed loop from the target to the focus is thus, on a ramp, a lag of L + T + 1 / Kv, and near

@@ -109,7 +109,7 @@ def trajgen_numpy(r: np.ndarray, prm: dict, dt: float, p0=None) -> np.ndarray:
 class PipelineLatency:
     """Mean latencies of the tracking chain (s), summed into the pure delay ahead of the
     generator.  Defaults: IR tracking at 60 Hz with one frame of processing (the paper's IGT
-    FlashPoint 5000 class; the issue's "60+ Hz"), a 12 ms robot command cycle (KUKA RSI IPO
+    FlashPoint 5000 class; "60+ Hz"), a 12 ms robot command cycle (KUKA RSI IPO
     mode: the KR C controller's interpolation cycle)."""
 
     ir_rate_hz: float = 60.0

@@ -1,4 +1,4 @@
-"""Gradient tuning of the predictors' noise terms (issue 7; Yuen et al. 2009 set them "through
+"""Gradient tuning of the predictors' noise terms (Yuen et al. 2009 set them "through
 experimentation", Section 4.2).
 
 For every predictor of ``[predictors.*]`` and every condition of ``[conditions.*]``, the tunable
@@ -240,7 +240,7 @@ STUDY = Study(
     config=TunePredictorConfig,
     run=run,
     plot=plot,
-    doc="Gradient tuning of the predictors' noise terms per condition and on a mixed set (issue 7).",
+    doc="Gradient tuning of the predictors' noise terms per condition and on a mixed set.",
     trials_key="data.train_traces",
     tiny=("predictors={fading_ar={order=4}}", "conditions={fixed_60={bpm=60.0}}", "data.init_s=11",
           "data.eval_s=1", "data.train_traces=2", "data.mixed_traces=2", "data.eval_traces=2",

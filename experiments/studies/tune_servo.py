@@ -1,4 +1,4 @@
-"""End-to-end gradient tuning of the 3DUS servo chain (issue 7; Yuen et al. 2009, Sections 5.4 and
+"""End-to-end gradient tuning of the 3DUS servo chain (Yuen et al. 2009, Sections 5.4 and
 6): predictor -> Whittaker-Shannon interpolation -> I-PD at 1 kHz -> the MCI in MJX
 (``experiments.servo_pipeline``), on short traces.
 
@@ -266,7 +266,7 @@ STUDY = Study(
     config=TuneServoConfig,
     run=run,
     plot=plot,
-    doc="End-to-end gradient tuning of predictor and PID gains through the MJX servo chain (issue 7).",
+    doc="End-to-end gradient tuning of predictor and PID gains through the MJX servo chain.",
     trials_key="chain.train_traces",
     tiny=("chain.init_s=10", "chain.lead_s=0.5", "chain.eval_s=0.3", "chain.train_traces=1",
           "chain.eval_traces=1", "stages.predictor_steps=1", "stages.pid_steps=1", "stages.joint_steps=1",

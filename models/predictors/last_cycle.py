@@ -37,6 +37,8 @@ class LastCycleState(NamedTuple):
 
 @dataclass(frozen=True)
 class LastCycle(XLAOnly):
+    """The previous heart cycle as the prediction of the next, its length re-estimated every sample."""
+
     rate_hz: float = 28.0
     n_fft: int = 280
     nfft: int = 4096  # zero-padded FFT length (see spectral.dominant_frequency)

@@ -42,6 +42,8 @@ class WFLCState(NamedTuple):
 
 @dataclass(frozen=True)
 class WFLC(XLAOnly):
+    """Weighted-frequency Fourier linear combiner: m harmonics, adaptive frequency and weights (LMS)."""
+
     harmonics: int = 8
     n_init: int = 280
     rate_hz: float = 28.0

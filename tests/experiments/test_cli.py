@@ -184,3 +184,20 @@ def test_out_that_is_a_folder_exits_2(tmp_path, capsys, command):
     assert main(argv) == 2
     assert "is a folder; give a file name" in capsys.readouterr().err
     assert not any(folder.iterdir())
+
+
+def test_list_names_every_study_model_predictor_and_template(capsys):
+    """``mocomp list``: one line for each registered study kind, correlation model, predictor (with
+    its registry defaults) and built-in cycle template."""
+    from mocomp.experiments.registry import STUDIES
+    from mocomp.mocap.template import TEMPLATES
+    from mocomp.models.correlation_models import CORRELATION_MODELS
+    from mocomp.models.predictors import PREDICTORS
+
+    assert main(["list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    names = {ln.split()[0] for ln in lines if ln.startswith("  ")}
+    assert set(STUDIES) | set(CORRELATION_MODELS) | set(PREDICTORS) | set(TEMPLATES) <= names
+    fading = next(ln for ln in lines if ln.split()[:1] == ["fading_ar"])
+    assert "fading = 0.985" in fading
+    assert not any("issue" in ln.lower() for ln in lines)
