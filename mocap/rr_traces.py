@@ -44,28 +44,32 @@ def prepare_record(series: RRSeries, duration_s: float, dtype=jnp.float32) -> Re
                          jnp.asarray(starts, jnp.int32), n_beats, series.source)
 
 
+def _phase_offset(k_trace: jax.Array, dtype) -> jax.Array:
+    """The fraction of the first beat already elapsed at t = 0 of the trace drawn from ``k_trace``
+    (``rr_trace``; ``rr_trace_rate`` and ``trace_ecg_rate`` take the same)."""
+    k_off, _ = jax.random.split(k_trace)
+    return jax.random.uniform(k_off, (), dtype)
+
+
 def rr_trace(key: jax.Array, t: jax.Array, tpl: CycleTemplate, rr_s: jax.Array, sigma_mm):
     """(y, z) of one trace whose beats follow ``rr_s``, starting at a random phase of the first beat."""
-    k_off, k_noise = jax.random.split(key)
-    offset = jax.random.uniform(k_off, (), t.dtype)
-    y = position(tpl, phase_from_rr(t, rr_s.astype(t.dtype), offset))
+    _, k_noise = jax.random.split(key)
+    y = position(tpl, phase_from_rr(t, rr_s.astype(t.dtype), _phase_offset(key, t.dtype)))
     return y, add_noise(k_noise, y, sigma_mm)
 
 
 def rr_trace_rate(key: jax.Array, t: jax.Array, rr_s: jax.Array) -> jax.Array:
     """True instantaneous heart rate (rad/s) at ``t`` of the trace ``rr_trace(key, t, ., rr_s, .)``
     (the same phase offset)."""
-    k_off, _ = jax.random.split(key)
-    return rate_from_rr(t, rr_s.astype(t.dtype), jax.random.uniform(k_off, (), t.dtype))
+    return rate_from_rr(t, rr_s.astype(t.dtype), _phase_offset(key, t.dtype))
 
 
 def trace_ecg_rate(key: jax.Array, t: jax.Array, rr_s: jax.Array) -> jax.Array:
     """The ideal-ECG rate (``heart.last_beat_rate``, rad/s) at ``t`` of the trace that
-    ``record_batch`` / ``synthetic_batch`` draw from ``key`` with the intervals ``rr_s`` (the
-    same phase offset); vmappable over (key, rr_s)."""
+    ``record_batch`` / ``synthetic_batch`` draw from ``key`` (their per-trial key, split into
+    window / RR and trace keys) with the intervals ``rr_s``; vmappable over (key, rr_s)."""
     _, k_tr = jax.random.split(key)
-    k_off, _ = jax.random.split(k_tr)
-    return last_beat_rate(t, rr_s.astype(t.dtype), jax.random.uniform(k_off, (), t.dtype))
+    return last_beat_rate(t, rr_s.astype(t.dtype), _phase_offset(k_tr, t.dtype))
 
 
 def record_window(key: jax.Array, rr: jax.Array, starts: jax.Array, n_beats: int) -> jax.Array:
