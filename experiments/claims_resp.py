@@ -40,12 +40,21 @@ def regression_rms(source: str, paper: float = 0.61, rel: float = 0.5):
 
 
 def shift_detected(method: str = "deformation", shift: float = 5.0, at_least: float = 0.9):
+    """Paper ("Detecting Patient Motion"): a deviation above delta between predicted and X-ray
+    positions flags the shift.  Holds when at least ``at_least`` of the patients are flagged at the
+    first X-ray after a rigid ``shift`` mm with the calibrated delta; the row also states what
+    decides it (delta, the model's own deviation before the shift, the shift's deviation)."""
     def f(files):
         t = files.table()
         row = t[(t.method == method) & np.isclose(t.shift_mm, shift) & (t.delta.astype(str) == "calibrated")]
         v = float(row.tpr_next_xray.iloc[0])
         fa = float(row.false_alarms_per_min.iloc[0])
-        return f"{100 * v:.0f} % at the next X-ray ({fa:.2f} false alarms/min)", bool(v >= at_least)
+        # what decides it: the calibrated delta against the model's own deviation before any shift
+        # (95th percentile) and the deviation the shift makes at the next X-ray (median)
+        r = row.iloc[0]
+        return (f"{100 * v:.0f} % at the next X-ray ({fa:.2f} false alarms/min; δ {r.delta_mean_mm:.1f} mm, "
+                f"deviation before the shift p95 {r.dev_before_shift_p95_mm:.1f} mm, after it median "
+                f"{r.dev_after_shift_median_mm:.1f} mm)"), bool(v >= at_least)
     return f
 
 

@@ -18,7 +18,8 @@ NAMES = {"resp_train": "resp_training_size", "resp_corr": "resp_correlation",
 
 OPEN = {
     "S-margin": "the paper's deformation model halves the uncompensated error only just not (x0.52)",
-    "S-pm": "with the calibrated δ the deformation model catches fewer 5 mm shifts at the next X-ray",
+    "S-pm": "the deformation model's own deviation before a shift (p95) is as large as a 5 mm shift's, "
+            "so the calibrated δ lets a third of the shifts through",
     "S-breathing_lag_error": "the lag error at 2-4 mm/s comes out below the paper's 1-2 mm",
 }
 
