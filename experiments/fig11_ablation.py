@@ -233,9 +233,10 @@ def run_variability(trials: int, log=print) -> list[dict]:
 
 
 def run_sigma_hr(trials: int, log=print, ekf_vals: dict | None = None, sigma_hr=None, part: str = "B_sigma_hr",
-                 label: str = "60bpm") -> list[dict]:
+                 label: str = "60bpm", predictors: tuple[str, ...] | None = None) -> list[dict]:
     """Part B: Section 5.4's Gaussian beat-to-beat rate around 60 bpm (the servo config's EKF
-    parameters unless ``ekf_vals``; ``SIGMA_HR`` unless ``sigma_hr``)."""
+    parameters unless ``ekf_vals``; ``SIGMA_HR`` unless ``sigma_hr``; every scorer unless
+    ``predictors`` names some)."""
     import jax
     import jax.numpy as jnp
 
@@ -248,6 +249,7 @@ def run_sigma_hr(trials: int, log=print, ekf_vals: dict | None = None, sigma_hr=
     t = sample_times(duration, FS)
     tpl = default_template()
     fns = scorers(SERVO_EKF if ekf_vals is None else ekf_vals, n_init, horizon, with_ar=False)
+    fns = {k: f for k, f in fns.items() if predictors is None or k in predictors}
     n_beats = n_beats_needed(duration + 1.0, 60.0 + 10.0 + 5.0 * max(SIGMA_HR))
     rows = []
     for hi, shr in enumerate(SIGMA_HR):
@@ -286,11 +288,13 @@ def run_q_omega_scan(trials: int, log=print) -> list[dict]:
     """Part B2: is Section 5.4's degradation a matter of the EKF's rate process noise?  Part B at
     sigma_HR = 0 and the largest sigma_HR for each q_omega of ``Q_OMEGA_SCAN`` (sigma_w^2 = 1 for
     q_omega >= 5e-3, as the paper's Fig. 9B set-up; the servo config's values otherwise); the same
-    traces as part B."""
+    traces as part B.  Only the two EKFs that estimate the rate: the known-rate and ECG-rate
+    filters impose omega, so q_omega and sigma_omega^2 do not enter them (part B has their rows)."""
     rows = []
     for q in Q_OMEGA_SCAN:
         vals = dict(SERVO_EKF, q_omega=q, **({"sigma_omega_sq": 1.0} if q >= 5e-3 else {}))
-        rows += run_sigma_hr(trials, log, vals, (0.0, max(SIGMA_HR)), "B2_q_omega", f"q_omega={q:g}")
+        rows += run_sigma_hr(trials, log, vals, (0.0, max(SIGMA_HR)), "B2_q_omega", f"q_omega={q:g}",
+                             predictors=("ekf", "ekf_relock"))
     return rows
 
 

@@ -72,7 +72,8 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     df = pd.read_csv(tmp_path / "fig11_ablation.csv")
     assert list(df.columns) == ab.COLUMNS
     assert set(df["predictor"]) == {"ar", "fading_ar", "ekf", "ekf_relock", "ekf_known_rate", "ekf_ecg_rate"}
-    assert len(df) == 2 * 6 + 2 * 4 + 2 * 4 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
+    # A: 2 scales x 6 predictors; B: 2 sigma_HR x 4; B2: 2 sigma_HR x the 2 rate-estimating EKFs
+    assert len(df) == 2 * 6 + 2 * 4 + 2 * 2 and (df["n"] == 2).all() and np.isfinite(df["rmse_mean_mm"]).all()
     # at a fixed rate the ideal ECG reports the true rate: the two known-rate filters agree exactly
     fixed = df[((df["part"] == "A_variability") & (df["scale"] == 0)) | ((df["part"] == "B_sigma_hr") & (df["sigma_hr_bpm"] == 0))]
     for _, g in fixed.groupby(["part"]):
@@ -83,7 +84,8 @@ def test_tiny_run_writes_csv_and_report(tmp_path, monkeypatch):
     # B2 at q_omega = 1e-3 is part B itself (the servo config's q_omega): the same traces, the same numbers
     b = df[df["part"] == "B_sigma_hr"].set_index(["sigma_hr_bpm", "predictor"])["rmse_mean_mm"]
     b2 = df[(df["part"] == "B2_q_omega") & (df["subject"] == "q_omega=0.001")].set_index(["sigma_hr_bpm", "predictor"])
-    np.testing.assert_allclose(b2["rmse_mean_mm"].sort_index(), b.sort_index(), rtol=1e-6)
+    assert set(b2.index.get_level_values("predictor")) == {"ekf", "ekf_relock"}
+    np.testing.assert_allclose(b2["rmse_mean_mm"].sort_index(), b.loc[b2.index].sort_index(), rtol=1e-6)
     # s = 0 is a fixed rate: no beat-to-beat change
     assert (df[(df["part"] == "A_variability") & (df["scale"] == 0)]["std_dhr_bpm"] == 0).all()
     md = (tmp_path / "fig11_ablation.md").read_text()
