@@ -72,10 +72,14 @@ def controller_gains(controller, tau_s: float, dtype, latency_s: float | None = 
 
 def fit_table1(t1, dt: float) -> tuple[arm.GeneratorFit, dict]:
     """The one parameter fitted to Table 1 -- the generator time constant T
-    (``arm.fit_generator_tau``), every other parameter an input of the robot_lag config ``t1``
+    (``arm.fit_generator_tau``) to the numbers of ``paper.fit_to``, every other parameter an
+    input of the robot_lag config ``t1``
     -- and the predicted ramp lag of each stage (``arm.predicted_ramp_lag_s``)."""
+    from .studies.robot_lag import table1_ids
+
     mt, pp, c = t1.motion_table, t1.paper, t1.controller
     g = controller_values(c, 0.2)
+    use = [rid in pp.fit_to for rid in table1_ids(mt.speeds_mm_s)]
     fit = arm.fit_generator_tau(mt.speeds_mm_s, pp.rms_mm, pp.lag_s, mt.stroke_mm, mt.duration_s,
-                                mt.settle_s, dt, g, bounds=tuple(c.tau_bounds_s))
+                                mt.settle_s, dt, g, bounds=tuple(c.tau_bounds_s), use=use)
     return fit, arm.predicted_ramp_lag_s({**g, "tau_s": fit.tau_s})

@@ -515,23 +515,28 @@ class GeneratorFit(NamedTuple):
 
 
 def fit_generator_tau(speeds_mm_s, rms_mm, lag_s_paper, stroke_mm: float, duration_s: float,
-                      settle_s: float, dt: float, g: dict, bounds=(0.01, 1.0)) -> GeneratorFit:
+                      settle_s: float, dt: float, g: dict, bounds=(0.01, 1.0), use=None) -> GeneratorFit:
     """The one fitted parameter: T of the trajectory generator, by bounded scalar minimisation
-    of the squared relative residuals of Table 1's RMS errors and time lags (six numbers), every
-    other parameter held at its input value (``g``, floats).  The statistics are those applied to
-    the MJX arm (``table1_statistics`` of ``pipeline_response``)."""
+    of the squared relative residuals of Table 1's numbers selected by ``use`` (a boolean mask
+    over the RMS errors, then the time lags; all of them if None), every other parameter held at
+    its input value (``g``, floats).  The statistics are those applied to the MJX arm
+    (``table1_statistics`` of ``pipeline_response``); ``residuals`` are those of every number
+    (the fitted ones and the predicted ones), ``cost`` the fit's own."""
     from scipy.optimize import minimize_scalar
 
     rms_mm, lag_p = np.asarray(rms_mm, float), np.asarray(lag_s_paper, float)
+    use = np.ones(2 * rms_mm.size, bool) if use is None else np.asarray(use, bool)
+    if use.shape != (2 * rms_mm.size,) or not use.any():
+        raise ValueError(f"use must select at least one of the {2 * rms_mm.size} numbers (RMS errors, then lags)")
 
     def resid(tau):
         st = table1_statistics(speeds_mm_s, stroke_mm, duration_s, settle_s, dt, {**g, "tau_s": tau})
         return np.concatenate([(st[:, 0] - rms_mm) / rms_mm, (st[:, 1] - lag_p) / lag_p])
 
-    sol = minimize_scalar(lambda v: float(np.sum(resid(v) ** 2)), bounds=bounds, method="bounded",
+    sol = minimize_scalar(lambda v: float(np.sum(resid(v)[use] ** 2)), bounds=bounds, method="bounded",
                           options={"xatol": 1e-4})
     r = resid(sol.x)
-    return GeneratorFit(tau_s=float(sol.x), residuals=r, cost=float(r @ r))
+    return GeneratorFit(tau_s=float(sol.x), residuals=r, cost=float(r[use] @ r[use]))
 
 
 def gains_dict(g: TrackGains) -> dict:

@@ -148,6 +148,18 @@ def test_fit_recovers_a_known_generator_time_constant():
     fit = arm.fit_generator_tau(speeds, stats[:, 0], stats[:, 1], 20.0, 8.0, 1.0, DT, g)
     assert fit.tau_s == pytest.approx(0.15, abs=2e-3)
     assert fit.cost < 1e-4
+    # fitted to one number only (the lag at the first speed), it recovers T as well; the
+    # residuals cover every number, the cost only the fitted one
+    one = arm.fit_generator_tau(speeds, stats[:, 0], stats[:, 1], 20.0, 8.0, 1.0, DT, g,
+                                use=[False, False, True, False])
+    assert one.tau_s == pytest.approx(0.15, abs=2e-3)
+    assert one.residuals.shape == (4,) and one.cost == pytest.approx(one.residuals[2] ** 2)
+    # a wrong target for a number that is not fitted leaves T alone
+    bad_rms = stats[:, 0] * np.array([2.0, 1.0])
+    assert arm.fit_generator_tau(speeds, bad_rms, stats[:, 1], 20.0, 8.0, 1.0, DT, g,
+                                 use=[False, False, True, False]).tau_s == pytest.approx(one.tau_s, abs=1e-9)
+    with pytest.raises(ValueError, match="at least one"):
+        arm.fit_generator_tau(speeds, stats[:, 0], stats[:, 1], 20.0, 8.0, 1.0, DT, g, use=[False] * 4)
 
 
 def test_gain_values_refuse_unknown_names():

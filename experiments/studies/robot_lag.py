@@ -6,15 +6,16 @@ Procedure:
 1. offline kinematic check of the 5 cm compensation envelope about the treatment target
    (Discussion): IK reachability, joint limits, no self/floor collision (``arm.check_envelope``);
    the simulation is refused if it fails;
-2. the one fitted parameter: the trajectory generator's time constant T, least squares to the
-   paper's three RMS errors and three time lags on the reduced model of the chain
-   (``arm.fit_generator_tau``); everything else is an input: the pipeline latency (IR frames at
+2. the one fitted parameter: the trajectory generator's time constant T, fitted to the Table 1
+   numbers of ``paper.fit_to`` (default: the time lag at 6 mm/s, the number T sets one-to-one --
+   the ramp lag is L + T + (1 - k_ff) / Kv -- at the middle speed) on the reduced model of the
+   chain (``arm.fit_generator_tau``); everything else is an input: the pipeline latency (IR frames at
    60 Hz, the robot's 12 ms command cycle), the generator's limits and inner loops, the joint
    servo's position / velocity loops (``[controller]``, ``models.arm`` "Parameters");
 3. the motion-table experiment in MJX: the needle pointer (mocap target) moves back and forth
    over 20 mm at 3, 6, 10 mm/s; RMS error (Table 1 "RMS error"), time lag (shift of the target
    curve that best matches the robot curve) and phase shift 360 lag / period, beside the paper:
-   five of the six numbers are predictions (one degree of freedom went into T), so is the fall of
+   the numbers T was not fitted to are predictions (five of six by default), so is the fall of
    the lag with speed; the same rollouts without the pipeline latency give the lag of the arm and
    its controller alone;
 4. breathing-like motion (Lujan z0 - b cos^{2n}(pi t / tau - phi)) with the same arm: the lag
@@ -62,6 +63,9 @@ class PaperConfig:
     lag_s: tuple[float, ...] = field(default=(0.33, 0.30, 0.30), metadata=field_range(0.0, 5.0, False))
     phase_deg: tuple[float, ...] = field(default=(8.9, 16.5, 25.2), metadata=field_range(0.0, 360.0))
     breathing_lag_mm: tuple[float, ...] = field(default=(1.0, 2.0), metadata=field_range(0.0, 100.0))
+    fit_to: tuple[str, ...] = field(default=("lag_6",), metadata={
+        "doc": "the Table 1 numbers the generator time constant T is fitted to ('rms_<speed>' / "
+               "'lag_<speed>', e.g. 'lag_6'); every other number is a prediction"})
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,11 @@ class RobotLagConfig(Common):
     controller: ControllerConfig = ControllerConfig()
 
 
+def table1_ids(speeds_mm_s) -> list[str]:
+    """The ids of Table 1's numbers: the RMS errors, then the time lags, one per speed."""
+    return [f"{q}_{v:g}" for q in ("rms", "lag") for v in speeds_mm_s]
+
+
 def _validate(cfg: RobotLagConfig) -> None:
     n = len(cfg.motion_table.speeds_mm_s)
     if n == 0:
@@ -121,6 +130,11 @@ def _validate(cfg: RobotLagConfig) -> None:
         if got != n:
             raise ConfigError(f"paper.{key} has {got} value(s): it needs one value per speed of "
                               f"motion_table.speeds_mm_s ({n})")
+    allowed = table1_ids(cfg.motion_table.speeds_mm_s)
+    bad = [x for x in cfg.paper.fit_to if x not in allowed]
+    if bad or not cfg.paper.fit_to or len(set(cfg.paper.fit_to)) != len(cfg.paper.fit_to):
+        raise ConfigError(f"paper.fit_to = {list(cfg.paper.fit_to)}: allowed one or more distinct of "
+                          f"{allowed} (the RMS errors and time lags of motion_table.speeds_mm_s)")
     for key, v in (("motion_table.direction", cfg.motion_table.direction),
                    ("breathing.direction", cfg.breathing.direction)):
         if len(v) != 3 or not any(v):
@@ -184,16 +198,20 @@ def generator_peaks(cmd: np.ndarray, dt: float, g: dict) -> list[dict]:
 def claims_table(table: pd.DataFrame, meta: dict, pp: PaperConfig) -> pd.DataFrame:
     """Table 1's checkable claims (id, claim, kind, paper value, ours, tolerance, holds): RMS and
     lag per speed (predictions within 15 %), the lag falling with speed, the breathing lag error
-    at 2-4 mm/s within the paper's 1-2 mm, and the fitted parameter."""
+    at 2-4 mm/s within the paper's 1-2 mm, and the fitted parameter.  The numbers T was fitted to
+    (``paper.fit_to``) are of kind "fitted", the others predictions."""
+    def kind(rid: str) -> str:
+        return "fitted" if rid in pp.fit_to else "prediction"
+
     rows = []
     for _, r in table.iterrows():
         v = f"{r.speed_mm_s:g}"
-        rows.append({"id": f"table1_rms_{v}", "claim": f"RMS error at {v} mm/s (mm)", "kind": "prediction",
+        rows.append({"id": f"table1_rms_{v}", "claim": f"RMS error at {v} mm/s (mm)", "kind": kind(f"rms_{v}"),
                      "paper_value": r.rms_paper_mm, "ours": r.rms_mm, "tolerance": "15 %",
                      "holds": bool(abs(r.rms_miss_rel) <= 0.15)})
     for _, r in table.iterrows():
         v = f"{r.speed_mm_s:g}"
-        rows.append({"id": f"table1_lag_{v}", "claim": f"time lag at {v} mm/s (s)", "kind": "prediction",
+        rows.append({"id": f"table1_lag_{v}", "claim": f"time lag at {v} mm/s (s)", "kind": kind(f"lag_{v}"),
                      "paper_value": r.lag_paper_s, "ours": r.lag_s, "tolerance": "15 %",
                      "holds": bool(abs(r.lag_miss_rel) <= 0.15)})
     lo, hi = table.iloc[0], table.iloc[-1]
@@ -319,9 +337,10 @@ def run(cfg: RobotLagConfig, ctx: RunContext) -> Results:
     meta = {
         "dt_s": dt,
         "calibration": {"fitted_parameter": "controller generator time constant T (tau_s)",
-                        "method": "bounded scalar least squares of T to Table 1's 3 RMS errors + 3 time "
-                                  "lags (relative residuals) on the reduced model of the chain (arm.pipeline_"
-                                  "response); every other parameter an input",
+                        "method": "bounded scalar least squares of T (relative residuals) to the Table 1 "
+                                  "numbers of fitted_to on the reduced model of the chain (arm.pipeline_"
+                                  "response); every other parameter an input, every other number a prediction",
+                        "fitted_to": list(pp.fit_to), "residuals_order": table1_ids(mt.speeds_mm_s),
                         "T_s": fit.tau_s, "residuals_rel": fit.residuals.tolist(),
                         "pipeline_latency_s": lat.total_s(), "pipeline_latency_parts_s": lat.parts(),
                         "predicted_ramp_lag_s": ramp,

@@ -35,6 +35,11 @@ def test_table1_config_is_validated():
         load_config(CONFIG, ["motion_table.stroke_mm=-1.0"])
     with pytest.raises(ConfigError, match=r"paper.rms_mm .*one value per speed"):
         load_config(CONFIG, ["paper.rms_mm=[0.9]"])
+    with pytest.raises(ConfigError, match=r"paper.fit_to .*allowed .*'lag_6'"):  # no such speed
+        load_config(CONFIG, ["paper.fit_to=['lag_7']"])
+    with pytest.raises(ConfigError, match="paper.fit_to"):
+        load_config(CONFIG, ["paper.fit_to=['rms_3', 'rms_3']"])
+    assert load_config(CONFIG)[1].paper.fit_to == ("lag_6",)
     with pytest.raises(ConfigError, match="breathing.direction"):
         load_config(CONFIG, ["breathing.direction=[0.0, 0.0, 0.0]"])
     with pytest.raises(ConfigError, match="settle_s"):
@@ -75,6 +80,13 @@ def test_interrupted_run_resumes_to_the_uninterrupted_csvs(tmp_path, stop_and_re
     np.testing.assert_allclose(table.lag_s - table.lag_arm_alone_s, ramp["latency_s"], atol=0.005)
     claims = pd.read_csv(out / "rl_tiny_claims.csv")
     assert list(claims.kind.value_counts().sort_index().index) == ["fitted", "input", "prediction"]
+    # T is fitted to the lag at 6 mm/s only: that row is "fitted", the other Table 1 rows are
+    # predictions, and the reduced model meets the fitted number (to the fit's 1e-4 s tolerance)
+    kinds = claims.set_index("id").kind
+    assert kinds["table1_lag_6"] == "fitted" and kinds["generator_tau"] == "fitted"
+    assert (kinds[["table1_rms_6", "table1_rms_10", "table1_lag_10", "table1_lag_falls"]] == "prediction").all()
+    assert cal["fitted_to"] == ["lag_6"] and cal["residuals_order"][2:] == ["lag_6", "lag_10"]
+    assert abs(cal["residuals_rel"][2]) < 2e-3
     rms = claims.set_index("id").loc["table1_rms_10"]
     assert bool(rms.holds) == (abs(float(rms.ours) / 2.8 - 1.0) <= 0.15)
     breath = pd.read_csv(out / "rl_tiny_breathing.csv")
