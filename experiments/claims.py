@@ -266,7 +266,9 @@ def mci_quantity(name, paper, rel, diagnostics=False):
 SOURCES = {
     "fig9a": Source("fig9a_noise.toml", ("eval.trials=100",)),
     "fig9b": Source("fig9b_dhr.toml", ("eval.trials=100",)),
-    "fig11": Source("fig11_rr.toml", ("eval.trials=50",)),
+    # seed 1: synthetic subjects the EKF's re-lock settings were not chosen on (fig11_ablation part
+    # C chose them on the seed-0 subjects of configs/fig11_rr.toml and on nsr2db)
+    "fig11": Source("fig11_rr.toml", ("eval.trials=50", "seed=1")),
     "servo": Source("servo_3dus.toml", ()),          # the committed size (20 trials): ~5 min
     "servo_hr": Source("servo_variable_hr.toml", ()),
     "mci": Source("", (), name="mci"),  # mocomp mci-characterize
