@@ -10,8 +10,8 @@ import pytest
 
 from mocomp.experiments import claims
 
-OPEN = {  # prediction claims that do not hold today, with the measured reason (README, issue 17)
-    "Y-9A-ekf": "EKF above σR at σR = 0.3 mm (model error of the template's harmonics 9-12)",
+OPEN = {  # prediction claims that do not hold today, with the measured reason (README)
+    "Y-9A-ekf": "EKF above σR at σR = 0.3 mm (the template's harmonics 9-12 and Q read per sample: fig9a_ablation)",
     "Y-9A-best": "AR(30) beats the EKF at σR = 0.3 mm",
     "Y-9A-fading": "fading AR at 0.77 σR at σR = 3 mm, below the 0.8 σR band",
     "Y-11-ar": "the subjects' beat-to-beat variability is above the AR's crossing of σR (fig11_ablation A)",
@@ -20,7 +20,7 @@ OPEN = {  # prediction claims that do not hold today, with the measured reason (
     "Y-54-ekf": "the EKF's rate estimation degrades it for σHR 3-4 bpm even with re-locking (fig11_ablation B)",
     "Y-9A-fading-below": "fading AR at 1.10 σR at σR = 0.3 mm (the paper lists it among the filters below σR)",
     "Y-9A-fading-lc": "fading AR (f = 0.985) above the last cycle at σR = 0.3 mm",
-    "Y-11-lc": "the last cycle beats the AR on 1-2 of the 5 synthetic subjects",
+    "Y-11-lc": "the last cycle beats the AR on 3 of the 5 (seed-1) synthetic subjects",
 }
 
 SLOW = {"servo", "servo_hr", "mci"}  # minutes on a 2-core CPU: run by `mocomp reproduce`
