@@ -61,7 +61,8 @@ def main(argv=None) -> int:
         print(f"{what}: {wall:.1f} s (exit {rc})", flush=True)
 
     with tempfile.TemporaryDirectory() as tmp:
-        run_f9 = [*mocomp, "run", "configs/fig9a_noise.toml", "--set", f"eval.trials={args.trials}",
+        config = Path(__file__).resolve().parents[1] / "configs" / "fig9a_noise.toml"  # from any folder
+        run_f9 = [*mocomp, "run", str(config), "--set", f"eval.trials={args.trials}",
                   "--set", f"eval.chunk={args.trials}", "--out", str(Path(tmp) / "f9")]
         if "fig9a" not in args.skip:
             cache = str(Path(tmp) / "cache_parallel")

@@ -7,6 +7,7 @@ in float64.  ``mocomp bench`` writes its table with the documented columns.
 from __future__ import annotations
 
 import importlib.util
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -43,3 +44,19 @@ def test_mocomp_bench_predictors_writes_table(tmp_path, capsys):
     assert (t["trace_steps_per_s"] > 0).all() and (t["steps_per_trace"] == 420).all()
     assert {"compile_plus_first_s", "run_s", "xla_mem_mb", "device", "machine"} <= set(t.columns)
     assert "trace_steps_per_s" in capsys.readouterr().out
+
+
+def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
+    """``mocomp bench suite`` names its Fig. 9A config by an absolute path inside the package, so
+    it runs from any working folder (a GPU machine runs it outside the checkout); every step and
+    its command land in the suite table.  The steps are recorded, not run."""
+    from mocomp.experiments import bench_suite
+
+    seen = []
+    monkeypatch.setattr(bench_suite, "_run", lambda cmd, log, env=None: (seen.append(cmd), (0.0, 0))[1])
+    monkeypatch.chdir(tmp_path)
+    assert bench_suite.main(["--out", str(tmp_path / "b"), "--trials", "10"]) == 0
+    config = seen[0][seen[0].index("run") + 1]
+    assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
+    table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
+    assert len(table) == len(seen) == 6 and (table.rc == 0).all()
