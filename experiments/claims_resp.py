@@ -2,8 +2,8 @@
 
 Sources are the respiratory studies at a reduced size.  The robot-lag study computes its own
 claim rows (Table 1, the lag falling with speed, the breathing lag error) and writes them as its
-``_claims`` table, with the kind of each row (which parameter was fitted is part of it); those
-rows are taken over as they are.
+``_claims`` table; those rows are taken over as they are, their kind from the same config
+(``paper.fit_to``: the numbers its one parameter is fitted to).
 """
 from __future__ import annotations
 
@@ -124,17 +124,17 @@ TABLE1_ROWS = [  # (row id of the study's claims table, where, claim, paper valu
 
 
 def _table1_kind(row_id: str) -> str:
-    """The kind the robot-lag study gives its own row (read from the committed table when there
-    is one: the study names its fitted parameter there)."""
-    from pathlib import Path
+    """The kind of a Table 1 row: "fitted" for the numbers the robot-lag study fits its time
+    constant to (``paper.fit_to`` of the config the claim's source runs), else "prediction"."""
+    from . import schema
+    from .claims import CONFIGS
+    from .runner import apply_overrides, read_toml
+    from .studies.robot_lag import STUDY  # this study only: the registry would import every study
 
-    import pandas as pd
-
-    p = Path(__file__).resolve().parents[1] / "results" / "table1_robot_lag_claims.csv"
-    try:
-        return str(pd.read_csv(p).set_index("id").loc[row_id, "kind"])
-    except (OSError, KeyError, ValueError):
-        return "prediction"
+    src = SOURCES["table1"]
+    raw, _ = apply_overrides(STUDY, read_toml(CONFIGS / src.config), src.overrides)
+    cfg = schema.parse(STUDY.config, raw)
+    return "fitted" if row_id.removeprefix("table1_") in cfg.paper.fit_to else "prediction"
 
 
 CLAIMS = [

@@ -64,3 +64,12 @@ def test_negative_controls():
     assert not claims_resp.margin_reduced_held_out("deformation", 5)(_files("resp_corr"))[1]
     # the regression test fails against a paper value far from ours
     assert not claims_resp.regression_rms("interact", paper=5.0)(_files("resp_corr"))[1]
+
+
+def test_table1_kinds_are_the_studys_own():
+    """The claims' kind of each Table 1 row (from the config's ``paper.fit_to``) is the kind the
+    robot-lag study wrote for it: the row fitted to is "fitted", the others predictions."""
+    rows = _files("table1").table("_claims").set_index("id").kind
+    kinds = {c.id.removeprefix("S-"): c.kind for c in claims_resp.CLAIMS if c.source == "table1"}
+    assert kinds and all(rows[rid] == k for rid, k in kinds.items())
+    assert sorted(k for k in kinds.values() if k == "fitted") == ["fitted"]

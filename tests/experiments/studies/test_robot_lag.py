@@ -86,7 +86,7 @@ def test_interrupted_run_resumes_to_the_uninterrupted_csvs(tmp_path, stop_and_re
     assert kinds["table1_lag_6"] == "fitted" and kinds["generator_tau"] == "fitted"
     assert (kinds[["table1_rms_6", "table1_rms_10", "table1_lag_10", "table1_lag_falls"]] == "prediction").all()
     assert cal["fitted_to"] == ["lag_6"] and cal["residuals_order"][2:] == ["lag_6", "lag_10"]
-    assert abs(cal["residuals_rel"][2]) < 2e-3
+    assert abs(cal["residuals_rel"][cal["residuals_order"].index("lag_6")]) < 2e-3
     rms = claims.set_index("id").loc["table1_rms_10"]
     assert bool(rms.holds) == (abs(float(rms.ours) / 2.8 - 1.0) <= 0.15)
     breath = pd.read_csv(out / "rl_tiny_breathing.csv")
