@@ -246,6 +246,21 @@ def ekf_no_degradation(files, limit=1.2):
     return f"worst/σHR=0: {r:.2f} ({e.loc[0.0]:.2f} → {e.max():.2f} mm)", bool(r <= limit)
 
 
+def ekf_in_phase(files, limit=0.01):
+    """Section 7 on Fig. 13: "the filter remained in phase with the target" at sigma_HR 1-4 bpm;
+    read as the lost-lock rate of the servo study's EKF (rate estimate > 10 % off the true rate for
+    > 2 s) below ``limit`` at every sigma_HR > 0."""
+    t = files.table()
+    e = t[(t.predictor == "ekf") & (t.condition == "compensated") & (t.sigma_hr_bpm > 0)]
+    e = e[np.isclose(e.sigma_mm, e.sigma_mm.min())].set_index("sigma_hr_bpm")
+    from .studies.fig11 import rate_upper_95
+
+    lost, n = e["lost_lock_n"].astype(int), e["n"].astype(int)
+    text = ", ".join(f"{k:g} bpm {v}/{m}" for k, v, m in zip(lost.index, lost, n))
+    hi = max(rate_upper_95(v, m) for v, m in zip(lost, n))
+    return f"lost lock {text} (95 % upper bound ≤ {100 * hi:.0f} %)", bool((e["lost_lock_rate"] < limit).all())
+
+
 def mci_quantity(name, paper, rel, diagnostics=False):
     """A measured MCI quantity; with ``diagnostics`` the same measured without potentiometer
     noise and for the linear loop is shown beside it (the verdict is on the instrument as built)."""
@@ -358,6 +373,8 @@ CLAIMS: list[Claim] = [
           "prediction", "servo", "14.49 mm", "±15 %", uncompensated("max_error_mm", 75.0, 14.49)),
     Claim("Y-54-ekf", YUEN, "Sec. 5.4/7", "EKF estimates do not degrade for σHR 1-4 bpm", "prediction",
           "servo_hr", "no degradation", "≤ 1.2x σHR = 0", ekf_no_degradation),
+    Claim("Y-54-phase", YUEN, "Sec. 7, Fig. 13", "EKF remains in phase with the target for σHR 1-4 bpm (with re-locking)",
+          "prediction", "servo_hr", "in phase", "lost lock < 1 % of trials at every σHR", ekf_in_phase),
     # Section 3: the MCI
     Claim("Y-3-f3db", YUEN, "Sec. 3, Fig. 6", "MCI closed-loop -3 dB bandwidth", "fitted", "mci",
           "20.6 Hz", "±2 %", mci_quantity("f_3db_hz", 20.6, 0.02)),

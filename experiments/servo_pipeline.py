@@ -42,9 +42,10 @@ import numpy as np
 from mocomp.mocap.sensor import sample_times
 from mocomp.mocap.sensor_errors import SensorErrors, added_sigma, cardiac_measurement_batch, make_errors
 from mocomp.mocap.template import default_template
-from mocomp.mocap.traces import cardiac_batch, make_condition
+from mocomp.mocap.traces import cardiac_batch, cardiac_rate_batch, make_condition
 from mocomp.models import interp, mci
 from mocomp.models.predictors import backend_for, batch_prediction_table, make_predictor, prediction_table
+from mocomp.models.predictors.ekf import lost_lock
 
 from .checkpoint import pack_rows, unpack_rows
 
@@ -217,6 +218,8 @@ class ServoChain(NamedTuple):
     arr: np.ndarray          # arrival instants t_j + d_img of every measurement (s)
     idx: np.ndarray          # 1 kHz tick of each selected arrival
     n_lag: int               # instrument lag in 1 kHz ticks
+    lock: dict               # predictor name -> jitted (params, z, w) -> lost-lock flags (trials,),
+                             # for the rate-estimating predictors (the EKF's ``rate_track``)
 
 
 def servo_chain(cfg, su: ServoSetup) -> ServoChain:
@@ -234,12 +237,18 @@ def servo_chain(cfg, su: ServoSetup) -> ServoChain:
     sel = (arr >= tm["t_eval0"]) & (arr < tm["t_end"])
     idx = np.rint((arr[sel] - tm["t_sim0"]) / dt).astype(int)
     n_lag = int(round(lag / dt))
-    predict = {}
+    predict, lock = {}, {}
+    # the rate estimate after each measurement that arrives in the evaluated span (j0 <= j < j1)
+    j0, j1 = int(np.argmax(sel)), int(len(sel) - np.argmax(sel[::-1]))
     for pc in cfg.predictors:
         pred = make_predictor(pc.name, fs, **dict(pc.static))
         predict[pc.name] = (pred, jax.jit(  # fused = true: the EKF's kernel (models.predictors.backend_for)
             lambda p, z, pred=pred, be=backend_for(pc.name, pc.static):
             batch_predictor_command(pred, p, z, t_sim, tm, hw, win, be)))
+        if hasattr(pred, "rate_track"):
+            lock[pc.name] = jax.jit(jax.vmap(
+                lambda p, z, w, pred=pred: lost_lock(pred.rate_track(p, z, tm["n0"])[j0 - tm["n0"]:j1 - tm["n0"]],
+                                                     w[j0:j1], fs), in_axes=(None, 0, 0)))
 
     def force_metrics(cmd, y_sim, q_free):
         """Rollout pressed on the pad; metrics over the evaluated span.  Also the force the pad
@@ -262,7 +271,7 @@ def servo_chain(cfg, su: ServoSetup) -> ServoChain:
                "force_rigid_peak_n": float(rigid.max(axis=1).mean())}
         return out, fe
 
-    return ServoChain(free, force_metrics, predict, sel, arr, idx, n_lag)
+    return ServoChain(free, force_metrics, predict, sel, arr, idx, n_lag, lock)
 
 
 def n_pieces(cfg) -> int:
@@ -389,6 +398,12 @@ def servo_pieces(cfg, su: ServoSetup, chain: ServoChain, piece: Callable, log: C
                         row[key] = float(v.mean())
                         row[key.replace("_mm", "_std_mm")] = _std(v)
                         row[f"paper_{key}"] = _paper(key, pc.name, sigma, shr, delay_ms)
+                    if pc.name in chain.lock:  # Section 5.4 / Fig. 13: does the rate stay in phase?
+                        cond = make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=sigma, dtype=dtype)
+                        w = cardiac_rate_batch(keys, t_samp, cond, duration, max_bpm, rp)
+                        lost = np.asarray(chain.lock[pc.name](predictor_params(pred, pc, sigma, dtype), z_s, w))
+                        row["lost_lock_n"] = int(lost.sum())
+                        row["lost_lock_rate"] = float(lost.mean())
                     fm, fe = force_metrics(cmd, y_sim, q)
                     row.update(fm)
                     out = pack_rows([row])

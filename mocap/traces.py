@@ -12,7 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .heart import TWO_PI, n_beats_needed, phase_from_rr, phase_step, rr_gaussian
+from .heart import TWO_PI, n_beats_needed, phase_from_rr, phase_step, rate_from_rr, rr_gaussian
 from .sensor import add_noise
 from .template import CycleTemplate, position
 
@@ -38,6 +38,17 @@ def make_condition(bpm=60.0, delta_bpm=0.0, step_time_s=30.0, sigma_hr_bpm=0.0, 
         bpm, delta_bpm, step_time_s, sigma_hr_bpm, sigma_mm, amplitude_scale)))
 
 
+def _beats(key: jax.Array, t: jax.Array, cond: HeartCondition, n_beats: int, random_phase: bool):
+    """The draws of one trace: phase offset u in [0, 1) and, for sigma_HR > 0, the RR intervals
+    drawn per beat around the rate in force at each beat's nominal start."""
+    k_phase, k_rr = jax.random.split(key)
+    u = (jax.random.uniform(k_phase, (), jnp.float32).astype(t.dtype) if random_phase
+         else jnp.zeros((), t.dtype))
+    nominal_t = jnp.arange(n_beats, dtype=t.dtype) * 60.0 / cond.bpm
+    base = jnp.where(nominal_t < cond.step_time_s, cond.bpm, cond.bpm + cond.delta_bpm)
+    return u, rr_gaussian(k_rr, n_beats, base, cond.sigma_hr_bpm, dtype=t.dtype)
+
+
 def beat_phase(key: jax.Array, t: jax.Array, cond: HeartCondition, n_beats: int,
                random_phase: bool = True) -> jax.Array:
     """Beat phase at times ``t`` for one trace under ``cond``.
@@ -46,16 +57,19 @@ def beat_phase(key: jax.Array, t: jax.Array, cond: HeartCondition, n_beats: int,
     ``delta_bpm = 0``).  With variability, RR intervals are drawn per beat around the rate in
     force at each beat's nominal start, and the phase is warped through the beat times.
     """
-    k_phase, k_rr = jax.random.split(key)
-    u = (jax.random.uniform(k_phase, (), jnp.float32).astype(t.dtype) if random_phase
-         else jnp.zeros((), t.dtype))
+    u, rr = _beats(key, t, cond, n_beats, random_phase)
     smooth = phase_step(t, cond.bpm, cond.delta_bpm, cond.step_time_s, phase0=TWO_PI * u)
-    # Variable rate: per-beat draws around the nominal rate at the beat's nominal start time.
-    nominal_t = jnp.arange(n_beats, dtype=t.dtype) * 60.0 / cond.bpm
-    base = jnp.where(nominal_t < cond.step_time_s, cond.bpm, cond.bpm + cond.delta_bpm)
-    rr = rr_gaussian(k_rr, n_beats, base, cond.sigma_hr_bpm, dtype=t.dtype)
-    variable = phase_from_rr(t, rr, u)
-    return jnp.where(cond.sigma_hr_bpm > 0, variable, smooth)
+    return jnp.where(cond.sigma_hr_bpm > 0, phase_from_rr(t, rr, u), smooth)
+
+
+def beat_rate(key: jax.Array, t: jax.Array, cond: HeartCondition, n_beats: int,
+              random_phase: bool = True) -> jax.Array:
+    """True instantaneous heart rate (rad/s) at times ``t`` of ``beat_phase`` for the same key:
+    the slope of its phase (2 pi bpm / 60 before the step, 2 pi (bpm + delta) / 60 after it; with
+    variability 2 pi / rr_j inside beat j).  What a rate estimate is scored against (lost lock)."""
+    u, rr = _beats(key, t, cond, n_beats, random_phase)
+    smooth = TWO_PI / 60.0 * jnp.where(t < cond.step_time_s, cond.bpm, cond.bpm + cond.delta_bpm)
+    return jnp.where(cond.sigma_hr_bpm > 0, rate_from_rr(t, rr, u), smooth)
 
 
 def cardiac_trace(key: jax.Array, t: jax.Array, tpl: CycleTemplate, cond: HeartCondition,
@@ -75,6 +89,14 @@ def cardiac_batch(keys: jax.Array, t: jax.Array, tpl: CycleTemplate, cond: Heart
     """
     n_beats = n_beats_needed(duration_s + 1.0, max_bpm)
     return jax.vmap(lambda k: cardiac_trace(k, t, tpl, cond, n_beats, random_phase))(keys)
+
+
+def cardiac_rate_batch(keys: jax.Array, t: jax.Array, cond: HeartCondition, duration_s: float,
+                       max_bpm: float, random_phase: bool = True) -> jax.Array:
+    """True heart rate (rad/s, ``beat_rate``) of the traces ``cardiac_batch`` draws from ``keys``
+    (same key split, same beats): (len(keys), len(t))."""
+    n_beats = n_beats_needed(duration_s + 1.0, max_bpm)
+    return jax.vmap(lambda k: beat_rate(jax.random.split(k)[0], t, cond, n_beats, random_phase))(keys)
 
 
 def recorded_batch(keys: jax.Array, t: jax.Array, t_src: jax.Array, y_src: jax.Array,

@@ -18,7 +18,11 @@ lead_s``): RMSE of the predicted positions (imaging delay + lag) ahead of acquis
 arrival instants (the paper's "82 ms-ahead prediction"), RMSE of the 1 kHz command against the
 target it aims at, MCI-vs-true-target RMSE, the error the instrument adds (MCI RMSE - prediction
 RMSE), the instrument's own error following its command (RMS of q(t) - command(t - lag)) and the
-peak error; the paper's numbers beside the EKF rows of the Section 6 condition.
+peak error; the paper's numbers beside the EKF rows of the Section 6 condition.  For a predictor
+that estimates the heart rate (the EKF) also ``lost_lock_n`` / ``lost_lock_rate``: trials on which
+its rate estimate, after each measurement arriving in the evaluated span, stays more than 10 %
+from the true instantaneous rate (``mocap.traces.beat_rate``) for more than 2 s
+(``models.predictors.ekf.lost_lock``; Section 7: "the filter remained in phase with the target").
 
 Compliant target (beyond the paper; ``[contact]``): the operator holds the instrument's base still,
 pressed towards the target so that with perfect tracking the 0.5 cm foam pad (Section 5.1:

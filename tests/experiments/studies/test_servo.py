@@ -220,3 +220,37 @@ def test_resume_reuses_the_saved_pieces(tmp_path, monkeypatch):
     assert [k for k, reused in seen if reused] == saved == ["h00_b00", "h00_s00_ar"]
     assert (tmp_path / "ref" / "rs_servo.csv").read_bytes() == (tmp_path / "rs_servo.csv").read_bytes()
     assert not (tmp_path / "_work" / "rs_servo").exists()  # finished: pieces gone
+
+
+def test_lost_lock_counts_only_the_evaluated_span():
+    """The servo study's lost-lock flag (``servo_chain(...).lock``): the EKF's rate estimate on a
+    noiseless 60 bpm trace against a stated 'true' rate.  Equal to the trace's rate: no flag; 30 %
+    above it for 3 s inside the evaluated span: flagged; for 1.5 s (below the 2 s of the
+    definition) or for 3 s before the span (during initialisation and lead-in): not flagged."""
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.experiments.servo_pipeline import measurements, predictor_params, servo_chain, servo_setup
+
+    cfg = _cfg(eval={"init_s": 12.0, "lead_s": 0.5, "eval_s": 6.0, "trials": 1}, contact={"enabled": False},
+               sensor={"sigma_mm": [0.0]}, predictors={"ekf": {"harmonics": 8, "n_init": 280}})
+    su = servo_setup(cfg)
+    chain = servo_chain(cfg, su)
+    from mocomp.mocap.traces import make_condition
+    cond = make_condition(60.0, sigma_mm=0.0)
+    _, z = measurements(cfg, su.keys, su.t_samp, su.tpl, cond, su.duration, su.max_bpm, 0.0, jnp.float32)
+    params = predictor_params(chain.predict["ekf"][0], cfg.predictors[0], 0.0, jnp.float32)
+    t = np.asarray(su.t_samp)
+    arrive = t + cfg.sensor.imaging_delay_ms * 1e-3
+    t_eval0 = cfg.eval.init_s + cfg.eval.lead_s
+
+    def flagged(t0, span):
+        w = np.full(t.shape, 2 * np.pi)
+        w[(arrive >= t0) & (arrive < t0 + span)] *= 1.3
+        return bool(chain.lock["ekf"](params, z, jnp.asarray(w[None], jnp.float32))[0])
+
+    assert not flagged(0.0, 0.0)
+    assert flagged(t_eval0 + 1.0, 3.0)
+    assert not flagged(t_eval0 + 1.0, 1.5)
+    assert not flagged(t_eval0 - 3.2, 3.0)
+    assert set(chain.lock) == {"ekf"}
