@@ -112,11 +112,11 @@ def test_negative_control_per_subject(work):
 
 def test_negative_control_in_phase(work):
     """The paper's EKF without mocomp's re-locking loses lock at σHR = 4 bpm (fig11_ablation B:
-    on a quarter of the trials): 'EKF remains in phase' must fail for it (20 trials, the EKF only,
+    on a quarter of the trials): 'EKF remains in phase' must fail for it (20 trials of 10 s, the EKF only,
     free space)."""
     ekf = ("predictors={ekf = {harmonics = 8, n_init = 280, sigma1_sq = 2.0, sigma_omega_sq = 0.11, "
            "q_omega = 1e-3}}")
-    files = _perturbed(work, "servo_hr", ("eval.trials=20", "motion.sigma_hr_bpm=[0.0, 4.0]",
+    files = _perturbed(work, "servo_hr", ("eval.trials=20", "eval.eval_s=10.0", "motion.sigma_hr_bpm=[4.0]",
                                           "contact.enabled=false", ekf), "neg_servo_hr")
     ours, holds = _claim("Y-54-phase").evaluate(files)
     assert not holds, ours

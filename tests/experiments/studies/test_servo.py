@@ -145,6 +145,8 @@ def test_variable_hr_config_runs(tmp_path):
     assert (df.loc[df["predictor"] == "ekf", "mci_rmse_mm"].values
             < df.loc[df["predictor"] == "none", "mci_rmse_mm"].values).all()
     assert "force_p_n" not in df  # contact disabled
+    assert (df.loc[df["predictor"] == "ekf", "lost_lock_n"] >= 0).all()  # the EKF's rate is scored
+    assert df.loc[df["predictor"] == "none", "lost_lock_n"].isna().all()
     assert (tmp_path / "servo_vhr_tiny.png").exists() and not (tmp_path / "servo_vhr_tiny_force.png").exists()
 
 
