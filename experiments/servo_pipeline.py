@@ -423,8 +423,10 @@ def servo_pieces(cfg, su: ServoSetup, chain: ServoChain, piece: Callable, log: C
                 rows.append(row)
                 if "force" in got:
                     forces[compensated_label(sigma)] = got["force"]
+                lock_msg = (f", lost lock {int(row['lost_lock_n'])}/{int(row['n'])}"
+                            if row.get("lost_lock_n") is not None else "")
                 log(f"[{cfg.name}] sigma_HR={shr:g} sigma_R={sigma:g} {pc.name}: pred {row['pred_rmse_mm']:.3f}, "
-                    f"MCI {row['mci_rmse_mm']:.3f} mm" + force_msg(row))
+                    f"MCI {row['mci_rmse_mm']:.3f} mm" + force_msg(row) + lock_msg)
                 if "ex/cmd" in got:
                     examples.setdefault("fig24", []).append(
                         {"t": got["ex/t"], "y": got["ex/y"], "cmd": got["ex/cmd"], "q": got["ex/q"],
