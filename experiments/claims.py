@@ -249,12 +249,12 @@ def ekf_no_degradation(files, limit=1.2):
 def ekf_in_phase(files, limit=0.01):
     """Section 7 on Fig. 13: "the filter remained in phase with the target" at sigma_HR 1-4 bpm;
     read as the lost-lock rate of the servo study's EKF (rate estimate > 10 % off the true rate for
-    > 2 s) below ``limit`` at every sigma_HR > 0."""
+    > 2 s) below ``limit`` at every sigma_HR > 0, with the 95 % upper bound the trials allow."""
+    from .studies.fig11 import rate_upper_95
+
     t = files.table()
     e = t[(t.predictor == "ekf") & (t.condition == "compensated") & (t.sigma_hr_bpm > 0)]
     e = e[np.isclose(e.sigma_mm, e.sigma_mm.min())].set_index("sigma_hr_bpm")
-    from .studies.fig11 import rate_upper_95
-
     lost, n = e["lost_lock_n"].astype(int), e["n"].astype(int)
     text = ", ".join(f"{k:g} bpm {v}/{m}" for k, v, m in zip(lost.index, lost, n))
     hi = max(rate_upper_95(v, m) for v, m in zip(lost, n))
