@@ -45,7 +45,7 @@ from mocomp.mocap.template import default_template
 from mocomp.mocap.traces import cardiac_batch, cardiac_rate_batch, make_condition
 from mocomp.models import interp, mci
 from mocomp.models.predictors import backend_for, batch_prediction_table, make_predictor, prediction_table
-from mocomp.models.predictors.ekf import lost_lock
+from mocomp.models.predictors.ekf import LOCK_S, LOCK_TOL, lost_lock
 
 from .checkpoint import pack_rows, unpack_rows
 
@@ -248,7 +248,7 @@ def servo_chain(cfg, su: ServoSetup) -> ServoChain:
         if hasattr(pred, "rate_track"):
             lock[pc.name] = jax.jit(jax.vmap(
                 lambda p, z, w, pred=pred: lost_lock(pred.rate_track(p, z, tm["n0"])[j0 - tm["n0"]:j1 - tm["n0"]],
-                                                     w[j0:j1], fs), in_axes=(None, 0, 0)))
+                                                     w[j0:j1], fs, LOCK_TOL, LOCK_S), in_axes=(None, 0, 0)))
 
     def force_metrics(cmd, y_sim, q_free):
         """Rollout pressed on the pad; metrics over the evaluated span.  Also the force the pad
@@ -376,7 +376,8 @@ def servo_pieces(cfg, su: ServoSetup, chain: ServoChain, piece: Callable, log: C
                     y_s, z_s = measured()
                     meas_rmse = np.asarray(_rms(z_s - y_s))
                     pred, run_cmd = predict[pc.name]
-                    cmd = run_cmd(predictor_params(pred, pc, sigma, dtype), z_s)
+                    params = predictor_params(pred, pc, sigma, dtype)
+                    cmd = run_cmd(params, z_s)
                     q, _ = free(servo, cmd * mci.MM, pot, cmd[:, 0] * mci.MM, y_sim * mci.MM)
                     q = q / mci.MM
                     pred_rmse = np.asarray(_rms(cmd[:, idx] - y_at))
@@ -401,7 +402,7 @@ def servo_pieces(cfg, su: ServoSetup, chain: ServoChain, piece: Callable, log: C
                     if pc.name in chain.lock:  # Section 5.4 / Fig. 13: does the rate stay in phase?
                         cond = make_condition(cfg.motion.bpm, sigma_hr_bpm=shr, sigma_mm=sigma, dtype=dtype)
                         w = cardiac_rate_batch(keys, t_samp, cond, duration, max_bpm, rp)
-                        lost = np.asarray(chain.lock[pc.name](predictor_params(pred, pc, sigma, dtype), z_s, w))
+                        lost = np.asarray(chain.lock[pc.name](params, z_s, w))
                         row["lost_lock_n"] = int(lost.sum())
                         row["lost_lock_rate"] = float(lost.mean())
                     fm, fe = force_metrics(cmd, y_sim, q)

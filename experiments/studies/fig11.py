@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from mocomp.mocap.rr import FORMATS, RRFileError, detect_format, list_records
+from mocomp.models.predictors.ekf import LOCK_S, LOCK_TOL  # the lost-lock definition (fig11_ablation uses it too)
 
 from ..config import (ConfigError, EvalConfig, SensorConfig, SweepConfig, field_choices, field_range,
                       predictor_table, validate_study)
@@ -55,7 +56,6 @@ PAPER_PREDICTORS = {
 RESULT_COLUMNS = ["study", "subject", "source", "predictor", "rmse_mean_mm", "rmse_std_mm",
                   "rmse_sem_mm", "maxabs_mean_mm", "maxabs_std_mm", "n", "n_diverged", "lost_lock_n",
                   "lost_lock_rate", "lost_lock_ci95_hi", "sigma_mm", "horizon", "seed", "dtype"]
-LOCK_TOL, LOCK_S = 0.10, 2.0  # lost lock: rate estimate > 10 % off the true rate for > 2 s
 SUBJECT_COLUMNS = ["subject", "source", "mean_hr_bpm", "std_hr_bpm", "min_hr_bpm", "max_hr_bpm",
                    "std_dhr_bpm", "n_beats", "ecg_lost_lock_n", "ecg_lost_lock_rate"]
 

@@ -10,6 +10,6 @@ Imports run one way: covariance, model -> gpu, cpu -> dispatch (the kernels are 
 so importing the package needs neither Pallas nor a compiler).
 """
 from .covariance import cov_from_upper, cov_upper, noise_vector
-from .model import EKFParams, EKFState, FourierEKF, lost_lock, wrap_angle
+from .model import LOCK_S, LOCK_TOL, EKFParams, EKFState, FourierEKF, lost_lock, wrap_angle
 
-__all__ = ["EKFParams", "EKFState", "FourierEKF", "cov_from_upper", "cov_upper", "lost_lock", "noise_vector", "wrap_angle"]
+__all__ = ["LOCK_S", "LOCK_TOL", "EKFParams", "EKFState", "FourierEKF", "cov_from_upper", "cov_upper", "lost_lock", "noise_vector", "wrap_angle"]

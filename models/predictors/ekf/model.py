@@ -295,8 +295,11 @@ class FourierEKF:
         return x[0] + jnp.sum(x[1:m + 1] * jnp.sin(theta))
 
 
-def lost_lock(omega_hat: jax.Array, omega_true: jax.Array, rate_hz: float, tol: float = 0.1,
-              max_s: float = 2.0) -> jax.Array:
+LOCK_TOL, LOCK_S = 0.10, 2.0  # lost lock: rate estimate > 10 % off the true rate for > 2 s
+
+
+def lost_lock(omega_hat: jax.Array, omega_true: jax.Array, rate_hz: float, tol: float = LOCK_TOL,
+              max_s: float = LOCK_S) -> jax.Array:
     """True where the rate estimate stays more than ``tol`` (relative) away from the true
     instantaneous rate for more than ``max_s`` seconds (more than ``max_s * rate_hz`` consecutive
     samples) anywhere along the last axis; batched over leading axes."""

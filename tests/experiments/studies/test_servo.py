@@ -233,12 +233,12 @@ def test_lost_lock_counts_only_the_evaluated_span():
     import jax.numpy as jnp
 
     from mocomp.experiments.servo_pipeline import measurements, predictor_params, servo_chain, servo_setup
+    from mocomp.mocap.traces import make_condition
 
     cfg = _cfg(eval={"init_s": 12.0, "lead_s": 0.5, "eval_s": 6.0, "trials": 1}, contact={"enabled": False},
                sensor={"sigma_mm": [0.0]}, predictors={"ekf": {"harmonics": 8, "n_init": 280}})
     su = servo_setup(cfg)
     chain = servo_chain(cfg, su)
-    from mocomp.mocap.traces import make_condition
     cond = make_condition(60.0, sigma_mm=0.0)
     _, z = measurements(cfg, su.keys, su.t_samp, su.tpl, cond, su.duration, su.max_bpm, 0.0, jnp.float32)
     params = predictor_params(chain.predict["ekf"][0], cfg.predictors[0], 0.0, jnp.float32)
