@@ -273,10 +273,12 @@ def first_beam_snapshots(est, fifo: int, xray_every_s: float | None = None) -> i
     grows to the FIFO size, and for a model whose snapshot weights fade (``fade_s``, e.g.
     ``lagged_drift``): the snapshots of its memory, 1 + ceil(``MEMORY_FADES`` fade_s /
     ``xray_every_s``) (those it lacks for a full FIFO would weigh below e^-3 each), at most the
-    FIFO."""
+    FIFO; with two time scales (``lagged_level``) the longer of its two fading times."""
     if getattr(est, "gated", False):
         return 2
     fade = getattr(est, "fade_s", math.inf)
+    if getattr(est, "shape_fade_s", None) is not None:  # lagged_level: the terms' memory too
+        fade = max(fade, est.shape_fade_s)
     if xray_every_s is not None and math.isfinite(fade):
         return int(min(fifo, 1 + math.ceil(MEMORY_FADES * fade / xray_every_s - 1e-9)))
     return fifo

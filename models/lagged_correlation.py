@@ -53,6 +53,24 @@ that follows (the protocol's ``External`` carries no time; on the tuning pairs b
 it was worse).  So a pair with internal = a e(t) + b t + c exactly is predicted exactly at the
 newest X-ray and b (t - t_n) off at t: the test's closed form.
 
+Level (``shape_fade_s`` set, registry name ``lagged_level``): two time scales.  The dense
+reference (``experiments/resp_ceiling.py``, results/resp_correlation_ceiling.md) shows the
+relation changing within tens of seconds, faster than a FIFO of X-rays 10 s apart can follow with
+all of its coefficients.  So the terms (gain on s, s') are fitted, as above, over the FIFO with
+weights exp(-age / ``shape_fade_s``) -- many snapshots for the shape -- and then the level alone
+(intercept, and the trend with ``drift``) is re-fitted by weighted least squares to the residuals
+of the terms under the short weights exp(-age / ``fade_s``) -- few snapshots for one or two
+numbers:
+
+    c = argmin sum_j w_j^shape |y_j - A c|^2,   then   [b, c_0] = argmin sum_j w_j^level |y_j - A_terms c_terms - b tau_j - c_0|^2
+
+(ridge on b, none on c_0).  The leave-one-out choice of terms and ridge scores the first fit.
+Settings chosen on the tuning pairs (below) by ``experiments/resp_level_grid.py``, with the
+correlation study's recommendation rule (lowest mean RMSE over the tuning five): drift on,
+``fade_s`` = ``LEVEL_FADE_S`` = 30 s and ``shape_fade_s`` = inf (of 10/20/30/45 s and inf/150 s,
+with and without drift), FIFO 30 (results/resp_correlation_level_grid.md).  Its terms weigh the
+whole FIFO, so its memory (``experiments.correlate.first_beam_snapshots``) is the full FIFO.
+
 Design choices of the drift model, made on a tuning subset of the real pairs only: the shared
 IntERAct LARK set (9 pairs after removing the duplicate, sorted by name) split by position --
 even positions (1.Mean_motion_1_092, 3.High_complexity_102, 5.Mean_complexity_high_motion_113,
@@ -90,6 +108,9 @@ HAT_MARGIN = 1e-6
 
 #: Forgetting time constant (s) of the drift model's snapshot weights (chosen on the tuning pairs).
 DRIFT_FADE_S = 45.0
+
+#: Level time constant (s) of the two-time-scale model (``lagged_level``; chosen on the tuning pairs).
+LEVEL_FADE_S = 30.0
 
 #: Unit (s) of the drift term's time: minutes, so its slope is mm/min, of the order of the others.
 DRIFT_UNIT_S = 60.0
@@ -181,12 +202,15 @@ class LaggedLinearModel(RefitOnFifo):
     (1: linear in s alone; 2: position and velocity, the lag form; 4: with s^2 and s s');
     ``gated``: the beam check on the leave-one-out RMSE; ``drift``: the local linear trend in
     time (taken at the newest snapshot); ``fade_s``: the default of ``LaggedParams.fade_s``
-    (> 0 s, inf: no forgetting)."""
+    (> 0 s, inf: no forgetting); ``shape_fade_s`` (None: off): two time scales (module
+    docstring, "Level"), the terms weighed over ``shape_fade_s`` and the level (intercept, and
+    the trend with ``drift``) re-fitted to their residuals over ``fade_s``."""
 
     max_terms: int = 2
     gated: bool = False
     drift: bool = False
     fade_s: float = float("inf")
+    shape_fade_s: float | None = None
     table_size: int = 5
     name: str = "lagged"
 
@@ -197,27 +221,46 @@ class LaggedLinearModel(RefitOnFifo):
         if isinstance(fade, bool) or not isinstance(fade, (int, float)) or not fade > 0:
             raise ValueError(f"{self.name}: fade_s = {self.fade_s!r} must be a number of seconds > 0 "
                              "(inf: no forgetting)")
+        sf = self.shape_fade_s
+        if sf is not None and (isinstance(sf, bool) or not isinstance(sf, (int, float)) or not sf > 0):
+            raise ValueError(f"{self.name}: shape_fade_s = {sf!r} must be a number of seconds > 0 "
+                             "(inf: the terms weigh every FIFO snapshot alike), or absent (one time scale)")
 
     def default_params(self) -> LaggedParams:
         return LaggedParams(ridges=jnp.asarray(RIDGES), fade_s=jnp.asarray(float(self.fade_s)),
                             loo_gate_mm=jnp.asarray(LOO_GATE_MM if self.gated else jnp.inf))
 
-    def weights(self, params: LaggedParams, table: Table) -> jax.Array:
-        """(K,) snapshot weights: 0 for empty slots, exp(-age / fade_s) for the real ones.  A
-        cleared table (``count`` 0, after a detected patient motion) still holds its last
-        snapshots: they are all weighed (as the deformation model uses them), so its state stays
-        finite while the beam is off and the FIFO refills."""
+    def weights(self, params: LaggedParams, table: Table, fade_s=None) -> jax.Array:
+        """(K,) snapshot weights: 0 for empty slots, exp(-age / fade_s) for the real ones
+        (``fade_s`` default: ``params.fade_s``).  A cleared table (``count`` 0, after a detected
+        patient motion) still holds its last snapshots: they are all weighed (as the deformation
+        model uses them), so its state stays finite while the beam is off and the FIFO refills."""
         k = table.t.shape[0]
         valid = valid_mask(table._replace(count=jnp.where(table.count == 0, k, table.count)))
         valid = valid.astype(table.ext.dtype)
         age = jnp.max(jnp.where(valid > 0, table.t, -jnp.inf)) - table.t
-        return valid * jnp.exp(-jnp.maximum(age, 0.0) / params.fade_s)
+        fade = params.fade_s if fade_s is None else fade_s
+        return valid * jnp.exp(-jnp.maximum(age, 0.0) / fade)
+
+    def relevel(self, coef: jax.Array, a: jax.Array, y: jax.Array, w: jax.Array, ridge) -> jax.Array:
+        """``coef`` with its level rows (the trend with ``drift``, and the intercept) re-fitted by
+        weighted ridge least squares (``ridge`` on the trend, none on the intercept) to the
+        residuals y - (terms part of a) coef under the weights ``w``."""
+        n_level = 2 if self.drift else 1
+        nt = a.shape[1] - n_level
+        res = y - a[:, :nt] @ coef[:nt]
+        lev = a[:, nt:]
+        diag = jnp.concatenate([jnp.full((n_level - 1,), ridge, a.dtype), jnp.zeros((1,), a.dtype)])
+        g = (lev * w[:, None]).T @ lev + jnp.diag(diag)
+        return coef.at[nt:].set(jnp.linalg.solve(g, (lev * w[:, None]).T @ res))
 
     def rebuild(self, params: LaggedParams, table: Table) -> LaggedState:
         f_n = self.max_terms
         k = table.t.shape[0]
         proj = principal_projection(table._replace(count=jnp.where(table.count == 0, k, table.count)))
-        w = self.weights(params, table)
+        w_level = self.weights(params, table)
+        w = w_level if self.shape_fade_s is None else self.weights(
+            params, table, jnp.asarray(self.shape_fade_s, table.ext.dtype))
         f = raw_terms(proj, table.ext, table.ext_vel, f_n)
         mean, scale = weighted_standardise(f, w)
         y = table.internal.reshape(table.internal.shape[0], -1)
@@ -231,6 +274,8 @@ class LaggedLinearModel(RefitOnFifo):
                 a, mask = with_drift(a, tau), jnp.concatenate([mask, jnp.ones((1,), f.dtype)])
             coef, res, omh = ridge_fit_loo(a, y, w, ridge, mask)
             res_target = res.reshape(-1, m, 3).mean(axis=1)
+            if self.shape_fade_s is not None:
+                coef = self.relevel(coef, a, y, w_level, ridge)
             return coef, loo_rmse(res_target, w, omh)
 
         ns = jnp.repeat(jnp.arange(1, f_n + 1), params.ridges.shape[0])

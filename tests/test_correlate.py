@@ -335,6 +335,8 @@ def test_drift_model_follows_a_baseline_drift_and_starts_with_its_memory(tmp_pat
     plain, _ = correlate_recording(src, model="lagged", **kw)
     n_mem = 1 + int(np.ceil(MEMORY_FADES * DRIFT_FADE_S / 10.0))
     assert n_mem == first_beam_snapshots(make_correlation_model("lagged_drift", 20), 20, 10.0) == 15
+    # two time scales: the terms weigh the whole FIFO, so the beam waits for all of it
+    assert first_beam_snapshots(make_correlation_model("lagged_level", 20), 20, 10.0) == 20
     first_on = int(drift["n_snapshots"][drift["beam"] == 1].iloc[0])
     assert first_on == n_mem
     late = drift["n_snapshots"] >= 20

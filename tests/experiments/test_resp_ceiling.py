@@ -77,3 +77,24 @@ def test_real_pair_rows_and_nested_in_sample_fits(shared_data):
     assert all(0 < v < 10 for v in r.values())
     assert rows[0]["n"] == int(np.sum(tr.t - tr.t[0] >= 31.5 - 1e-9))
 
+
+
+def test_level_grid_chooses_on_the_tuning_pairs_alone():
+    """experiments/resp_level_grid.py: the choice is the lowest tuning mean (the study's
+    recommendation rule); a candidate best on the held-out pairs but worse on tuning is not chosen."""
+    import pandas as pd
+
+    from mocomp.experiments import resp_level_grid as lg
+
+    rows = []
+    for fade, tune, held in ((10.0, 1.5, 0.5), (30.0, 1.0, 2.0)):
+        for i in range(3):
+            rows.append({"model": "lagged", "drift": True, "fade_s": fade, "shape_fade_s": np.inf,
+                         "trace": f"p{i}", "held_out": False, "rmse_mm": tune + 0.1 * i, "beam_on_fraction": 1.0})
+        rows.append({"model": "lagged", "drift": True, "fade_s": fade, "shape_fade_s": np.inf,
+                     "trace": "h", "held_out": True, "rmse_mm": held, "beam_on_fraction": 1.0})
+    summ = lg.summarise(pd.DataFrame(rows))
+    c = lg.chosen(summ)
+    assert c.fade_s == 30.0 and c.tuning_mean_mm == pytest.approx(1.1)
+    assert summ.set_index("fade_s").loc[10.0, "held_out_median_mm"] == 0.5
+    assert "**chosen**" in lg.markdown(summ, "cmd")

@@ -13,7 +13,7 @@ import pytest
 
 from mocomp.models.correlation import External, Snapshot, Table, table_from
 from mocomp.models.correlation_models import make_correlation_model
-from mocomp.models.lagged_correlation import DRIFT_FADE_S, LOO_GATE_MM, RIDGES
+from mocomp.models.lagged_correlation import DRIFT_FADE_S, LEVEL_FADE_S, LOO_GATE_MM, RIDGES
 
 TOL_MM = 1e-9
 
@@ -93,7 +93,9 @@ def np_lagged(model, params, table_ext, table_vel, table_int, valid, xs, vs, t=N
         t = np.zeros(len(valid))
     t = np.asarray(t, float)
     t_n = t[valid].max()
-    w = valid * np.exp(-(t_n - t) / fade)
+    w_level = valid * np.exp(-(t_n - t) / fade)
+    shape = getattr(model, "shape_fade_s", None)
+    w = w_level if shape is None else valid * np.exp(-(t_n - t) / shape)
     terms = np_terms(table_ext, table_vel, valid.astype(float), model.max_terms)
     f = terms(table_ext, table_vel)
     y = table_int.reshape(len(f), -1)
@@ -126,6 +128,14 @@ def np_lagged(model, params, table_ext, table_vel, table_int, valid, xs, vs, t=N
             if best is None or score < best[0]:
                 best = (score, n, ridge, coef)
     score, n, ridge, coef = best
+    if shape is not None:
+        # two time scales: the level (trend, intercept) re-fitted to the terms' residuals under
+        # the level weights, ridge on the trend only
+        z = ((f - mu) / sd)[:, :n]
+        res = y - z @ coef[:n]
+        lev = np.c_[tau, np.ones(len(z))] if model.drift else np.ones((len(z), 1))
+        r = np.diag([ridge] * (lev.shape[1] - 1) + [0.0])
+        coef = np.r_[coef[:n], np.linalg.solve(lev.T @ (w_level[:, None] * lev) + r, lev.T @ (w_level[:, None] * res))]
     zx = ((terms(xs, vs) - mu) / sd)[:, :n]
     if model.drift:
         zx = np.c_[zx, np.zeros(len(zx))]          # the trend at the newest snapshot
@@ -282,6 +292,39 @@ def test_drift_model_matches_a_numpy_loop(x64, k, n):
     np.testing.assert_allclose(np.asarray(pred), want, rtol=0, atol=TOL_MM)
     assert float(st.loo_mm) == pytest.approx(score, rel=1e-9)
     assert (int(st.n_terms), float(st.ridge)) == (n_terms, ridge)
+
+
+@pytest.mark.parametrize("k, n", [(12, 12), (14, 10)])
+def test_level_model_matches_a_numpy_loop(x64, k, n):
+    """lagged_level (the terms over the whole FIFO, the level and trend re-fitted to their
+    residuals over fade_s) against the NumPy loop of its two fits, on a drifting baseline with a
+    step: a full table and one still filling."""
+    model = make_correlation_model("lagged_level", k)
+    params = model.default_params()
+    assert model.drift and model.shape_fade_s == np.inf and float(params.fade_s) == LEVEL_FADE_S
+    t, ext, vel, internal, xs, vs = case(9, n)
+    internal = internal + (0.8 * t + 2.0 * (t > 40))[:, None, None] * np.array([0.1, 1.0, -0.3])
+    st = model.init(params, snaps_of(t, ext, vel, internal))
+    pred = jax.vmap(lambda p, v: model.predict(params, st, External(p, v)))(jnp.asarray(xs), jnp.asarray(vs))
+    tab = st.table
+    valid = np.arange(k) >= k - n
+    want, score, n_terms, ridge = np_lagged(model, params, np.asarray(tab.ext), np.asarray(tab.ext_vel),
+                                            np.asarray(tab.internal), valid, xs, vs, t=np.asarray(tab.t))
+    np.testing.assert_allclose(np.asarray(pred), want, rtol=0, atol=TOL_MM)
+    assert float(st.loo_mm) == pytest.approx(score, rel=1e-9)
+    assert (int(st.n_terms), float(st.ridge)) == (n_terms, ridge)
+    # the re-fit matters: the single-time-scale fit (lagged_drift's form, weights over fade_s)
+    # predicts otherwise
+    one = make_correlation_model("lagged", k, drift=True, fade_s=LEVEL_FADE_S)
+    st1 = one.init(one.default_params(), snaps_of(t, ext, vel, internal))
+    pred1 = jax.vmap(lambda p, v: one.predict(one.default_params(), st1, External(p, v)))(jnp.asarray(xs), jnp.asarray(vs))
+    assert np.abs(np.asarray(pred1) - np.asarray(pred)).max() > 1e-3
+
+
+def test_shape_fade_refused_with_field_and_range():
+    for bad in (0.0, -1.0, True, "x"):
+        with pytest.raises(ValueError, match="shape_fade_s"):
+            make_correlation_model("lagged", 10, shape_fade_s=bad)
 
 
 def test_drift_closed_form_linear_trend(x64):

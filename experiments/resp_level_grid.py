@@ -1,0 +1,138 @@
+"""The design grid of ``lagged_level`` (two time scales) on the real pairs: chosen on the tuning five.
+
+    python -m mocomp.experiments.resp_level_grid [--config configs/resp_correlation.toml] [--out results]
+
+Every candidate is the lagged model with the drift term on or off, the level's fading time
+``fade_s`` and the terms' ``shape_fade_s`` (``models.lagged_correlation``, "Level"), FIFO 30, run
+exactly as the correlation study runs its real pairs (same snapshots, same X-ray noise keys, the
+same beam-on RMSE).  The choice rule is the study's recommendation rule
+(``studies.resp_correlation.recommend``): the lowest mean RMSE over the pairs *not* held out
+(``correlation_study.held_out``); the held-out pairs' numbers are reported beside it and take no
+part in the choice.  ``lagged_drift`` (FIFO 30) is the first row, for comparison.
+Writes ``resp_correlation_level_grid.csv`` (per candidate and pair) and ``.md`` (the summary).
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+#: The grid (seconds; inf: every FIFO snapshot weighs alike).
+LEVEL_FADES = (10.0, 20.0, 30.0, 45.0)
+SHAPE_FADES = (float("inf"), 150.0)
+FIFO = 30
+
+
+def candidates():
+    yield "lagged_drift", {}
+    for drift, fade, shape in itertools.product((True, False), LEVEL_FADES, SHAPE_FADES):
+        yield "lagged", {"drift": drift, "fade_s": fade, "shape_fade_s": shape}
+
+
+def run(config: str | Path, overrides=()) -> pd.DataFrame:
+    import jax
+    import jax.numpy as jnp
+
+    from ..mocap.resp_io import read_interact
+    from ..models.correlation_models import make_correlation_model
+    from . import runner
+    from .resp_common import interact_folder, interact_paths, monitor_params, real_snapshots, track_jit, track_kwargs
+    from .studies.resp_correlation import _fifo_setup
+
+    _, cfg = runner.load_config(Path(config), list(overrides))
+    paths = interact_paths(cfg.real)
+    if not paths:
+        raise FileNotFoundError(f"no IntERAct pairs under {interact_folder(cfg.real)[0]} (set MOCOMP_DATA)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pairs = [read_interact(p) for p in paths]
+    dtype = jnp.dtype(cfg.dtype)
+    setup = _fifo_setup(cfg, ["lagged_drift"], FIFO)
+    mp = monitor_params(setup.treatment, dtype)
+    key = jax.random.PRNGKey(cfg.seed)
+    snaps = [real_snapshots(p.t, p.internal, p.external, setup.sensor, setup.treatment,
+                            jax.random.fold_in(key, i), dtype) for i, p in enumerate(pairs)]
+    held = set(cfg.correlation_study.held_out)
+    rows = []
+    for name, opts in candidates():
+        est = make_correlation_model(name, FIFO, **opts)
+        params = jax.tree.map(lambda v: jnp.asarray(v, dtype), est.default_params())
+        fn = track_jit(est, **track_kwargs(name, setup.treatment))
+        for pair, (init, treat, e, v, y) in zip(pairs, snaps):
+            o = fn(params, mp, init, treat, e, v, y)
+            err, beam = np.asarray(o.err, float), np.asarray(o.beam)
+            rows.append({"model": name, "drift": est.drift, "fade_s": est.fade_s,
+                         "shape_fade_s": est.shape_fade_s if est.shape_fade_s is not None else float("nan"),
+                         "fifo": FIFO, "trace": pair.name, "held_out": pair.name in held,
+                         "rmse_mm": float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan"),
+                         "beam_on_fraction": float(beam.mean())})
+        print(f"{name} {opts}: done", file=sys.stderr, flush=True)
+    return pd.DataFrame(rows)
+
+
+def summarise(df: pd.DataFrame) -> pd.DataFrame:
+    keys = ["model", "drift", "fade_s", "shape_fade_s"]
+    g = df.groupby(keys, sort=False, dropna=False)
+    out = pd.DataFrame({
+        "tuning_mean_mm": g.apply(lambda d: d.loc[~d.held_out, "rmse_mm"].mean(), include_groups=False),
+        "tuning_median_mm": g.apply(lambda d: d.loc[~d.held_out, "rmse_mm"].median(), include_groups=False),
+        "held_out_median_mm": g.apply(lambda d: d.loc[d.held_out, "rmse_mm"].median(), include_groups=False),
+        "all_median_mm": g["rmse_mm"].median(),
+        "beam_on_mean": g["beam_on_fraction"].mean()}).reset_index()
+    return out
+
+
+def chosen(summ: pd.DataFrame) -> pd.Series:
+    """The two-time-scale candidate with the lowest tuning mean (the study's recommendation rule)."""
+    two = summ[summ.model == "lagged"]
+    return two.loc[two.tuning_mean_mm.idxmin()]
+
+
+def markdown(summ: pd.DataFrame, cmd: str) -> str:
+    c = chosen(summ)
+    lines = ["# lagged_level: the design grid on the real pairs", "",
+             f"`{cmd}` (configs/resp_correlation.toml's real pairs, X-ray every 10 s, FIFO {FIFO}, beam-on "
+             "3-D RMSE in mm). Chosen by the lowest mean over the tuning pairs (the study's "
+             "recommendation rule); the held-out median takes no part in the choice.", "",
+             "| model | drift | level fade (s) | terms fade (s) | tuning mean | tuning median | held-out median | all nine, median |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in summ.itertuples():
+        mark = " **chosen**" if (r.model == c.model and r.drift == c.drift and r.fade_s == c.fade_s
+                                  and r.shape_fade_s == c.shape_fade_s) else ""
+        sf = "-" if np.isnan(r.shape_fade_s) else f"{r.shape_fade_s:g}"
+        lines.append(f"| {r.model}{mark} | {'yes' if r.drift else 'no'} | {r.fade_s:g} | {sf} | "
+                     f"{r.tuning_mean_mm:.3f} | {r.tuning_median_mm:.3f} | {r.held_out_median_mm:.3f} | "
+                     f"{r.all_median_mm:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    from .checkpoint import atomic_write
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "configs" / "resp_correlation.toml"))
+    ap.add_argument("--out", default="results")
+    a = ap.parse_args(argv)
+    try:
+        df = run(a.config)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    summ = summarise(df)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fmt = dict(index=False, float_format="%.6g", lineterminator="\n")
+    atomic_write(out / "resp_correlation_level_grid.csv", lambda p: df.to_csv(p, **fmt))
+    text = markdown(summ, "python -m mocomp.experiments.resp_level_grid --out results")
+    atomic_write(out / "resp_correlation_level_grid.md", lambda p: p.write_text(text))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
