@@ -43,6 +43,9 @@ import pandas as pd
 
 from ..models.lagged_correlation import DRIFT_UNIT_S  # the drift term's time unit (minutes)
 
+#: The correlation study's config: its real pairs, timeline and held-out split.
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "resp_correlation.toml"
+
 #: Ridge on the standardised terms, per fitted sample (a fixed reference, not tuned).
 RIDGE = 1e-4
 
@@ -204,13 +207,18 @@ def run(config: str | Path, overrides=()):
     return per_pair, summary(per_pair, held_out), start_s
 
 
+def parse_args(doc: str, argv=None) -> argparse.Namespace:
+    """``--config`` (default: the correlation study's) and ``--out`` (default results/)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--config", default=str(CONFIG))
+    ap.add_argument("--out", default="results")
+    return ap.parse_args(argv)
+
+
 def main(argv=None) -> int:
     from .checkpoint import atomic_write
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "configs" / "resp_correlation.toml"))
-    ap.add_argument("--out", default="results")
-    a = ap.parse_args(argv)
+    a = parse_args(__doc__, argv)
     try:
         per_pair, summ, start_s = run(a.config)
     except (FileNotFoundError, ValueError) as e:

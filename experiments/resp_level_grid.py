@@ -13,7 +13,6 @@ Writes ``resp_correlation_level_grid.csv`` (per candidate and pair) and ``.md`` 
 """
 from __future__ import annotations
 
-import argparse
 import itertools
 import sys
 import warnings
@@ -114,10 +113,9 @@ def markdown(summ: pd.DataFrame, cmd: str) -> str:
 def main(argv=None) -> int:
     from .checkpoint import atomic_write
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "configs" / "resp_correlation.toml"))
-    ap.add_argument("--out", default="results")
-    a = ap.parse_args(argv)
+    from .resp_ceiling import parse_args
+
+    a = parse_args(__doc__, argv)
     try:
         df = run(a.config)
     except FileNotFoundError as e:

@@ -274,15 +274,9 @@ def test_a_table_is_table():
 
 # ---- the drift model (lagged_drift) -------------------------------------------------------------
 
-@pytest.mark.parametrize("k, n", [(12, 12), (14, 10)])
-def test_drift_model_matches_a_numpy_loop(x64, k, n):
-    """lagged_drift (fading weights, the local trend in time) against the NumPy loop of its fit:
-    a full table and one still filling."""
-    model = make_correlation_model("lagged_drift", k)
-    params = model.default_params()
-    assert model.drift and float(params.fade_s) == DRIFT_FADE_S
-    t, ext, vel, internal, xs, vs = case(6, n)
-    internal = internal + 0.8 * t[:, None, None] * np.array([0.1, 1.0, -0.3])   # a baseline drift
+def _matches_np_lagged(model, params, k, n, t, ext, vel, internal, xs, vs):
+    """The model's predictions, LOO score and chosen candidate at ``xs``/``vs`` after ``init`` on
+    the snapshots equal those of ``np_lagged`` (a table of ``k`` slots, ``n`` of them real)."""
     st = model.init(params, snaps_of(t, ext, vel, internal))
     pred = jax.vmap(lambda p, v: model.predict(params, st, External(p, v)))(jnp.asarray(xs), jnp.asarray(vs))
     tab = st.table
@@ -292,6 +286,19 @@ def test_drift_model_matches_a_numpy_loop(x64, k, n):
     np.testing.assert_allclose(np.asarray(pred), want, rtol=0, atol=TOL_MM)
     assert float(st.loo_mm) == pytest.approx(score, rel=1e-9)
     assert (int(st.n_terms), float(st.ridge)) == (n_terms, ridge)
+    return pred
+
+
+@pytest.mark.parametrize("k, n", [(12, 12), (14, 10)])
+def test_drift_model_matches_a_numpy_loop(x64, k, n):
+    """lagged_drift (fading weights, the local trend in time) against the NumPy loop of its fit:
+    a full table and one still filling."""
+    model = make_correlation_model("lagged_drift", k)
+    params = model.default_params()
+    assert model.drift and float(params.fade_s) == DRIFT_FADE_S
+    t, ext, vel, internal, xs, vs = case(6, n)
+    internal = internal + 0.8 * t[:, None, None] * np.array([0.1, 1.0, -0.3])   # a baseline drift
+    pred = _matches_np_lagged(model, params, k, n, t, ext, vel, internal, xs, vs)
 
 
 @pytest.mark.parametrize("k, n", [(12, 12), (14, 10)])
@@ -304,15 +311,7 @@ def test_level_model_matches_a_numpy_loop(x64, k, n):
     assert model.drift and model.shape_fade_s == np.inf and float(params.fade_s) == LEVEL_FADE_S
     t, ext, vel, internal, xs, vs = case(9, n)
     internal = internal + (0.8 * t + 2.0 * (t > 40))[:, None, None] * np.array([0.1, 1.0, -0.3])
-    st = model.init(params, snaps_of(t, ext, vel, internal))
-    pred = jax.vmap(lambda p, v: model.predict(params, st, External(p, v)))(jnp.asarray(xs), jnp.asarray(vs))
-    tab = st.table
-    valid = np.arange(k) >= k - n
-    want, score, n_terms, ridge = np_lagged(model, params, np.asarray(tab.ext), np.asarray(tab.ext_vel),
-                                            np.asarray(tab.internal), valid, xs, vs, t=np.asarray(tab.t))
-    np.testing.assert_allclose(np.asarray(pred), want, rtol=0, atol=TOL_MM)
-    assert float(st.loo_mm) == pytest.approx(score, rel=1e-9)
-    assert (int(st.n_terms), float(st.ridge)) == (n_terms, ridge)
+    pred = _matches_np_lagged(model, params, k, n, t, ext, vel, internal, xs, vs)
     # the re-fit matters: the single-time-scale fit (lagged_drift's form, weights over fade_s)
     # predicts otherwise
     one = make_correlation_model("lagged", k, drift=True, fade_s=LEVEL_FADE_S)
