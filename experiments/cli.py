@@ -58,7 +58,8 @@ def _cmd_correlate(args) -> int:
         _, summary = correlate_recording(args.internal, args.external, model=model,
                                          xray_every_s=args.xray_every, fifo=fifo, out=args.out,
                                          delta_mm=args.delta, vel_window_s=args.vel_window,
-                                         dtype=args.dtype)
+                                         dtype=args.dtype, init_xrays=args.init_xrays,
+                                         init_interval_s=args.init_interval)
     except NonFiniteOutput as e:
         print(f"mocomp: error: {e}", file=sys.stderr)
         return 3
@@ -233,6 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="snapshots kept in the model (default: the recommended FIFO of "
                         "results/resp_correlation.json for the recommended model, the best-ranked "
                         "one there for another, else 10)")
+    k.add_argument("--init-xrays", type=int, default=0,
+                   help="X-rays of an initialisation stage before treatment (beam off until it ends; "
+                        "0: none, X-rays every --xray-every from the start)")
+    k.add_argument("--init-interval", type=float, default=1.5, help="their spacing (s)")
     k.add_argument("--delta", type=float, default=None, help="patient-motion threshold (mm); off if absent")
     k.add_argument("--vel-window", type=float, default=0.4, help="velocity window for dual models (s)")
     k.add_argument("--dtype", choices=["float32", "float64"], default="float32")

@@ -164,6 +164,32 @@ def snapshot_mask(t: np.ndarray, every_s: float) -> np.ndarray:
     return np.concatenate([[True], k[1:] > k[:-1]]) if t.shape[0] else np.zeros(0, bool)
 
 
+def init_then_treat_mask(t: np.ndarray, every_s: float, init_xrays: int, init_interval_s: float):
+    """(snapshot mask (N,), start of treatment in s from t[0]): the initialisation stage of
+    Schweikard et al. (2000), "a series of (stereo) X-ray image pairs ... taken while the patient
+    is breathing" before treatment, then one X-ray every ``every_s``.  As the studies' timeline
+    (``experiments.resp_common.timeline``): ``init_xrays`` snapshots ``init_interval_s`` apart
+    from t[0], the treatment from T = ``init_xrays`` x ``init_interval_s`` with X-rays at
+    T + j ``every_s``.  ``init_xrays`` = 0: ``snapshot_mask(t, every_s)`` and T = 0."""
+    if init_xrays == 0:
+        return snapshot_mask(t, every_s), 0.0
+    rel = np.asarray(t, float) - t[0]
+    start = init_xrays * init_interval_s
+    init = snapshot_mask(t, init_interval_s) & (rel < start - 1e-9)
+    treat = rel >= start - 1e-9
+    mask = init.copy()
+    if treat.any():
+        mask[treat] = _grid_from(rel[treat] - start, every_s)
+    return mask, float(start)
+
+
+def _grid_from(rel: np.ndarray, every_s: float) -> np.ndarray:
+    """(N,) True at the first sample at or after j * every_s (j = 0, 1, ...) of times ``rel`` >= 0
+    that need not start at 0."""
+    k = np.floor(rel / every_s + 1e-9)
+    return np.concatenate([[True], k[1:] > k[:-1]])
+
+
 def backward_velocity_np(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
     """Causal velocity (x[i] - x[i - lag]) / (t[i] - t[i - lag]), lag ~ window_s (first rows 0)."""
     dt = float(np.median(np.diff(t)))
@@ -192,14 +218,24 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
                         model: str = RECOMMENDED_MODEL, xray_every_s: float = 10.0,
                         fifo: int = RECOMMENDED_FIFO,
                         out: str | Path | None = None, delta_mm: float | None = None,
-                        vel_window_s: float = 0.4, dtype: str = "float32"):
+                        vel_window_s: float = 0.4, dtype: str = "float32",
+                        init_xrays: int = 0, init_interval_s: float = 1.5):
     """Run ``model`` over a paired recording; returns (per-sample DataFrame, summary dict).
 
-    ``delta_mm``: patient-motion threshold (None: no detection).  ``vel_window_s``: backward
+    ``init_xrays`` > 0: an initialisation stage before treatment (``init_then_treat_mask``:
+    that many X-rays ``init_interval_s`` apart, the beam off until it ends), as the studies'
+    protocol; 0 (default): X-rays every ``xray_every_s`` from the start, the beam on as soon as
+    the model has the snapshots it waits for.  ``delta_mm``: patient-motion threshold (None: no detection).  ``vel_window_s``: backward
     difference of the external signal for the inhale/exhale branch of the dual models.  Writes
     ``out`` (CSV, atomically) only when everything succeeded.  Bad files raise
     ``mocap.io.TraceFileError`` (file and line), bad options ``ConfigError`` (option, range)."""
     check_options(model, xray_every_s, fifo, delta_mm, dtype)
+    if isinstance(init_xrays, bool) or not isinstance(init_xrays, (int, np.integer)) or not 0 <= init_xrays <= 1000:
+        raise ConfigError(f"init_xrays = {init_xrays!r} is out of range; allowed integers [0, 1000] "
+                          "(0: no initialisation stage)")
+    if not (isinstance(init_interval_s, (int, float)) and not isinstance(init_interval_s, bool)
+            and 0 < init_interval_s <= 600):
+        raise ConfigError(f"init_interval_s = {init_interval_s!r} is out of range; allowed (0, 600] s")
     if not (isinstance(vel_window_s, (int, float)) and 0 < vel_window_s <= 10):
         raise ConfigError(f"vel_window_s = {vel_window_s!r} is out of range; allowed (0, 10] s")
     (t, ext_raw, ext, intl, ext_names, int_names, source, alignment), said = \
@@ -210,12 +246,21 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     # The recording must hold the snapshots the beam waits for (the whole FIFO, or fewer for a
     # model that starts early), not necessarily the whole FIFO.
     need = first_beam_snapshots(est, int(fifo), float(xray_every_s))
-    max_every = duration / max(need - 1, 1)
+    if init_xrays:
+        init_s = init_xrays * float(init_interval_s)
+        if init_interval_s < dt * (1 - 1e-6) or init_s >= duration:
+            raise ConfigError(f"init_xrays = {init_xrays} at init_interval_s = {init_interval_s:g} is out "
+                              f"of range for this recording ({t.size} samples, {dt:g} s apart, {duration:g} s): "
+                              f"the interval must be at least {dt:g} s and the stage shorter than the recording")
+        left = duration - init_s
+        max_every = left / max(need - init_xrays - 1, 1) if need > init_xrays else math.inf
+    else:
+        max_every = duration / max(need - 1, 1)
     if xray_every_s < dt * (1 - 1e-6) or xray_every_s > max_every:
         raise ConfigError(f"xray_every_s = {xray_every_s:g} is out of range for this recording "
                           f"({t.size} samples, {dt:g} s apart, {duration:g} s) and fifo = {fifo} "
                           f"(the beam needs {need} snapshots); allowed [{dt:g}, {max_every:g}] s")
-    mask = snapshot_mask(t, float(xray_every_s))
+    mask, treat_s = init_then_treat_mask(t, float(xray_every_s), int(init_xrays), float(init_interval_s))
     vel = backward_velocity_np(t, ext, vel_window_s)
     jdt = jnp_dtype(dtype)
     model_based = model not in ("gating", "none")
@@ -226,7 +271,7 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
             params, jnp.asarray(mask), jnp.asarray(t - t[0], jdt), jnp.asarray(ext, jdt),
             jnp.asarray(vel, jdt), jnp.asarray(intl, jdt), jnp.asarray(delta, jdt))
         pred = np.asarray(o.pred, float)
-        beam = np.asarray(o.beam)
+        beam = np.asarray(o.beam) & (t - t[0] >= treat_s - 1e-9)   # no treatment while initialising
         det = np.asarray(o.detected)
         count = np.asarray(o.count)
     check_finite(pred, "predictions", f"{internal}, {model}")
@@ -239,6 +284,8 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
         "format": source, "model": model, "fifo": int(fifo), "xray_every_s": float(xray_every_s),
         "delta_mm": None if delta_mm is None else float(delta_mm), "n_samples": int(t.size),
         "sample_interval_s": dt, "n_snapshots": int(mask.sum()),
+        "init_xrays": int(init_xrays), "init_interval_s": float(init_interval_s) if init_xrays else None,
+        "treatment_start_s": treat_s,
         "beam_on_fraction": float(on.mean()),
         "rmse_3d_mm": float(np.sqrt(np.mean(err[on] ** 2))) if on.any() else float("nan"),
         "rmse_3d_all_mm": float(np.sqrt(np.mean(err[count >= 1] ** 2))),
@@ -310,7 +357,9 @@ def _frame(t, ext_raw, intl, pred, err, beam, mask, count, ext_names, int_names)
 
 def format_summary(s: dict) -> str:
     """The one-line stdout summary of ``mocomp correlate``."""
-    return (f"{s['model']} (FIFO {s['fifo']}, X-ray every {s['xray_every_s']:g} s): 3-D RMSE "
+    init = (f", after {s['init_xrays']} initial X-rays {s['init_interval_s']:g} s apart"
+            if s.get("init_xrays") else "")
+    return (f"{s['model']} (FIFO {s['fifo']}, X-ray every {s['xray_every_s']:g} s{init}): 3-D RMSE "
             f"{s['rmse_3d_mm']:.3f} mm over beam-on samples ({s['beam_on_fraction']:.1%} of "
             f"{s['n_samples']}), {s['n_snapshots']} snapshots, {s['detections']} motion detections"
             + (f"; wrote {s['out']}" if s.get("out") else ""))

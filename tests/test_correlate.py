@@ -375,3 +375,77 @@ def test_short_recording_needs_only_the_snapshots_the_beam_waits_for(tmp_path):
     t, e, y = _world(n=int((need - 3) * 10 * RATE))
     with pytest.raises(ConfigError, match=f"the beam needs {need} snapshots"):
         correlate_recording(_csv(tmp_path / "s.csv", t, e, y), model="lagged_drift", xray_every_s=10.0, fifo=30)
+
+
+# ---- the initialisation stage (--init-xrays) ----------------------------------------------------
+
+def test_init_stage_mask_is_the_studies_timeline():
+    """On a uniform 5 Hz grid, with spacings that are whole numbers of samples, the
+    initialisation X-rays and the treatment X-rays fall on the samples of the real-pair studies'
+    timeline (experiments/resp_common.py::real_snapshots: j x init_step, then t0 + j L), written
+    out here independently.  (The studies round the spacing to whole samples; correlate takes the
+    first sample at or after each X-ray time, as ``snapshot_mask``: 1.5 s at 5 Hz gives samples
+    0, 8, 15, 23, ... here, 0, 8, 16, ... there.)"""
+    from mocomp.experiments.correlate import init_then_treat_mask
+
+    t = 100.0 + np.arange(1500) / RATE                       # 300 s, not starting at 0
+    mask, start = init_then_treat_mask(t, 10.0, 21, 2.0)
+    init_step, L = int(round(2.0 * RATE)), int(round(10.0 * RATE))
+    t0 = 21 * init_step
+    want = np.r_[np.arange(21) * init_step, t0 + np.arange((1500 - t0) // L + 1) * L]
+    want = want[want < 1500]
+    np.testing.assert_array_equal(np.flatnonzero(mask), want)
+    assert start == pytest.approx(42.0)
+    odd, _ = init_then_treat_mask(t, 10.0, 4, 1.5)
+    np.testing.assert_array_equal(np.flatnonzero(odd)[:5], [0, 8, 15, 23, 30])
+    plain, s0 = init_then_treat_mask(t, 10.0, 0, 1.5)
+    np.testing.assert_array_equal(plain, snapshot_mask(t, 10.0))
+    assert s0 == 0.0
+
+
+def test_init_stage_turns_the_beam_on_when_treatment_starts(tmp_path):
+    """lagged_level (its beam waits for the whole FIFO): without an initialisation stage the beam
+    comes on at the 20th X-ray, 190 s in; with 20 initial X-rays 1.5 s apart it comes on at the
+    first treatment sample (30 s) and never during the stage; the exact affine world is then
+    predicted to round-off over every beam-on sample."""
+    t, e, y = _world(n=int(250 * RATE), seed=5)
+    src = _csv(tmp_path / "r.csv", t, e, y)
+    kw = dict(model="lagged_level", xray_every_s=10.0, fifo=20, dtype="float64")
+    plain, s_plain = correlate_recording(src, **kw)
+    init, s_init = correlate_recording(src, init_xrays=20, init_interval_s=1.5, **kw)
+    on_p = plain["t"][plain["beam"] == 1]
+    on_i = init["t"][init["beam"] == 1]
+    assert on_p.iloc[0] == pytest.approx(190.0) and on_i.iloc[0] == pytest.approx(30.0)
+    assert s_init["beam_on_fraction"] > 0.85 > 0.3 > s_plain["beam_on_fraction"]
+    assert s_init["treatment_start_s"] == pytest.approx(30.0) and s_init["init_xrays"] == 20
+    assert int(init["n_snapshots"][init["t"] < 30.0].max()) == 20
+    assert s_init["rmse_3d_mm"] < 1e-3
+    assert "after 20 initial X-rays 1.5 s apart" in format_summary(s_init)
+
+
+@pytest.mark.parametrize("kw, field", [({"init_xrays": -1}, "init_xrays"), ({"init_xrays": 2.5}, "init_xrays"),
+                                        ({"init_xrays": 5, "init_interval_s": 0.0}, "init_interval_s"),
+                                        ({"init_xrays": 500, "init_interval_s": 1.0}, "init_xrays")])
+def test_init_stage_out_of_range_is_refused_naming_the_field(tmp_path, kw, field):
+    t, e, y = _world(n=int(100 * RATE), seed=6)
+    out = tmp_path / "o.csv"
+    with pytest.raises(ConfigError, match=field):
+        correlate_recording(_csv(tmp_path / "r.csv", t, e, y), model="linear", fifo=5, out=out, **kw)
+    assert not out.exists()
+
+
+def test_cli_init_stage(tmp_path, capsys):
+    """mocomp correlate --init-xrays/--init-interval: passed through (the summary line says so),
+    and an out-of-range value exits 2 naming the option, writing nothing."""
+    from mocomp.experiments.cli import main
+
+    t, e, y = _world(n=int(120 * RATE), seed=7)
+    src = str(_csv(tmp_path / "r.csv", t, e, y))
+    out = tmp_path / "o.csv"
+    assert main(["correlate", src, "--model", "linear", "--fifo", "5", "--init-xrays", "6",
+                 "--init-interval", "2", "--out", str(out)]) == 0
+    assert "after 6 initial X-rays 2 s apart" in capsys.readouterr().out
+    assert json.loads(out.with_suffix(".json").read_text())["treatment_start_s"] == pytest.approx(12.0)
+    bad = tmp_path / "b.csv"
+    assert main(["correlate", src, "--model", "linear", "--fifo", "5", "--init-xrays", "-3", "--out", str(bad)]) == 2
+    assert "init_xrays" in capsys.readouterr().err and not bad.exists()
