@@ -17,8 +17,8 @@ W = inf is one fit to the whole recording (always in-sample): the best a fixed r
 
 Families (terms of the 1-D external signal s; 3-D internal target, intercept always):
 ``pos`` s; ``pos_vel`` s and its backward velocity over the study's ``vel_window_s`` (the terms
-of the study's ``lagged`` models); ``lag14`` s and its 14 previous samples (15 terms, the
-independent linear model of the issue that asked for this comparison); ``+drift`` adds a linear
+of the study's ``lagged`` models); ``lag14`` s and its 14 previous samples (15 terms, a
+linear model on the external signal's recent history of 2.8 s at 5 Hz); ``+drift`` adds a linear
 trend in time, evaluated at t, as ``lagged_drift`` does.  The ridge is fixed, not tuned:
 ``RIDGE`` times the number of fitted samples on the standardised terms and the drift (as in
 ``lagged_drift``, the drift is penalised like the terms), none on the intercept.
