@@ -155,13 +155,17 @@ def _points(a: np.ndarray, path: Path, what: str) -> np.ndarray:
     return a.reshape(n, c // 3, 3)
 
 
-def snapshot_mask(t: np.ndarray, every_s: float) -> np.ndarray:
-    """(N,) True at the first sample at or after t[0] + j * every_s, j = 0, 1, ...
+def snapshot_mask(t: np.ndarray, every_s: float, origin: float | None = None) -> np.ndarray:
+    """(N,) True at the first sample at or after origin + j * every_s, j = 0, 1, ... (``origin``
+    default t[0]; samples are taken at or after it).
 
-    Sample i is that sample for some j iff floor((t_i - t_0) / every_s) exceeds the same count at
-    t_(i-1) (to 1e-9 of a period), so the cost is O(N) whatever gaps the time stamps hold."""
-    k = np.floor((np.asarray(t, float) - t[0]) / every_s + 1e-9)
-    return np.concatenate([[True], k[1:] > k[:-1]]) if t.shape[0] else np.zeros(0, bool)
+    Sample i is that sample for some j iff floor((t_i - origin) / every_s) exceeds the same count
+    at t_(i-1) (to 1e-9 of a period), so the cost is O(N) whatever gaps the time stamps hold."""
+    t = np.asarray(t, float)
+    if not t.shape[0]:
+        return np.zeros(0, bool)
+    k = np.floor((t - (t[0] if origin is None else origin)) / every_s + 1e-9)
+    return np.concatenate([[True], k[1:] > k[:-1]])
 
 
 def init_then_treat_mask(t: np.ndarray, every_s: float, init_xrays: int, init_interval_s: float):
@@ -171,23 +175,12 @@ def init_then_treat_mask(t: np.ndarray, every_s: float, init_xrays: int, init_in
     (``experiments.resp_common.timeline``): ``init_xrays`` snapshots ``init_interval_s`` apart
     from t[0], the treatment from T = ``init_xrays`` x ``init_interval_s`` with X-rays at
     T + j ``every_s``.  ``init_xrays`` = 0: ``snapshot_mask(t, every_s)`` and T = 0."""
-    if init_xrays == 0:
-        return snapshot_mask(t, every_s), 0.0
-    rel = np.asarray(t, float) - t[0]
+    t = np.asarray(t, float)
     start = init_xrays * init_interval_s
-    init = snapshot_mask(t, init_interval_s) & (rel < start - 1e-9)
-    treat = rel >= start - 1e-9
-    mask = init.copy()
-    if treat.any():
-        mask[treat] = _grid_from(rel[treat] - start, every_s)
+    treat = t - t[0] >= start - 1e-9
+    mask = snapshot_mask(t, init_interval_s) & ~treat
+    mask[treat] = snapshot_mask(t[treat], every_s, origin=t[0] + start)
     return mask, float(start)
-
-
-def _grid_from(rel: np.ndarray, every_s: float) -> np.ndarray:
-    """(N,) True at the first sample at or after j * every_s (j = 0, 1, ...) of times ``rel`` >= 0
-    that need not start at 0."""
-    k = np.floor(rel / every_s + 1e-9)
-    return np.concatenate([[True], k[1:] > k[:-1]])
 
 
 def backward_velocity_np(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
@@ -246,16 +239,13 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     # The recording must hold the snapshots the beam waits for (the whole FIFO, or fewer for a
     # model that starts early), not necessarily the whole FIFO.
     need = first_beam_snapshots(est, int(fifo), float(xray_every_s))
-    if init_xrays:
-        init_s = init_xrays * float(init_interval_s)
-        if init_interval_s < dt * (1 - 1e-6) or init_s >= duration:
-            raise ConfigError(f"init_xrays = {init_xrays} at init_interval_s = {init_interval_s:g} is out "
-                              f"of range for this recording ({t.size} samples, {dt:g} s apart, {duration:g} s): "
-                              f"the interval must be at least {dt:g} s and the stage shorter than the recording")
-        left = duration - init_s
-        max_every = left / max(need - init_xrays - 1, 1) if need > init_xrays else math.inf
-    else:
-        max_every = duration / max(need - 1, 1)
+    init_s = init_xrays * float(init_interval_s)
+    if init_xrays and (init_interval_s < dt * (1 - 1e-6) or init_s >= duration):
+        raise ConfigError(f"init_xrays = {init_xrays} at init_interval_s = {init_interval_s:g} is out "
+                          f"of range for this recording ({t.size} samples, {dt:g} s apart, {duration:g} s): "
+                          f"the interval must be at least {dt:g} s and the stage shorter than the recording")
+    # the X-rays still needed after the stage must fit into the rest of the recording
+    max_every = (duration - init_s) / max(need - init_xrays - 1, 1) if need > init_xrays else math.inf
     if xray_every_s < dt * (1 - 1e-6) or xray_every_s > max_every:
         raise ConfigError(f"xray_every_s = {xray_every_s:g} is out of range for this recording "
                           f"({t.size} samples, {dt:g} s apart, {duration:g} s) and fifo = {fifo} "

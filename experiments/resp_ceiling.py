@@ -41,14 +41,13 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from ..models.lagged_correlation import DRIFT_UNIT_S  # the drift term's time unit (minutes)
+from ..models.lagged_correlation import DRIFT_FADE_S, DRIFT_UNIT_S  # lagged_drift's fade, the trend's unit
 
 #: The correlation study's config: its real pairs, timeline and held-out split.
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "resp_correlation.toml"
 
 #: Ridge on the standardised terms, per fitted sample (a fixed reference, not tuned).
 RIDGE = 1e-4
-
 
 
 class Family(NamedTuple):
@@ -63,8 +62,8 @@ FAMILIES = (
     Family("pos", "pos", False, math.inf),
     Family("pos_vel", "pos_vel", False, math.inf),
     Family("lag14", "lag14", False, math.inf),
-    *(Family("pos_vel+drift", "pos_vel", True, w) for w in (10.0, 20.0, 45.0, 90.0, 180.0)),
-    *(Family("lag14+drift", "lag14", True, w) for w in (45.0, 90.0, 180.0)),
+    *(Family("pos_vel+drift", "pos_vel", True, w) for w in (10.0, 20.0, DRIFT_FADE_S, 90.0, 180.0)),
+    *(Family("lag14+drift", "lag14", True, w) for w in (DRIFT_FADE_S, 90.0, 180.0)),
 )
 
 
@@ -83,25 +82,24 @@ def terms(s: np.ndarray, kind: str, lag: int, rate_hz: float) -> np.ndarray:
 
 def ridge_predict(f: np.ndarray, y: np.ndarray, f_at: np.ndarray, ridge: float) -> np.ndarray:
     """Fit y (K, D) ~ standardised f (K, F) + intercept by ridge (``ridge`` x K on the terms, none
-    on the intercept) and predict at ``f_at`` (F,)."""
+    on the intercept) and predict at ``f_at`` (F,) or (R, F)."""
     mu, sd = f.mean(0), f.std(0) + 1e-9
-    a = np.concatenate([(f - mu) / sd, np.ones((len(f), 1))], 1)
+
+    def with_one(z):
+        return np.concatenate([z, np.ones(z.shape[:-1] + (1,))], -1)
+    a = with_one((f - mu) / sd)
     g = a.T @ a + np.diag(np.r_[np.full(f.shape[1], ridge * len(f)), 0.0])
     coef = np.linalg.solve(g, a.T @ y)
-    return np.r_[(f_at - mu) / sd, 1.0] @ coef
+    return with_one((f_at - mu) / sd) @ coef
 
 
 def window_errors(f: np.ndarray, y: np.ndarray, t: np.ndarray, fam: Family, causal: bool,
                   start: int, ridge: float = RIDGE) -> np.ndarray:
     """(N - start,) squared 3-D errors at samples start.. of the family's window fits (module doc)."""
     n = len(t)
-    if math.isinf(fam.window_s):
+    if math.isinf(fam.window_s):            # one in-sample fit to the whole recording
         a = f if not fam.drift else np.concatenate([f, (t / DRIFT_UNIT_S)[:, None]], 1)
-        mu, sd = a.mean(0), a.std(0) + 1e-9
-        d = np.concatenate([(a - mu) / sd, np.ones((n, 1))], 1)
-        g = d.T @ d + np.diag(np.r_[np.full(a.shape[1], ridge * n), 0.0])
-        pred = d @ np.linalg.solve(g, d.T @ y)
-        return np.sum((pred - y)[start:] ** 2, axis=1)
+        return np.sum((ridge_predict(a, y, a[start:], ridge) - y[start:]) ** 2, axis=1)
     out = np.empty(n - start)
     lo = 0
     for i in range(start, n):
@@ -147,13 +145,13 @@ def summary(per_pair: pd.DataFrame, held_out) -> pd.DataFrame:
     return out.reset_index()
 
 
-def markdown(summ: pd.DataFrame, per_pair: pd.DataFrame, snapshot: pd.DataFrame | None, cmd: str,
-             start_s: float) -> str:
+def markdown(summ: pd.DataFrame, snapshot: pd.DataFrame | None, cmd: str, start_s: float,
+             xray_s: float) -> str:
     lines = ["# Real pairs: correlation error with every internal sample (dense-supervision reference)", "",
              f"`{cmd}`: every shared IntERAct pair, 3-D RMSE (mm) from {start_s:g} s (the study's first "
              "treatment sample) to the end, median over the pairs; held out / rest: the correlation "
              "study's split. Fits use every internal sample of the window (5 Hz), not one X-ray per "
-             f"10 s; ridge {RIDGE:g} per sample on standardised terms, fixed. causal: fitted up to the "
+             f"{xray_s:g} s; ridge {RIDGE:g} per sample on standardised terms, fixed. causal: fitted up to the "
              "previous sample; in-sample: the evaluated sample is in its own fit.", "",
              "| family | window (s) | supervision | median | held out | rest |", "|---|---|---|---|---|---|"]
     for r in summ.itertuples():
@@ -162,7 +160,7 @@ def markdown(summ: pd.DataFrame, per_pair: pd.DataFrame, snapshot: pd.DataFrame 
                      f"{r.rmse_median_held_out_mm:.2f} | {r.rmse_median_rest_mm:.2f} |")
     if snapshot is not None and len(snapshot):
         lines += ["", "Beside it, from X-ray snapshots (results/resp_correlation_real_summary.csv, "
-                  "X-ray every 10 s):", "", "| model | FIFO | median | held out | rest |", "|---|---|---|---|---|"]
+                  f"X-ray every {xray_s:g} s):", "", "| model | FIFO | median | held out | rest |", "|---|---|---|---|---|"]
         for r in snapshot.itertuples():
             lines.append(f"| {r.method} | {r.fifo} | {r.rmse_median_mm:.2f} | "
                          f"{r.rmse_median_held_out_mm:.2f} | {r.rmse_median_rest_mm:.2f} |")
@@ -171,20 +169,20 @@ def markdown(summ: pd.DataFrame, per_pair: pd.DataFrame, snapshot: pd.DataFrame 
         b = causal.sort_values("rmse_median_mm").iloc[0]
         lines += ["", f"Best causal reference: {b.family}, {b.window_s:g} s window, median "
                   f"{b.rmse_median_mm:.2f} mm ({b.rmse_median_held_out_mm:.2f} held out). Short windows "
-                  "win because the relation drifts within tens of seconds; with one X-ray every 10 s a "
-                  "window of W seconds holds W / 10 snapshots, so the short ones cannot be fitted from "
-                  "snapshots at all."]
-        at45 = causal[(causal.family == "pos_vel+drift") & (causal.window_s == 45.0)]
-        if len(at45) and snapshot is not None and (snapshot.method == "lagged_drift").any():
+                  f"win because the relation drifts within tens of seconds; with one X-ray every {xray_s:g} s "
+                  f"a window of W seconds holds W / {xray_s:g} snapshots, so the short ones cannot be "
+                  "fitted from snapshots at all."]
+        at = causal[(causal.family == "pos_vel+drift") & (causal.window_s == DRIFT_FADE_S)]
+        if len(at) and snapshot is not None and (snapshot.method == "lagged_drift").any():
             d = snapshot[snapshot.method == "lagged_drift"].iloc[0]
-            lines += ["", f"At 45 s (the fading time of `lagged_drift`) continuous imaging gives "
-                      f"{at45.iloc[0].rmse_median_mm:.2f} mm where the same terms fitted to X-ray snapshots "
+            lines += ["", f"At {DRIFT_FADE_S:g} s (the fading time of `lagged_drift`) continuous imaging gives "
+                      f"{at.iloc[0].rmse_median_mm:.2f} mm where the same terms fitted to X-ray snapshots "
                       f"give {d.rmse_median_mm:.2f} mm (`lagged_drift`, FIFO {d.fifo})."]
     return "\n".join(lines) + "\n"
 
 
 def run(config: str | Path, overrides=()):
-    """(per-pair rows, summary, start_s, held_out) for the config's real pairs."""
+    """(per-pair rows, summary, evaluation start (s), X-ray interval (s)) for the config's real pairs."""
     from ..mocap.resp_io import read_interact
     from . import runner
     from .resp_common import interact_folder, interact_paths
@@ -204,7 +202,7 @@ def run(config: str | Path, overrides=()):
         print(f"{tr.name}: done", file=sys.stderr, flush=True)
     per_pair = pd.DataFrame(rows)
     held_out = cfg.correlation_study.held_out
-    return per_pair, summary(per_pair, held_out), start_s
+    return per_pair, summary(per_pair, held_out), start_s, cfg.sensor.xray_interval_s
 
 
 def parse_args(doc: str, argv=None) -> argparse.Namespace:
@@ -220,7 +218,7 @@ def main(argv=None) -> int:
 
     a = parse_args(__doc__, argv)
     try:
-        per_pair, summ, start_s = run(a.config)
+        per_pair, summ, start_s, xray_s = run(a.config)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -235,7 +233,7 @@ def main(argv=None) -> int:
     cmd = "python -m mocomp.experiments.resp_ceiling --out results"
     fmt = dict(index=False, float_format="%.6g", lineterminator="\n")
     atomic_write(out / "resp_correlation_ceiling.csv", lambda p: per_pair.to_csv(p, **fmt))
-    text = markdown(summ, per_pair, snapshot, cmd, start_s)
+    text = markdown(summ, snapshot, cmd, start_s, xray_s)
     atomic_write(out / "resp_correlation_ceiling.md", lambda p: p.write_text(text))
     print(text)
     return 0

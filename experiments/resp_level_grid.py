@@ -6,7 +6,8 @@ Every candidate is the lagged model with the drift term on or off, the level's f
 ``fade_s`` and the terms' ``shape_fade_s`` (``models.lagged_correlation``, "Level"), FIFO 30, run
 exactly as the correlation study runs its real pairs (same snapshots, same X-ray noise keys, the
 same beam-on RMSE).  The choice rule is the study's recommendation rule
-(``studies.resp_correlation.recommend``): the lowest mean RMSE over the pairs *not* held out
+(``studies.resp_correlation.recommend``, called on the grid): the lowest mean RMSE over the
+pairs *not* held out
 (``correlation_study.held_out``); the held-out pairs' numbers are reported beside it and take no
 part in the choice.  ``lagged_drift`` (FIFO 30) is the first row, for comparison.
 Writes ``resp_correlation_level_grid.csv`` (per candidate and pair) and ``.md`` (the summary).
@@ -75,8 +76,7 @@ def run(config: str | Path, overrides=()) -> pd.DataFrame:
 
 
 def summarise(df: pd.DataFrame) -> pd.DataFrame:
-    keys = ["model", "drift", "fade_s", "shape_fade_s"]
-    g = df.groupby(keys, sort=False, dropna=False)
+    g = df.groupby(KEYS, sort=False, dropna=False)
     out = pd.DataFrame({
         "tuning_mean_mm": g.apply(lambda d: d.loc[~d.held_out, "rmse_mm"].mean(), include_groups=False),
         "tuning_median_mm": g.apply(lambda d: d.loc[~d.held_out, "rmse_mm"].median(), include_groups=False),
@@ -86,14 +86,28 @@ def summarise(df: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def chosen(summ: pd.DataFrame) -> pd.Series:
-    """The two-time-scale candidate with the lowest tuning mean (the study's recommendation rule)."""
-    two = summ[summ.model == "lagged"]
-    return two.loc[two.tuning_mean_mm.idxmin()]
+KEYS = ["model", "drift", "fade_s", "shape_fade_s"]
 
 
-def markdown(summ: pd.DataFrame, cmd: str) -> str:
-    c = chosen(summ)
+def chosen(summ: pd.DataFrame, df: pd.DataFrame) -> pd.Series:
+    """The row of ``summ`` that the correlation study's recommendation rule
+    (``studies.resp_correlation.recommend``: lowest mean over the pairs not held out, beam on
+    enough, finite everywhere) picks among the two-time-scale candidates of ``df``."""
+    from .studies.resp_correlation import recommend
+
+    two = df[df.model == "lagged"]
+    two = two.assign(source="interact", method=_labels(two), fifo=FIFO, rmse_mean_mm=two.rmse_mm)
+    pick = recommend(two, held_out=set(two.trace[two.held_out]))["model"]
+    return summ[_labels(summ) == pick].iloc[0]
+
+
+def _labels(frame: pd.DataFrame) -> pd.Series:
+    """One string per row naming its candidate (``KEYS``)."""
+    return pd.Series(["/".join(map(str, row)) for row in frame[KEYS].itertuples(index=False)], index=frame.index)
+
+
+def markdown(summ: pd.DataFrame, df: pd.DataFrame, cmd: str) -> str:
+    c = chosen(summ, df)
     lines = ["# lagged_level: the design grid on the real pairs", "",
              f"`{cmd}` (configs/resp_correlation.toml's real pairs, X-ray every 10 s, FIFO {FIFO}, beam-on "
              "3-D RMSE in mm). Chosen by the lowest mean over the tuning pairs (the study's "
@@ -101,8 +115,7 @@ def markdown(summ: pd.DataFrame, cmd: str) -> str:
              "| model | drift | level fade (s) | terms fade (s) | tuning mean | tuning median | held-out median | all nine, median |",
              "|---|---|---|---|---|---|---|---|"]
     for r in summ.itertuples():
-        mark = " **chosen**" if (r.model == c.model and r.drift == c.drift and r.fade_s == c.fade_s
-                                  and r.shape_fade_s == c.shape_fade_s) else ""
+        mark = " **chosen**" if r.Index == c.name else ""
         sf = "-" if np.isnan(r.shape_fade_s) else f"{r.shape_fade_s:g}"
         lines.append(f"| {r.model}{mark} | {'yes' if r.drift else 'no'} | {r.fade_s:g} | {sf} | "
                      f"{r.tuning_mean_mm:.3f} | {r.tuning_median_mm:.3f} | {r.held_out_median_mm:.3f} | "
@@ -112,7 +125,6 @@ def markdown(summ: pd.DataFrame, cmd: str) -> str:
 
 def main(argv=None) -> int:
     from .checkpoint import atomic_write
-
     from .resp_ceiling import parse_args
 
     a = parse_args(__doc__, argv)
@@ -122,11 +134,11 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     summ = summarise(df)
+    text = markdown(summ, df, "python -m mocomp.experiments.resp_level_grid --out results")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     fmt = dict(index=False, float_format="%.6g", lineterminator="\n")
     atomic_write(out / "resp_correlation_level_grid.csv", lambda p: df.to_csv(p, **fmt))
-    text = markdown(summ, "python -m mocomp.experiments.resp_level_grid --out results")
     atomic_write(out / "resp_correlation_level_grid.md", lambda p: p.write_text(text))
     print(text)
     return 0

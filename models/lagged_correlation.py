@@ -267,22 +267,29 @@ class LaggedLinearModel(RefitOnFifo):
         m = table.internal.shape[1]
         tau = drift_time(table, w)
 
+        def full_design(mask):
+            a = design(f, mean, scale, mask)
+            return with_drift(a, tau) if self.drift else a
+
         def candidate(n, ridge):
             mask = (jnp.arange(f_n) < n).astype(f.dtype)
-            a = design(f, mean, scale, mask)
+            a = full_design(mask)
             if self.drift:
-                a, mask = with_drift(a, tau), jnp.concatenate([mask, jnp.ones((1,), f.dtype)])
+                mask = jnp.concatenate([mask, jnp.ones((1,), f.dtype)])
             coef, res, omh = ridge_fit_loo(a, y, w, ridge, mask)
             res_target = res.reshape(-1, m, 3).mean(axis=1)
-            if self.shape_fade_s is not None:
-                coef = self.relevel(coef, a, y, w_level, ridge)
             return coef, loo_rmse(res_target, w, omh)
 
         ns = jnp.repeat(jnp.arange(1, f_n + 1), params.ridges.shape[0])
         rs = jnp.tile(params.ridges, f_n)
         coefs, scores = jax.vmap(candidate)(ns, rs)
         best = jnp.argmin(scores)      # ties (all inf while filling): the first, s alone
-        return LaggedState(table, proj, mean, scale, coefs[best], scores[best],
+        coef = coefs[best]
+        if self.shape_fade_s is not None:
+            # the chosen candidate's level re-fitted over fade_s (its unused terms have zero
+            # coefficients, so the design with every term gives the same residuals)
+            coef = self.relevel(coef, full_design(jnp.ones((f_n,), f.dtype)), y, w_level, rs[best])
+        return LaggedState(table, proj, mean, scale, coef, scores[best],
                            ns[best].astype(jnp.int32), rs[best])
 
     def predict(self, params: LaggedParams, state: LaggedState, external: External) -> jax.Array:

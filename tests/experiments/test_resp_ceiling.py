@@ -93,8 +93,11 @@ def test_level_grid_chooses_on_the_tuning_pairs_alone():
                          "trace": f"p{i}", "held_out": False, "rmse_mm": tune + 0.1 * i, "beam_on_fraction": 1.0})
         rows.append({"model": "lagged", "drift": True, "fade_s": fade, "shape_fade_s": np.inf,
                      "trace": "h", "held_out": True, "rmse_mm": held, "beam_on_fraction": 1.0})
-    summ = lg.summarise(pd.DataFrame(rows))
-    c = lg.chosen(summ)
+    rows += [{"model": "lagged_drift", "drift": True, "fade_s": 45.0, "shape_fade_s": np.nan, "trace": tr,
+              "held_out": tr == "h", "rmse_mm": 0.1, "beam_on_fraction": 1.0} for tr in ("p0", "p1", "p2", "h")]
+    df = pd.DataFrame(rows)   # the reference row (no second time scale) is never chosen
+    summ = lg.summarise(df)
+    c = lg.chosen(summ, df)
     assert c.fade_s == 30.0 and c.tuning_mean_mm == pytest.approx(1.1)
     assert summ.set_index("fade_s").loc[10.0, "held_out_median_mm"] == 0.5
-    assert "**chosen**" in lg.markdown(summ, "cmd")
+    assert "**chosen**" in lg.markdown(summ, df, "cmd")
