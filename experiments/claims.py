@@ -9,7 +9,8 @@ result files it is read from, the paper's value, our value, the tolerance and a 
 - ``input``: the paper states a property of the system that we set as an input.
 
 ``reproduce`` runs every source once through the run skeleton (into a work folder, resumable),
-evaluates the claims, and writes ``claims.csv`` (one row per claim) and the README block.  A
+evaluates the claims, and writes ``claims.csv`` (one row per claim) and the README block; with
+``only`` it evaluates those claims and keeps the other rows of an existing ``claims.csv``.  A
 claim's ``evaluate(files) -> (ours, holds)`` reads only written result files.
 """
 from __future__ import annotations
@@ -469,8 +470,28 @@ def reproduce(out_dir: str | Path = "results", work: str | Path = "runs/reproduc
 
     table = evaluate(claims, files_of)
     out = Path(out_dir) / "claims.csv"
+    if only and out.is_file():
+        table = merge_rows(read_table(out), table)
     atomic_write(out, lambda p: table.to_csv(p, index=False, lineterminator="\n"))
     return table
+
+
+def read_table(path: str | Path) -> pd.DataFrame:
+    """A written claims.csv, typed as ``evaluate`` returns it (``holds`` bool, ``n`` int or '')."""
+    t = pd.read_csv(path, dtype=str, keep_default_na=False)
+    t["holds"] = t["holds"].str.strip().str.lower() == "true"
+    t["n"] = [int(v) if v.strip() else "" for v in t["n"]]
+    return t[COLUMNS]
+
+
+def merge_rows(old: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
+    """``old`` with the rows of ``new`` put in place of those with the same id, in the order of
+    the registered claims (a ``reproduce --only`` run keeps the other claims' finished rows;
+    rows of claims no longer registered are dropped)."""
+    rows = {r["id"]: r for r in old.to_dict("records")}
+    rows.update({r["id"]: r for r in new.to_dict("records")})
+    order = [c.id for c in CLAIMS if c.id in rows]
+    return pd.DataFrame([rows[i] for i in order], columns=COLUMNS)
 
 
 def _load_respiratory() -> None:

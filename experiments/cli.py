@@ -45,8 +45,13 @@ def _cmd_validate_rr(args) -> int:
     return 0
 
 
+def _or(value, default):
+    return default if value is None else value
+
+
 def _cmd_correlate(args) -> int:
-    from .correlate import RECOMMENDED_MODEL, correlate_recording, default_fifo
+    from .correlate import (RECOMMENDED_INIT_INTERVAL_S, RECOMMENDED_INIT_XRAYS, RECOMMENDED_MODEL,
+                            RECOMMENDED_XRAY_EVERY_S, correlate_recording, default_fifo)
 
     from .correlate import format_summary
     from .predict_csv import NonFiniteOutput
@@ -56,10 +61,11 @@ def _cmd_correlate(args) -> int:
     fifo = default_fifo(model) if args.fifo is None else args.fifo
     try:
         _, summary = correlate_recording(args.internal, args.external, model=model,
-                                         xray_every_s=args.xray_every, fifo=fifo, out=args.out,
-                                         delta_mm=args.delta, vel_window_s=args.vel_window,
-                                         dtype=args.dtype, init_xrays=args.init_xrays,
-                                         init_interval_s=args.init_interval)
+                                         xray_every_s=_or(args.xray_every, RECOMMENDED_XRAY_EVERY_S),
+                                         fifo=fifo, out=args.out, delta_mm=args.delta,
+                                         vel_window_s=args.vel_window, dtype=args.dtype,
+                                         init_xrays=_or(args.init_xrays, RECOMMENDED_INIT_XRAYS),
+                                         init_interval_s=_or(args.init_interval, RECOMMENDED_INIT_INTERVAL_S))
     except NonFiniteOutput as e:
         print(f"mocomp: error: {e}", file=sys.stderr)
         return 3
@@ -209,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
                                           "<out>/claims.csv (paper value, ours, tolerance, verdict, kind)")
     rp.add_argument("--out", default="results", help="folder of claims.csv (default: results)")
     rp.add_argument("--work", default="runs/reproduce", help="folder of the studies' runs (resumable)")
-    rp.add_argument("--only", nargs="*", default=[], help="claim ids or sources (fig9a, servo, ...)")
+    rp.add_argument("--only", nargs="*", default=[], help="claim ids or sources (fig9a, servo, ...); the other rows of an existing "
+                                                            "claims.csv are kept")
     rp.add_argument("--readme", nargs="?", const="README.md", default=None,
                     help="also regenerate the claims table of README.md (between its markers)")
     rp.set_defaults(func=_cmd_reproduce)
@@ -229,15 +236,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="deformation (the paper's), deformation_segment, linear, quadratic, dual_linear, "
                         "lagged, ... (default: the recommendation of results/resp_correlation.json, "
                         "else linear)")
-    k.add_argument("--xray-every", type=float, default=10.0, help="seconds between X-ray snapshots")
+    k.add_argument("--xray-every", type=float, default=None,
+                   help="seconds between X-ray snapshots (default: the protocol of "
+                        "results/resp_correlation.json's recommendation, else 10)")
     k.add_argument("--fifo", type=int, default=None,
                    help="snapshots kept in the model (default: the recommended FIFO of "
                         "results/resp_correlation.json for the recommended model, the best-ranked "
                         "one there for another, else 10)")
-    k.add_argument("--init-xrays", type=int, default=0,
+    k.add_argument("--init-xrays", type=int, default=None,
                    help="X-rays of an initialisation stage before treatment (beam off until it ends; "
-                        "0: none, X-rays every --xray-every from the start)")
-    k.add_argument("--init-interval", type=float, default=1.5, help="their spacing (s)")
+                        "0: none, X-rays every --xray-every from the start; default: the protocol of "
+                        "results/resp_correlation.json's recommendation, else 0)")
+    k.add_argument("--init-interval", type=float, default=None,
+                   help="their spacing (s; default: that protocol's, else 1.5)")
     k.add_argument("--delta", type=float, default=None, help="patient-motion threshold (mm); off if absent")
     k.add_argument("--vel-window", type=float, default=0.4, help="velocity window for dual models (s)")
     k.add_argument("--dtype", choices=["float32", "float64"], default="float32")

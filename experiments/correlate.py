@@ -17,14 +17,17 @@ Inputs (``mocap.resp_io``):
   external signal, as in the paper.  Internal columns likewise: 1-3 columns are one target,
   3k columns k fiducials (the error is that of their centre of mass, as in the study).
 
-Defaults: ``model`` and ``fifo`` are the recommendation of the real-pair correlation study
-(``recommended``: results/resp_correlation.json, else ``FALLBACK_MODEL`` / ``FALLBACK_FIFO``).
+Defaults: ``model``, ``fifo`` and the imaging protocol (``init_xrays``, ``init_interval_s``,
+``xray_every_s``) are the recommendation of the real-pair correlation study and the protocol it
+was ranked under (``recommended``: results/resp_correlation.json, else ``FALLBACK_MODEL`` /
+``FALLBACK_FIFO`` / ``FALLBACK_PROTOCOL``).
 
 Output: one row per sample from the first snapshot on: ``t``, the external columns, for every
 internal column its true value and ``pred_<column>``, ``err_mm`` (3-D distance of the predicted
-target from the true one), ``beam`` (1 on / 0 off: off until the table holds ``fifo``
-snapshots -- a gated model: until its own check passes, a fading one: until its memory is
-filled, ``first_beam_snapshots`` -- and after a detected patient motion until it is rebuilt),
+target from the true one), ``beam`` (1 on / 0 off: off during an initialisation stage; then off until the table holds
+``fifo`` snapshots -- a gated model: until its own check passes, a fading one: until its memory
+is filled, ``first_beam_snapshots``; with a stage, at most its X-rays, as in the studies -- and
+after a detected patient motion until it is rebuilt),
 ``snapshot`` (1 where an X-ray was taken) and ``n_snapshots`` (table fill).  The summary's ``rmse_3d_mm`` is over the
 beam-on samples; the summary is also written beside ``out`` as JSON (``<out>.json``).
 
@@ -72,6 +75,10 @@ RECOMMENDATION_JSON = Path(__file__).resolve().parents[1] / "results" / "resp_co
 FALLBACK_MODEL, FALLBACK_FIFO = "linear", 10
 
 
+#: The protocol when that file gives none: X-rays every 10 s from the start, no initialisation stage.
+FALLBACK_PROTOCOL = {"init_xrays": 0, "init_interval_s": 1.5, "xray_interval_s": 10.0}
+
+
 def _valid_fifo(fifo) -> bool:
     return isinstance(fifo, int) and not isinstance(fifo, bool) and FIFO_RANGE[0] <= fifo <= FIFO_RANGE[1]
 
@@ -94,8 +101,25 @@ def recommended(path: str | Path = RECOMMENDATION_JSON) -> tuple[str, int]:
     return (model, fifo) if model in METHODS and _valid_fifo(fifo) else (FALLBACK_MODEL, FALLBACK_FIFO)
 
 
-#: The model the respiratory studies recommend (computed from ``RECOMMENDATION_JSON`` on import).
+def recommended_protocol(path: str | Path = RECOMMENDATION_JSON) -> tuple[int, float, float]:
+    """(init_xrays, init_interval_s, xray_interval_s) of the protocol the study ranked its models
+    under (``recommended.protocol`` of ``path``: its initialisation stage, then one X-ray every
+    ``xray_interval_s``), or ``FALLBACK_PROTOCOL`` when it is absent or out of range."""
+    pr = _recommendation(path).get("protocol")
+    fb = FALLBACK_PROTOCOL
+    try:
+        n, gap, every = pr["init_xrays"], float(pr["init_interval_s"]), float(pr["xray_interval_s"])
+        ok = (isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 1000 and 0 < gap <= 600
+              and 0 < every < math.inf)
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    return (n, gap, every) if ok else (fb["init_xrays"], fb["init_interval_s"], fb["xray_interval_s"])
+
+
+#: The model the respiratory studies recommend and the protocol it was ranked under (computed
+#: from ``RECOMMENDATION_JSON`` on import).
 RECOMMENDED_MODEL, RECOMMENDED_FIFO = recommended()
+RECOMMENDED_INIT_XRAYS, RECOMMENDED_INIT_INTERVAL_S, RECOMMENDED_XRAY_EVERY_S = recommended_protocol()
 
 
 def default_fifo(model: str, path: str | Path = RECOMMENDATION_JSON) -> int:
@@ -208,17 +232,21 @@ def check_options(model: str, xray_every_s: float, fifo: int, delta_mm, dtype: s
 
 
 def correlate_recording(internal: str | Path, external: str | Path | None = None,
-                        model: str = RECOMMENDED_MODEL, xray_every_s: float = 10.0,
+                        model: str = RECOMMENDED_MODEL, xray_every_s: float = RECOMMENDED_XRAY_EVERY_S,
                         fifo: int = RECOMMENDED_FIFO,
                         out: str | Path | None = None, delta_mm: float | None = None,
                         vel_window_s: float = 0.4, dtype: str = "float32",
-                        init_xrays: int = 0, init_interval_s: float = 1.5):
+                        init_xrays: int = RECOMMENDED_INIT_XRAYS,
+                        init_interval_s: float = RECOMMENDED_INIT_INTERVAL_S):
     """Run ``model`` over a paired recording; returns (per-sample DataFrame, summary dict).
 
     ``init_xrays`` > 0: an initialisation stage before treatment (``init_then_treat_mask``:
     that many X-rays ``init_interval_s`` apart, the beam off until it ends), as the studies'
-    protocol; 0 (default): X-rays every ``xray_every_s`` from the start, the beam on as soon as
-    the model has the snapshots it waits for.  ``delta_mm``: patient-motion threshold (None: no detection).  ``vel_window_s``: backward
+    protocol: the beam comes on when the stage ends if the model waits for no more snapshots than
+    the stage took (``first_beam_snapshots``), else with the stage's snapshots (a FIFO larger than
+    the stage starts from them, as in the studies).  0: X-rays every ``xray_every_s`` from the
+    start, the beam on as soon as the model has the snapshots it waits for.  Defaults: the
+    protocol the study's recommendation was ranked under (``recommended_protocol``).  ``delta_mm``: patient-motion threshold (None: no detection).  ``vel_window_s``: backward
     difference of the external signal for the inhale/exhale branch of the dual models.  Writes
     ``out`` (CSV, atomically) only when everything succeeded.  Bad files raise
     ``mocap.io.TraceFileError`` (file and line), bad options ``ConfigError`` (option, range)."""
@@ -238,12 +266,13 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     est = make_estimator(model, int(fifo))
     # The recording must hold the snapshots the beam waits for (the whole FIFO, or fewer for a
     # model that starts early), not necessarily the whole FIFO.
-    need = first_beam_snapshots(est, int(fifo), float(xray_every_s))
+    need = first_beam_snapshots(est, int(fifo), float(xray_every_s), int(init_xrays))
     init_s = init_xrays * float(init_interval_s)
     if init_xrays and (init_interval_s < dt * (1 - 1e-6) or init_s >= duration):
         raise ConfigError(f"init_xrays = {init_xrays} at init_interval_s = {init_interval_s:g} is out "
                           f"of range for this recording ({t.size} samples, {dt:g} s apart, {duration:g} s): "
-                          f"the interval must be at least {dt:g} s and the stage shorter than the recording")
+                          f"the interval must be at least {dt:g} s and the stage shorter than the recording "
+                          "(init_xrays = 0: no initialisation stage)")
     # the X-rays still needed after the stage must fit into the rest of the recording
     max_every = (duration - init_s) / max(need - init_xrays - 1, 1) if need > init_xrays else math.inf
     if xray_every_s < dt * (1 - 1e-6) or xray_every_s > max_every:
@@ -257,7 +286,7 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     with precision(dtype):
         params = jax.tree.map(lambda v: jnp.asarray(v, jdt), est.default_params())
         delta = math.inf if (delta_mm is None or not model_based) else float(delta_mm)
-        o = _stream_jit(est, first_beam_snapshots(est, int(fifo), float(xray_every_s)), model == "none")(
+        o = _stream_jit(est, need, model == "none")(
             params, jnp.asarray(mask), jnp.asarray(t - t[0], jdt), jnp.asarray(ext, jdt),
             jnp.asarray(vel, jdt), jnp.asarray(intl, jdt), jnp.asarray(delta, jdt))
         pred = np.asarray(o.pred, float)
@@ -303,22 +332,26 @@ def summary_path(out: str | Path) -> Path:
 MEMORY_FADES = 3.0
 
 
-def first_beam_snapshots(est, fifo: int, xray_every_s: float | None = None) -> int:
+def first_beam_snapshots(est, fifo: int, xray_every_s: float | None = None, init_xrays: int = 0) -> int:
     """Snapshots needed before the beam may come on: the full FIFO, except for a model with its
     own beam check (``gated``, e.g. ``lagged_gated``: its leave-one-out RMSE over the snapshots
     taken so far at most ``loo_gate_mm``), which starts with the two snapshots a score needs and
     grows to the FIFO size, and for a model whose snapshot weights fade (``fade_s``, e.g.
     ``lagged_drift``): the snapshots of its memory, 1 + ceil(``MEMORY_FADES`` fade_s /
     ``xray_every_s``) (those it lacks for a full FIFO would weigh below e^-3 each), at most the
-    FIFO; with two time scales (``lagged_level``) the longer of its two fading times."""
+    FIFO; with two time scales (``lagged_level``) the longer of its two fading times.  After an
+    initialisation stage of ``init_xrays`` X-rays (> 0), at most those: the stage is the check,
+    as in the studies, whose FIFOs larger than the stage start from its snapshots."""
     if getattr(est, "gated", False):
-        return 2
-    fade = getattr(est, "fade_s", math.inf)
-    if getattr(est, "shape_fade_s", None) is not None:  # lagged_level: the terms' memory too
-        fade = max(fade, est.shape_fade_s)
-    if xray_every_s is not None and math.isfinite(fade):
-        return int(min(fifo, 1 + math.ceil(MEMORY_FADES * fade / xray_every_s - 1e-9)))
-    return fifo
+        need = 2
+    else:
+        fade = getattr(est, "fade_s", math.inf)
+        if getattr(est, "shape_fade_s", None) is not None:  # lagged_level: the terms' memory too
+            fade = max(fade, est.shape_fade_s)
+        need = fifo
+        if xray_every_s is not None and math.isfinite(fade):
+            need = int(min(fifo, 1 + math.ceil(MEMORY_FADES * fade / xray_every_s - 1e-9)))
+    return min(need, init_xrays) if init_xrays > 0 else need
 
 
 @functools.lru_cache(maxsize=None)

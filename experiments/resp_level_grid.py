@@ -4,7 +4,8 @@
 
 Every candidate is the lagged model with the drift term on or off, the level's fading time
 ``fade_s`` and the terms' ``shape_fade_s`` (``models.lagged_correlation``, "Level"), FIFO 30, run
-exactly as the correlation study runs its real pairs (same snapshots, same X-ray noise keys, the
+exactly as the correlation study runs its real pairs (same snapshots and localisation noise,
+``correlation_study.real_xray_sigma_mm``, the
 same beam-on RMSE).  The choice rule is the study's recommendation rule
 (``studies.resp_correlation.recommend``, called on the grid): the lowest mean RMSE over the
 pairs *not* held out
@@ -52,7 +53,7 @@ def run(config: str | Path, overrides=()) -> pd.DataFrame:
         warnings.simplefilter("ignore")
         pairs = [read_interact(p) for p in paths]
     dtype = jnp.dtype(cfg.dtype)
-    setup = _fifo_setup(cfg, ["lagged_drift"], FIFO)
+    setup = _fifo_setup(cfg, ["lagged_drift"], FIFO, real=True)
     mp = monitor_params(setup.treatment, dtype)
     key = jax.random.PRNGKey(cfg.seed)
     snaps = [real_snapshots(p.t, p.internal, p.external, setup.sensor, setup.treatment,

@@ -69,7 +69,8 @@ Settings chosen on the tuning pairs (below) by ``experiments/resp_level_grid.py`
 correlation study's recommendation rule (lowest mean RMSE over the tuning five): drift on,
 ``fade_s`` = ``LEVEL_FADE_S`` = 30 s and ``shape_fade_s`` = inf (of 10/20/30/45 s and inf/150 s,
 with and without drift), FIFO 30 (results/resp_correlation_level_grid.md).  Its terms weigh the
-whole FIFO, so its memory (``experiments.correlate.first_beam_snapshots``) is the full FIFO.
+whole FIFO, so its memory (``experiments.correlate.first_beam_snapshots``) is the full FIFO, or
+the snapshots of an initialisation stage before it.
 
 Design choices of the drift model, made on a tuning subset of the real pairs only: the shared
 IntERAct LARK set (9 pairs after removing the duplicate, sorted by name) split by position --

@@ -3,6 +3,7 @@
 References are closed forms (an exactly linear internal/external relation, snapshot counting)
 and perturbation tests (causality: changing the future never changes the past).
 """
+import functools
 import json
 import math
 
@@ -11,8 +12,14 @@ import pandas as pd
 import pytest
 
 from mocomp.experiments.config import ConfigError
-from mocomp.experiments.correlate import correlate_recording, format_summary, snapshot_mask
+from mocomp.experiments import correlate as correlate_module
+from mocomp.experiments.correlate import format_summary, snapshot_mask
 from mocomp.mocap.io import TraceFileError
+
+#: These tests fix the protocol (X-rays every 10 s from the start unless they name a stage), so
+#: they do not depend on the one results/resp_correlation.json recommends (tested apart below).
+correlate_recording = functools.partial(correlate_module.correlate_recording, xray_every_s=10.0,
+                                        init_xrays=0, init_interval_s=1.5)
 
 RATE = 5.0
 
@@ -273,7 +280,7 @@ def test_non_finite_predictions_counted_exit_3_nothing_written(tmp_path, capsys,
     t, e, y = _world(n=100)
     out = tmp_path / "o.csv"
     assert main(["correlate", str(_csv(tmp_path / "r.csv", t, e, y)), "--xray-every", "2", "--fifo", "10",
-                 "--out", str(out)]) == 3
+                 "--init-xrays", "0", "--out", str(out)]) == 3
     # 3 samples x 1 target x 3 axes
     assert "9 of 300 predictions are not finite" in capsys.readouterr().err
     assert not out.exists() and not out.with_suffix(".json").exists()
@@ -449,3 +456,37 @@ def test_cli_init_stage(tmp_path, capsys):
     bad = tmp_path / "b.csv"
     assert main(["correlate", src, "--model", "linear", "--fifo", "5", "--init-xrays", "-3", "--out", str(bad)]) == 2
     assert "init_xrays" in capsys.readouterr().err and not bad.exists()
+
+
+def test_fifo_larger_than_the_stage_starts_from_its_snapshots(tmp_path):
+    """As in the studies: lagged_level with FIFO 30 after a 21-X-ray stage (fewer than the FIFO
+    it would wait for) turns the beam on when the stage ends, with the stage's 21 snapshots."""
+    from mocomp.experiments.correlate import first_beam_snapshots, make_estimator
+
+    est = make_estimator("lagged_level", 30)
+    assert first_beam_snapshots(est, 30, 10.0) == 30
+    assert first_beam_snapshots(est, 30, 10.0, init_xrays=21) == 21
+    assert first_beam_snapshots(make_estimator("lagged_drift", 30), 30, 10.0, init_xrays=21) == \
+        min(21, first_beam_snapshots(make_estimator("lagged_drift", 30), 30, 10.0))
+    t, e, y = _world(n=int(120 * RATE), seed=8)
+    df, s = correlate_recording(_csv(tmp_path / "r.csv", t, e, y), model="lagged_level", fifo=30,
+                                init_xrays=21, init_interval_s=1.5, dtype="float64")
+    on = df[df["beam"] == 1]
+    # the first sample at or after 21 x 1.5 s, where the first treatment X-ray is taken too
+    assert on["t"].iloc[0] == pytest.approx(31.6) and int(on["n_snapshots"].iloc[0]) == 22
+    assert s["rmse_3d_mm"] < 1e-3
+
+
+def test_cli_defaults_to_the_recommended_protocol(tmp_path, capsys):
+    """Without --init-xrays/--init-interval/--xray-every, ``mocomp correlate`` runs the protocol
+    results/resp_correlation.json's recommendation was ranked under."""
+    from mocomp.experiments import correlate as cr
+    from mocomp.experiments.cli import main
+
+    t, e, y = _world(n=int(150 * RATE), seed=9)
+    out = tmp_path / "o.csv"
+    assert main(["correlate", str(_csv(tmp_path / "r.csv", t, e, y)), "--model", "linear", "--fifo", "5",
+                 "--out", str(out)]) == 0
+    s = json.loads(out.with_suffix(".json").read_text())
+    assert (s["init_xrays"], s["xray_every_s"]) == (cr.RECOMMENDED_INIT_XRAYS, cr.RECOMMENDED_XRAY_EVERY_S)
+    assert s["treatment_start_s"] == pytest.approx(cr.RECOMMENDED_INIT_XRAYS * cr.RECOMMENDED_INIT_INTERVAL_S)

@@ -9,8 +9,9 @@ and FIFO size the median 3-D beam-on RMSE over the IntERAct traces next to the b
 cycle, also over the ``held_out`` traces and over the rest apart; ``_series`` the RMSE per X-ray
 interval over treatment time; ``_regression`` the regression-line test (absolute displacements
 of internal and external at ``regression_snapshots`` snapshots; the paper reports an RMS of
-0.61 mm for 50 X-ray pairs of one patient).  The JSON's ``recommended`` is the model
-``mocomp correlate`` defaults to (read by ``experiments.correlate.recommended``).
+0.61 mm for 50 X-ray pairs of one patient).  The JSON's ``recommended`` is the model, FIFO
+and imaging ``protocol`` ``mocomp correlate`` defaults to (read by
+``experiments.correlate.recommended`` and ``recommended_protocol``).
 """
 from __future__ import annotations
 
@@ -61,6 +62,10 @@ class CorrelationConfig:
     held_out: tuple[str, ...] = field(default=(), metadata={
         "doc": "IntERAct traces (file stems of real.folder's pairs) kept out of design choices: "
                "the real-pair summary gives the median over those run apart from the others'"})
+    real_xray_sigma_mm: float = field(default=0.0, metadata=field_range(
+        0.0, 10.0, doc="X-ray localisation noise added to the recorded internal positions at the real "
+                       "pairs' snapshots (mm; 0: they are measurements already, as in resp_real.toml and "
+                       "mocomp correlate); sensor.xray_sigma_mm is the synthetic patients'"))
 
 
 @dataclass(frozen=True)
@@ -100,9 +105,14 @@ def _by_fifo(cfg) -> dict[int, list[str]]:
     return out
 
 
-def _fifo_setup(cfg, names, fifo: int):
+def _fifo_setup(cfg, names, fifo: int, real: bool = False):
+    """The setup of ``names`` at FIFO size ``fifo``; ``real``: for the recorded pairs, whose
+    snapshots get ``correlation_study.real_xray_sigma_mm`` of localisation noise."""
     tr = dataclasses.replace(cfg.treatment, table_size=fifo, min_snapshots=fifo)
-    return setup_of(cfg, methods=names, treatment=tr)
+    if not real:
+        return setup_of(cfg, methods=names, treatment=tr)
+    sensor = dataclasses.replace(cfg.sensor, xray_sigma_mm=cfg.correlation_study.real_xray_sigma_mm)
+    return setup_of(cfg, methods=names, treatment=tr, sensor=sensor)
 
 
 def regression_rms(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
@@ -170,6 +180,14 @@ def recommend(table: pd.DataFrame, held_out=()) -> dict:
             "rmse_mm": best, "deformation_fifo5_rmse_mm": ref,
             "reduction_vs_deformation_fifo5": (1.0 - best / ref) if ref == ref else None,
             "ranking": [{"method": a, "fifo": int(b), "rmse_mm": float(v)} for (a, b), v in agg.items()]}
+
+
+def protocol(cfg) -> dict:
+    """The imaging protocol the models were ranked under (``mocomp correlate``'s defaults): the
+    initialisation stage (``treatment.init_xrays`` X-rays ``init_interval_s`` apart, the beam off
+    until it ends) and then one X-ray every ``sensor.xray_interval_s``."""
+    return {"init_xrays": int(cfg.treatment.init_xrays), "init_interval_s": float(cfg.treatment.init_interval_s),
+            "xray_interval_s": float(cfg.sensor.xray_interval_s)}
 
 
 REAL_SUMMARY_COLUMNS = ["method", "fifo", "traces", "traces_beam_on", "rmse_median_mm", "rmse_mean_mm",
@@ -251,7 +269,7 @@ def _real_trace(cfg, ctx, i, pair, key):
         ext3 = np.stack([pair.external, 0 * pair.external, 0 * pair.external], 1)
         t_reg = _regression_row(cfg, "interact", pair.name, pair.internal, ext3, cc.regression_snapshots)
         for k, names in _by_fifo(cfg).items():
-            setup = _fifo_setup(cfg, names, k)
+            setup = _fifo_setup(cfg, names, k, real=True)
             mp = monitor_params(setup.treatment, dtype)
             init, treat, e, v, y = real_snapshots(pair.t, pair.internal, pair.external, setup.sensor,
                                                   setup.treatment, jax.random.fold_in(key, i), dtype)
@@ -302,7 +320,7 @@ def run(cfg: RespCorrelationConfig, ctx: RunContext) -> Results:
         return Results(meta=meta)
     table = pd.DataFrame(rows, columns=CORR_COLUMNS)
     tables = {"": table}
-    meta["recommended"] = recommend(table, cc.held_out)
+    meta["recommended"] = {**recommend(table, cc.held_out), "protocol": protocol(cfg)}
     if (table["source"] == "interact").any():
         tables["_real_summary"] = real_summary(table, cc.held_out)
         meta["held_out"] = list(cc.held_out)

@@ -73,3 +73,23 @@ def test_table1_kinds_are_the_studys_own():
     kinds = {c.id.removeprefix("S-"): c.kind for c in claims_resp.CLAIMS if c.source == "table1"}
     assert kinds and all(rows[rid] == k for rid, k in kinds.items())
     assert sorted(k for k in kinds.values() if k == "fitted") == ["fitted"]
+
+
+def test_reproduce_only_keeps_the_other_rows(tmp_path):
+    """``mocomp reproduce --only``: the re-evaluated rows replace theirs, every other row of the
+    committed claims.csv comes back unchanged and in the registered order (round trip to the
+    same bytes when nothing changed)."""
+    claims._load_respiratory()
+    committed = RESULTS / "claims.csv"
+    if not committed.is_file():
+        pytest.skip("no committed claims.csv")
+    old = claims.read_table(committed)
+    new = old[old.source == "resp_corr"].assign(ours="changed", holds=False)
+    merged = claims.merge_rows(old, new)
+    assert list(merged.id) == list(old.id)
+    changed = merged.source == "resp_corr"
+    assert changed.any() and (merged.ours[changed] == "changed").all() and not merged.holds[changed].any()
+    assert merged[~changed].equals(old[~changed])
+    out = tmp_path / "claims.csv"
+    claims.merge_rows(old, old.iloc[:0]).to_csv(out, index=False, lineterminator="\n")
+    assert out.read_bytes() == committed.read_bytes()

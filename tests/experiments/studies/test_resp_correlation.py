@@ -113,15 +113,66 @@ def test_held_out_refused_when_not_a_pair_or_repeated():
 
 
 def test_correlate_default_is_the_committed_recommendation():
-    """``mocomp correlate`` defaults to the model results/resp_correlation.json recommends."""
+    """``mocomp correlate`` defaults to the model results/resp_correlation.json recommends and to
+    the protocol it was ranked under, which is the committed config's."""
     import inspect
 
-    from mocomp.experiments.correlate import RECOMMENDED_FIFO, RECOMMENDED_MODEL, correlate_recording
+    from mocomp.experiments import correlate as cr
 
     rec = json.loads((ROOT / "results" / "resp_correlation.json").read_text())["recommended"]
-    assert (rec["model"], rec["fifo"]) == (RECOMMENDED_MODEL, RECOMMENDED_FIFO)
-    sig = inspect.signature(correlate_recording).parameters
-    assert (sig["model"].default, sig["fifo"].default) == (RECOMMENDED_MODEL, RECOMMENDED_FIFO)
+    assert (rec["model"], rec["fifo"]) == (cr.RECOMMENDED_MODEL, cr.RECOMMENDED_FIFO)
+    sig = inspect.signature(cr.correlate_recording).parameters
+    assert (sig["model"].default, sig["fifo"].default) == (cr.RECOMMENDED_MODEL, cr.RECOMMENDED_FIFO)
+    cfg = load_config(CONFIG)[1]
+    want = (cfg.treatment.init_xrays, cfg.treatment.init_interval_s, cfg.sensor.xray_interval_s)
+    assert (rec["protocol"]["init_xrays"], rec["protocol"]["init_interval_s"],
+            rec["protocol"]["xray_interval_s"]) == want
+    assert (cr.RECOMMENDED_INIT_XRAYS, cr.RECOMMENDED_INIT_INTERVAL_S, cr.RECOMMENDED_XRAY_EVERY_S) == want
+    assert (sig["init_xrays"].default, sig["init_interval_s"].default, sig["xray_every_s"].default) == want
+
+
+@pytest.mark.parametrize("protocol", [None, "x", {"init_xrays": -1, "init_interval_s": 1.5, "xray_interval_s": 10},
+                                      {"init_xrays": 2.0, "init_interval_s": 1.5, "xray_interval_s": 10},
+                                      {"init_xrays": 5, "init_interval_s": 0, "xray_interval_s": 10},
+                                      {"init_xrays": 5, "init_interval_s": 1.5}])
+def test_protocol_falls_back_when_the_json_lacks_a_usable_one(tmp_path, protocol):
+    from mocomp.experiments.correlate import FALLBACK_PROTOCOL, recommended_protocol
+
+    path = tmp_path / "resp_correlation.json"
+    path.write_text(json.dumps({"recommended": {"model": "linear", "fifo": 5, "protocol": protocol}}))
+    fb = FALLBACK_PROTOCOL
+    assert recommended_protocol(path) == (fb["init_xrays"], fb["init_interval_s"], fb["xray_interval_s"])
+    path.write_text(json.dumps({"recommended": {"protocol": {"init_xrays": 7, "init_interval_s": 2,
+                                                             "xray_interval_s": 5}}}))
+    assert recommended_protocol(path) == (7, 2.0, 5.0)
+
+
+def test_study_and_correlate_agree_on_a_real_pair(shared_data, tmp_path):
+    """The study's number for one real pair is what ``mocomp correlate`` gives on it with the
+    same protocol (the study's initialisation spacing rounded to whole samples, as it runs it):
+    the two code paths (``models.correlation.track`` on the study's snapshots,
+    ``track_stream`` over the recording) agree to 1e-4 relative in float32, and the study adds no
+    localisation noise to the recorded positions (``real_xray_sigma_mm`` = 0)."""
+    from mocomp.experiments import runner
+    from mocomp.experiments.correlate import correlate_recording
+
+    name = "Test_motion_103"
+    runner.run_study(CONFIG, tmp_path / "s", overrides=(
+        "correlation_study.synthetic=false", "correlation_study.models=['lagged_level:30', 'linear:5']",
+        f"real.traces=['{name}']", f"real.folder='{shared_data / 'respiratory' / 'interact_lark'}'"))
+    table = pd.read_csv(tmp_path / "s" / "resp_correlation.csv").set_index(["method", "fifo"])
+    cfg = load_config(CONFIG)[1]
+    tr, rate = cfg.treatment, 5.0
+    step = round(tr.init_interval_s * rate)
+    for model, fifo in (("lagged_level", 30), ("linear", 5)):
+        df, _ = correlate_recording(shared_data / "respiratory" / "interact_lark" / f"{name}.txt", model=model,
+                                    fifo=fifo, init_xrays=tr.init_xrays, init_interval_s=step / rate,
+                                    xray_every_s=cfg.sensor.xray_interval_s)
+        assert np.all(np.diff(df["t"]) == pytest.approx(1 / rate))
+        t0, L = tr.init_xrays * step, round(cfg.sensor.xray_interval_s * rate)
+        err = df["err_mm"].to_numpy()[t0:t0 + (len(df) - t0) // L * L]
+        assert df["beam"].to_numpy()[t0:].all() and not df["beam"].to_numpy()[:t0].any()
+        assert table.loc[(model, fifo), "rmse_mean_mm"] == pytest.approx(np.sqrt(np.mean(err ** 2)), rel=1e-4)
 
 
 @pytest.mark.parametrize("text", [None, "{not json", '{"other": 1}', '{"recommended": {"model": "kalman", "fifo": 5}}',
