@@ -61,6 +61,7 @@ from mocomp.models.resp_comparators import METHODS, make_estimator
 
 from .config import ConfigError, check_value
 from .predict_csv import check_finite
+from .resp_common import init_then_treat_mask, snapshot_mask  # noqa: F401 (the timeline; re-exported)
 from .checkpoint import atomic_write
 from .runner import jnp_dtype, precision
 
@@ -177,34 +178,6 @@ def _points(a: np.ndarray, path: Path, what: str) -> np.ndarray:
         raise TraceFileError(f"{path}, line 1: {c} {what} columns; use 1-3 (one point) or a "
                              f"multiple of 3 (markers, x/y/z each)")
     return a.reshape(n, c // 3, 3)
-
-
-def snapshot_mask(t: np.ndarray, every_s: float, origin: float | None = None) -> np.ndarray:
-    """(N,) True at the first sample at or after origin + j * every_s, j = 0, 1, ... (``origin``
-    default t[0]; samples are taken at or after it).
-
-    Sample i is that sample for some j iff floor((t_i - origin) / every_s) exceeds the same count
-    at t_(i-1) (to 1e-9 of a period), so the cost is O(N) whatever gaps the time stamps hold."""
-    t = np.asarray(t, float)
-    if not t.shape[0]:
-        return np.zeros(0, bool)
-    k = np.floor((t - (t[0] if origin is None else origin)) / every_s + 1e-9)
-    return np.concatenate([[True], k[1:] > k[:-1]])
-
-
-def init_then_treat_mask(t: np.ndarray, every_s: float, init_xrays: int, init_interval_s: float):
-    """(snapshot mask (N,), start of treatment in s from t[0]): the initialisation stage of
-    Schweikard et al. (2000), "a series of (stereo) X-ray image pairs ... taken while the patient
-    is breathing" before treatment, then one X-ray every ``every_s``.  As the studies' timeline
-    (``experiments.resp_common.timeline``): ``init_xrays`` snapshots ``init_interval_s`` apart
-    from t[0], the treatment from T = ``init_xrays`` x ``init_interval_s`` with X-rays at
-    T + j ``every_s``.  ``init_xrays`` = 0: ``snapshot_mask(t, every_s)`` and T = 0."""
-    t = np.asarray(t, float)
-    start = init_xrays * init_interval_s
-    treat = t - t[0] >= start - 1e-9
-    mask = snapshot_mask(t, init_interval_s) & ~treat
-    mask[treat] = snapshot_mask(t[treat], every_s, origin=t[0] + start)
-    return mask, float(start)
 
 
 def backward_velocity_np(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:

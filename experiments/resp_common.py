@@ -251,30 +251,63 @@ def synthetic_raw(setup: Setup, ctx, seed: int, n_patients: int, chunk: int, pre
 
 # ---- recorded pairs ---------------------------------------------------------------------------
 
+def snapshot_mask(t: np.ndarray, every_s: float, origin: float | None = None) -> np.ndarray:
+    """(N,) True at the first sample at or after origin + j * every_s, j = 0, 1, ... (``origin``
+    default t[0]; samples are taken at or after it).
+
+    Sample i is that sample for some j iff floor((t_i - origin) / every_s) exceeds the same count
+    at t_(i-1) (to 1e-9 of a period), so the cost is O(N) whatever gaps the time stamps hold."""
+    t = np.asarray(t, float)
+    if not t.shape[0]:
+        return np.zeros(0, bool)
+    k = np.floor((t - (t[0] if origin is None else origin)) / every_s + 1e-9)
+    return np.concatenate([[True], k[1:] > k[:-1]])
+
+
+def init_then_treat_mask(t: np.ndarray, every_s: float, init_xrays: int, init_interval_s: float):
+    """(snapshot mask (N,), start of treatment in s from t[0]): the initialisation stage of
+    Schweikard et al. (2000), "a series of (stereo) X-ray image pairs ... taken while the patient
+    is breathing" before treatment, then one X-ray every ``every_s``, on recorded time stamps
+    (the real pairs of the studies, ``real_snapshots``, and ``mocomp correlate``): ``init_xrays``
+    snapshots ``init_interval_s`` apart from t[0], the treatment from T = ``init_xrays`` x
+    ``init_interval_s`` with X-rays at T + j ``every_s``, each at the first sample at or after
+    its time (``snapshot_mask``).  ``init_xrays`` = 0: ``snapshot_mask(t, every_s)`` and T = 0."""
+    t = np.asarray(t, float)
+    start = init_xrays * init_interval_s
+    treat = t - t[0] >= start - 1e-9
+    mask = snapshot_mask(t, init_interval_s) & ~treat
+    mask[treat] = snapshot_mask(t[treat], every_s, origin=t[0] + start)
+    return mask, float(start)
+
+
 def real_snapshots(t: np.ndarray, internal: np.ndarray, external: np.ndarray, s: RespSensorConfig,
                    tr: TreatmentConfig, key: jax.Array, dtype):
-    """Snapshots and per-interval IR streams of one real, uniformly sampled pair.
+    """Snapshots and per-interval IR streams of one real, uniformly sampled pair, on the
+    timeline of ``init_then_treat_mask`` (the treatment X-rays ``xray_interval_s`` apart rounded
+    to whole samples, since the IR streams are cut into equal intervals).
 
     ``internal`` (N, 3); ``external`` (N, 3), or (N,) for a 1-D signal, embedded as (e, 0, 0).
     X-ray snapshots are samples of the measured internal trajectory (plus ``xray_sigma_mm``)."""
-    rate = 1.0 / float(np.median(np.diff(t)))
-    init_step = int(round(tr.init_interval_s * rate))
+    dt = float(np.median(np.diff(t)))
+    rate = 1.0 / dt
     L = int(round(s.xray_interval_s * rate))
-    if init_step < 1 or L < 1:
-        raise ConfigError(f"X-ray spacing below the trace's sample interval {1 / rate:.3g} s")
+    if tr.init_interval_s < dt * (1 - 1e-6) or L < 1:
+        raise ConfigError(f"X-ray spacing below the trace's sample interval {dt:.3g} s")
     lag = max(1, int(round(s.vel_window_s * rate)))
     n = t.shape[0]
-    t0 = tr.init_xrays * init_step
+    mask, start = init_then_treat_mask(t, s.xray_interval_s, tr.init_xrays, tr.init_interval_s)
+    t0 = int(np.searchsorted(t - t[0], start - 1e-9))   # the first treatment sample
+    init_idx = np.flatnonzero(mask[:t0])
     X = (n - t0) // L
-    if X < 1:
-        raise ConfigError(f"trace of {n / rate:.1f} s is too short for the initialisation "
-                          f"({t0 / rate:.1f} s) and one X-ray interval")
+    if X < 1 or init_idx.size != tr.init_xrays:
+        raise ConfigError(f"trace of {n * dt:.1f} s is too short for the initialisation "
+                          f"({start:.1f} s) and one X-ray interval")
     if external.ndim == 1:
         external = np.stack([external, np.zeros_like(external), np.zeros_like(external)], 1)
     ext = jnp.asarray(external, dtype)
     vel = backward_velocity(ext, lag, rate)
     y = jnp.asarray(internal, dtype)
-    idx = np.concatenate([np.arange(tr.init_xrays) * init_step, t0 + np.arange(X) * L])
+    idx = np.concatenate([init_idx, t0 + np.arange(X) * L])
     fid = xray_localise(key, y[idx][:, None, :], s.xray_sigma_mm)
     snaps = Snapshot(jnp.asarray(t[idx], dtype), ext[idx], vel[idx], fid)
     init = jax.tree.map(lambda a: a[:tr.init_xrays], snaps)

@@ -5,8 +5,8 @@
 Every candidate is the lagged model with the drift term on or off, the level's fading time
 ``fade_s`` and the terms' ``shape_fade_s`` (``models.lagged_correlation``, "Level"), FIFO 30, run
 exactly as the correlation study runs its real pairs (same snapshots and localisation noise,
-``correlation_study.real_xray_sigma_mm``, the
-same beam-on RMSE).  The choice rule is the study's recommendation rule
+``correlation_study.real_xray_sigma_mm``, the same beam-on RMSE, its mean over the X-ray
+offsets ``correlation_study.xray_offsets_s``).  The choice rule is the study's recommendation rule
 (``studies.resp_correlation.recommend``, called on the grid): the lowest mean RMSE over the
 pairs *not* held out
 (``correlation_study.held_out``); the held-out pairs' numbers are reported beside it and take no
@@ -42,8 +42,8 @@ def run(config: str | Path, overrides=()) -> pd.DataFrame:
     from ..mocap.resp_io import read_interact
     from ..models.correlation_models import make_correlation_model
     from . import runner
-    from .resp_common import interact_folder, interact_paths, monitor_params, real_snapshots, track_jit, track_kwargs
-    from .studies.resp_correlation import _fifo_setup
+    from .resp_common import interact_folder, interact_paths, monitor_params, track_jit, track_kwargs
+    from .studies.resp_correlation import _fifo_setup, offset_snapshots
 
     _, cfg = runner.load_config(Path(config), list(overrides))
     paths = interact_paths(cfg.real)
@@ -56,22 +56,24 @@ def run(config: str | Path, overrides=()) -> pd.DataFrame:
     setup = _fifo_setup(cfg, ["lagged_drift"], FIFO, real=True)
     mp = monitor_params(setup.treatment, dtype)
     key = jax.random.PRNGKey(cfg.seed)
-    snaps = [real_snapshots(p.t, p.internal, p.external, setup.sensor, setup.treatment,
-                            jax.random.fold_in(key, i), dtype) for i, p in enumerate(pairs)]
+    snaps = [offset_snapshots(cfg, setup, p, key, i, dtype) for i, p in enumerate(pairs)]
     held = set(cfg.correlation_study.held_out)
     rows = []
     for name, opts in candidates():
         est = make_correlation_model(name, FIFO, **opts)
         params = jax.tree.map(lambda v: jnp.asarray(v, dtype), est.default_params())
         fn = track_jit(est, **track_kwargs(name, setup.treatment))
-        for pair, (init, treat, e, v, y) in zip(pairs, snaps):
-            o = fn(params, mp, init, treat, e, v, y)
-            err, beam = np.asarray(o.err, float), np.asarray(o.beam)
+        for pair, runs in zip(pairs, snaps):
+            rmse, frac = [], []
+            for _, args in runs:   # the study's X-ray offsets: their mean, as its rows
+                o = fn(params, mp, *args)
+                err, beam = np.asarray(o.err, float), np.asarray(o.beam)
+                rmse.append(float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan"))
+                frac.append(float(beam.mean()))
             rows.append({"model": name, "drift": est.drift, "fade_s": est.fade_s,
                          "shape_fade_s": est.shape_fade_s if est.shape_fade_s is not None else float("nan"),
                          "fifo": FIFO, "trace": pair.name, "held_out": pair.name in held,
-                         "rmse_mm": float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan"),
-                         "beam_on_fraction": float(beam.mean())})
+                         "rmse_mm": float(np.mean(rmse)), "beam_on_fraction": float(np.mean(frac))})
         print(f"{name} {opts}: done", file=sys.stderr, flush=True)
     return pd.DataFrame(rows)
 

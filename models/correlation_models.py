@@ -30,7 +30,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import jax
 
 from .correlation import BeamAlwaysOn, DeformationModel, External, RefitOnFifo, Snapshot, Table
-from .lagged_correlation import DRIFT_FADE_S, LEVEL_FADE_S, LaggedLinearModel
+from .lagged_correlation import DRIFT_FADE_S, LEVEL_FADE_S, LEVEL_SHAPE_FADE_S, LaggedLinearModel
 from .resp_comparators import Gating, NoCompensation, PolynomialModel
 
 
@@ -90,10 +90,10 @@ CORRELATION_MODELS: dict[str, ModelEntry] = {
                                "baseline drift, taken at the newest snapshot) and snapshot weights "
                                "fading over 45 s (both chosen on a tuning subset of the real pairs)"),
     "lagged_level": ModelEntry(LaggedLinearModel, {"gated": False, "drift": True, "fade_s": LEVEL_FADE_S,
-                                                   "shape_fade_s": float("inf")},
-                               "lagged_drift on two time scales: the terms fitted over the whole "
-                               "FIFO, the level and trend re-fitted to their residuals over 30 s "
-                               "(chosen on a tuning subset of the real pairs)"),
+                                                   "shape_fade_s": LEVEL_SHAPE_FADE_S},
+                               "lagged_drift on two time scales: the terms fitted over the FIFO "
+                               "(weights fading over 150 s), the level and trend re-fitted to their "
+                               "residuals over 20 s (chosen on a tuning subset of the real pairs)"),
     "gating": ModelEntry(Gating, {},
                          "amplitude gating at end-exhale: beam fixed, on inside the window"),
     "none": ModelEntry(NoCompensation, {},

@@ -66,11 +66,13 @@ numbers:
 
 (ridge on b, none on c_0).  The leave-one-out choice of terms and ridge scores the first fit.
 Settings chosen on the tuning pairs (below) by ``experiments/resp_level_grid.py``, with the
-correlation study's recommendation rule (lowest mean RMSE over the tuning five): drift on,
-``fade_s`` = ``LEVEL_FADE_S`` = 30 s and ``shape_fade_s`` = inf (of 10/20/30/45 s and inf/150 s,
-with and without drift), FIFO 30 (results/resp_correlation_level_grid.md).  Its terms weigh the
-whole FIFO, so its memory (``experiments.correlate.first_beam_snapshots``) is the full FIFO, or
-the snapshots of an initialisation stage before it.
+correlation study's recommendation rule (lowest mean RMSE over the tuning five, each pair's
+RMSE the mean over the study's X-ray offsets): drift on, ``fade_s`` = ``LEVEL_FADE_S`` = 20 s and
+``shape_fade_s`` = ``LEVEL_SHAPE_FADE_S`` = 150 s (of 10/20/30/45 s and inf/150 s, with and
+without drift), FIFO 30 (results/resp_correlation_level_grid.md; the best five candidates'
+tuning means lie within 0.02 mm of each other).  Its terms weigh the whole FIFO (150 s fades
+them by e^-3 only after 450 s), so its memory (``experiments.correlate.first_beam_snapshots``)
+is the full FIFO, or the snapshots of an initialisation stage before it.
 
 Design choices of the drift model, made on a tuning subset of the real pairs only: the shared
 IntERAct LARK set (9 pairs after removing the duplicate, sorted by name) split by position --
@@ -110,8 +112,10 @@ HAT_MARGIN = 1e-6
 #: Forgetting time constant (s) of the drift model's snapshot weights (chosen on the tuning pairs).
 DRIFT_FADE_S = 45.0
 
-#: Level time constant (s) of the two-time-scale model (``lagged_level``; chosen on the tuning pairs).
-LEVEL_FADE_S = 30.0
+#: Level and terms time constants (s) of the two-time-scale model (``lagged_level``; chosen on the
+#: tuning pairs by experiments/resp_level_grid.py, results/resp_correlation_level_grid.csv).
+LEVEL_FADE_S = 20.0
+LEVEL_SHAPE_FADE_S = 150.0
 
 #: Unit (s) of the drift term's time: minutes, so its slope is mm/min, of the order of the others.
 DRIFT_UNIT_S = 60.0

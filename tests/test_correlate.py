@@ -388,11 +388,10 @@ def test_short_recording_needs_only_the_snapshots_the_beam_waits_for(tmp_path):
 
 def test_init_stage_mask_is_the_studies_timeline():
     """On a uniform 5 Hz grid, with spacings that are whole numbers of samples, the
-    initialisation X-rays and the treatment X-rays fall on the samples of the real-pair studies'
-    timeline (experiments/resp_common.py::real_snapshots: j x init_step, then t0 + j L), written
-    out here independently.  (The studies round the spacing to whole samples; correlate takes the
-    first sample at or after each X-ray time, as ``snapshot_mask``: 1.5 s at 5 Hz gives samples
-    0, 8, 15, 23, ... here, 0, 8, 16, ... there.)"""
+    initialisation X-rays and the treatment X-rays fall on j x init_step, then t0 + j L, written
+    out here independently; a spacing that is not (1.5 s at 5 Hz) takes the first sample at or
+    after each X-ray time: 0, 8, 15, 23, 30.  The real-pair studies use this timeline
+    (``resp_common.real_snapshots``; tested against correlate in test_resp_correlation)."""
     from mocomp.experiments.correlate import init_then_treat_mask
 
     t = 100.0 + np.arange(1500) / RATE                       # 300 s, not starting at 0

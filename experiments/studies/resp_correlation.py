@@ -62,6 +62,11 @@ class CorrelationConfig:
     held_out: tuple[str, ...] = field(default=(), metadata={
         "doc": "IntERAct traces (file stems of real.folder's pairs) kept out of design choices: "
                "the real-pair summary gives the median over those run apart from the others'"})
+    xray_offsets_s: tuple[float, ...] = field(default=(0.0,), metadata={
+        "doc": "each real pair is run once per offset, its recording started that many seconds later "
+               "(the initialisation stage and the X-rays shifted against the breathing); its row "
+               "gives the mean, median and p95 over the offsets (n = their number), ``_series`` "
+               "the first offset's run; each in [0, 600) s, distinct"})
     real_xray_sigma_mm: float = field(default=0.0, metadata=field_range(
         0.0, 10.0, doc="X-ray localisation noise added to the recorded internal positions at the real "
                        "pairs' snapshots (mm; 0: they are measurements already, as in resp_real.toml and "
@@ -259,8 +264,22 @@ def _synthetic(cfg, ctx, rows, series, reg) -> None:
     reg.extend(unpack_rows(ctx.piece("regression_synthetic", regression, "synthetic regression-line test")))
 
 
+def offset_snapshots(cfg, setup, pair, key, i: int, dtype):
+    """[(offset_s, real_snapshots of ``pair`` started ``offset_s`` later)] for every
+    ``correlation_study.xray_offsets_s`` (keys: ``fold_in(key, i)`` at the first offset, then
+    ``fold_in(fold_in(key, i), j)`` for offset j)."""
+    out = []
+    for j, off in enumerate(cfg.correlation_study.xray_offsets_s):
+        i0 = int(np.searchsorted(pair.t - pair.t[0], off - 1e-9))
+        k = jax.random.fold_in(key, i) if j == 0 else jax.random.fold_in(jax.random.fold_in(key, i), j)
+        out.append((off, real_snapshots(pair.t[i0:], pair.internal[i0:], pair.external[i0:], setup.sensor,
+                                        setup.treatment, k, dtype)))
+    return out
+
+
 def _real_trace(cfg, ctx, i, pair, key):
-    """One IntERAct pair: every FIFO size and model, and its regression-line test (one piece)."""
+    """One IntERAct pair: every FIFO size and model at every X-ray offset, and its regression-line
+    test (one piece)."""
     cc = cfg.correlation_study
     dtype = ctx.dtype
 
@@ -268,24 +287,29 @@ def _real_trace(cfg, ctx, i, pair, key):
         t_rows, t_series = [], []
         ext3 = np.stack([pair.external, 0 * pair.external, 0 * pair.external], 1)
         t_reg = _regression_row(cfg, "interact", pair.name, pair.internal, ext3, cc.regression_snapshots)
+        dt = float(np.median(np.diff(pair.t)))
         for k, names in _by_fifo(cfg).items():
             setup = _fifo_setup(cfg, names, k, real=True)
             mp = monitor_params(setup.treatment, dtype)
-            init, treat, e, v, y = real_snapshots(pair.t, pair.internal, pair.external, setup.sensor,
-                                                  setup.treatment, jax.random.fold_in(key, i), dtype)
+            runs = offset_snapshots(cfg, setup, pair, key, i, dtype)
             for mname, est, params in method_setup(setup, dtype):
-                o = track_jit(est, **track_kwargs(mname, setup.treatment))(params, mp, init, treat, e, v, y)
-                err, beam = np.asarray(o.err, float), np.asarray(o.beam)
-                r = float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan")
-                t_rows.append(_corr_row(cfg, "interact", pair.name, mname, k, np.asarray([r]),
-                                        np.asarray([beam.mean()])))
-                L = err.shape[1] / float(1.0 / np.median(np.diff(pair.t)))
-                for j in range(err.shape[0]):
-                    bj = beam[j]
-                    t_series.append({
-                        "source": "interact", "trace": pair.name, "method": mname, "fifo": k, "t_s": j * L,
-                        "rmse_mean_mm": float(np.sqrt(np.mean(err[j][bj] ** 2))) if bj.any() else float("nan"),
-                        "rmse_median_mm": float("nan"), "n": int(bj.sum())})
+                fn = track_jit(est, **track_kwargs(mname, setup.treatment))
+                rmse, frac = [], []
+                for j, (_, snaps) in enumerate(runs):
+                    o = fn(params, mp, *snaps)
+                    err, beam = np.asarray(o.err, float), np.asarray(o.beam)
+                    rmse.append(float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan"))
+                    frac.append(float(beam.mean()))
+                    if j:
+                        continue
+                    L = err.shape[1] * dt   # the X-ray interval in whole samples (s)
+                    for q in range(err.shape[0]):
+                        bq = beam[q]
+                        t_series.append({
+                            "source": "interact", "trace": pair.name, "method": mname, "fifo": k, "t_s": q * L,
+                            "rmse_mean_mm": float(np.sqrt(np.mean(err[q][bq] ** 2))) if bq.any() else float("nan"),
+                            "rmse_median_mm": float("nan"), "n": int(bq.sum())})
+                t_rows.append(_corr_row(cfg, "interact", pair.name, mname, k, np.asarray(rmse), np.asarray(frac)))
         return {**pack_rows([t_reg], "reg"), **pack_rows(t_rows), **pack_rows(t_series, "series")}
 
     return ctx.piece(f"interact{i:03d}", compute, pair.name)
@@ -355,6 +379,13 @@ def _validate(cfg: RespCorrelationConfig) -> None:
     check_treatment(cfg.treatment)
     if cc.synthetic:
         check_ir_clock(cfg.sensor, cfg.treatment)
+    offs = cc.xray_offsets_s
+    check_nonempty("correlation_study.xray_offsets_s", offs, "offset in seconds")
+    for j, off in enumerate(offs):
+        if isinstance(off, bool) or not isinstance(off, (int, float)) or not 0 <= off < 600:
+            raise ConfigError(f"correlation_study.xray_offsets_s[{j}] = {off!r} is out of range; allowed [0, 600) s")
+    if len(set(offs)) != len(offs):
+        raise ConfigError(f"correlation_study.xray_offsets_s has duplicated entries: {list(offs)}")
     if cc.real:
         check_folder("real.folder", *interact_folder(cfg.real))
         interact_paths(cfg.real)
@@ -381,7 +412,7 @@ STUDY = Study(
     trials_key="eval.patients",
     tiny=("eval.patients=2", "eval.chunk=1", "treatment.treat_s=20", "sensor.ir_rate_hz=10",
           "correlation_study.models=['linear:5', 'none:5']", "correlation_study.regression_snapshots=5",
-          "real.traces=['1.Mean_motion_1_092']"),
+          "real.traces=['1.Mean_motion_1_092']", "correlation_study.xray_offsets_s=[0.0, 5.0]"),
     validate=_validate,
     inputs=_inputs,
 )

@@ -1,6 +1,7 @@
 """experiments/resp_ceiling.py: the dense-supervision reference of the real-pair correlation error."""
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -101,3 +102,17 @@ def test_level_grid_chooses_on_the_tuning_pairs_alone():
     assert c.fade_s == 30.0 and c.tuning_mean_mm == pytest.approx(1.1)
     assert summ.set_index("fade_s").loc[10.0, "held_out_median_mm"] == 0.5
     assert "**chosen**" in lg.markdown(summ, df, "cmd")
+
+
+def test_lagged_level_constants_are_the_committed_grid_choice():
+    """models.lagged_correlation's LEVEL_FADE_S / LEVEL_SHAPE_FADE_S (the registry's lagged_level)
+    are the candidate the committed grid (results/resp_correlation_level_grid.csv) chose."""
+    import pandas as pd
+
+    from mocomp.experiments import resp_level_grid as lg
+    from mocomp.models.lagged_correlation import LEVEL_FADE_S, LEVEL_SHAPE_FADE_S
+
+    path = Path(__file__).resolve().parents[2] / "results" / "resp_correlation_level_grid.csv"
+    df = pd.read_csv(path)
+    c = lg.chosen(lg.summarise(df), df)
+    assert (bool(c.drift), c.fade_s, c.shape_fade_s) == (True, LEVEL_FADE_S, LEVEL_SHAPE_FADE_S)

@@ -13,7 +13,7 @@ import pytest
 
 from mocomp.models.correlation import External, Snapshot, Table, table_from
 from mocomp.models.correlation_models import make_correlation_model
-from mocomp.models.lagged_correlation import DRIFT_FADE_S, LEVEL_FADE_S, LOO_GATE_MM, RIDGES
+from mocomp.models.lagged_correlation import DRIFT_FADE_S, LEVEL_FADE_S, LEVEL_SHAPE_FADE_S, LOO_GATE_MM, RIDGES
 
 TOL_MM = 1e-9
 
@@ -303,12 +303,12 @@ def test_drift_model_matches_a_numpy_loop(x64, k, n):
 
 @pytest.mark.parametrize("k, n", [(12, 12), (14, 10)])
 def test_level_model_matches_a_numpy_loop(x64, k, n):
-    """lagged_level (the terms over the whole FIFO, the level and trend re-fitted to their
-    residuals over fade_s) against the NumPy loop of its two fits, on a drifting baseline with a
+    """lagged_level (the terms over the FIFO with weights fading over shape_fade_s, the level and
+    trend re-fitted to their residuals over fade_s) against the NumPy loop of its two fits, on a drifting baseline with a
     step: a full table and one still filling."""
     model = make_correlation_model("lagged_level", k)
     params = model.default_params()
-    assert model.drift and model.shape_fade_s == np.inf and float(params.fade_s) == LEVEL_FADE_S
+    assert model.drift and model.shape_fade_s == LEVEL_SHAPE_FADE_S and float(params.fade_s) == LEVEL_FADE_S
     t, ext, vel, internal, xs, vs = case(9, n)
     internal = internal + (0.8 * t + 2.0 * (t > 40))[:, None, None] * np.array([0.1, 1.0, -0.3])
     pred = _matches_np_lagged(model, params, k, n, t, ext, vel, internal, xs, vs)

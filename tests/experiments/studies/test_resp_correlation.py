@@ -28,6 +28,10 @@ def _raw(**tables):
     (_raw(correlation_study={"models": []}), r"correlation_study\.models = \[\] must list"),
     (_raw(real={"folder": "/nowhere/at/all"}), r"real\.folder = '/nowhere/at/all' is not a folder"),
     (_raw(methods=["linear"]), "unknown top-level key"),
+    (_raw(correlation_study={"xray_offsets_s": [0.0, -1.0]}),
+     r"correlation_study\.xray_offsets_s\[1\] = -1\.0 is out of range; allowed \[0, 600\) s"),
+    (_raw(correlation_study={"xray_offsets_s": [2.5, 2.5]}), r"xray_offsets_s has duplicated entries"),
+    (_raw(correlation_study={"xray_offsets_s": []}), r"correlation_study\.xray_offsets_s"),
 ])
 def test_config_refused_with_key_and_range(raw, msg):
     with pytest.raises(ConfigError, match=msg):
@@ -148,31 +152,52 @@ def test_protocol_falls_back_when_the_json_lacks_a_usable_one(tmp_path, protocol
 
 
 def test_study_and_correlate_agree_on_a_real_pair(shared_data, tmp_path):
-    """The study's number for one real pair is what ``mocomp correlate`` gives on it with the
-    same protocol (the study's initialisation spacing rounded to whole samples, as it runs it):
-    the two code paths (``models.correlation.track`` on the study's snapshots,
-    ``track_stream`` over the recording) agree to 1e-4 relative in float32, and the study adds no
-    localisation noise to the recorded positions (``real_xray_sigma_mm`` = 0)."""
+    """The study's row for a real pair is the mean over its X-ray offsets of what ``mocomp
+    correlate`` gives with the config's protocol on the recording started that much later (both
+    on ``resp_common.init_then_treat_mask``'s timeline; 1.5 s at 5 Hz is not a whole number of
+    samples), over the study's whole X-ray intervals: the two code paths
+    (``models.correlation.track`` on the study's snapshots, ``track_stream`` over the
+    recording) agree to 1e-5 relative in float64 (the CSV keeps 6 digits), for FIFOs larger and
+    smaller than the stage, and the study adds no localisation noise to the recorded positions
+    (``real_xray_sigma_mm`` = 0).  Two pairs: on Test_motion_101 the median sample interval is a
+    hair above 0.2 s.  (Not the deformation model: its closest point on a polyline jumps between
+    segments, so round-off alone moves its RMSE by ~1 % on a pair.)"""
     from mocomp.experiments import runner
     from mocomp.experiments.correlate import correlate_recording
 
-    name = "Test_motion_103"
+    folder = shared_data / "respiratory" / "interact_lark"
+    names = ["Test_motion_101", "Test_motion_103"]
+    models = (("lagged_level", 30), ("linear", 5), ("lagged_drift", 10))
+    offsets, rate = (0.0, 5.0), 5.0
     runner.run_study(CONFIG, tmp_path / "s", overrides=(
-        "correlation_study.synthetic=false", "correlation_study.models=['lagged_level:30', 'linear:5']",
-        f"real.traces=['{name}']", f"real.folder='{shared_data / 'respiratory' / 'interact_lark'}'"))
-    table = pd.read_csv(tmp_path / "s" / "resp_correlation.csv").set_index(["method", "fifo"])
+        "correlation_study.synthetic=false", f"correlation_study.models={[f'{m}:{k}' for m, k in models]}",
+        f"correlation_study.xray_offsets_s={list(offsets)}", f"real.traces={names}", f"real.folder='{folder}'",
+        "dtype='float64'"))
+    table = pd.read_csv(tmp_path / "s" / "resp_correlation.csv").set_index(["trace", "method", "fifo"])
     cfg = load_config(CONFIG)[1]
-    tr, rate = cfg.treatment, 5.0
-    step = round(tr.init_interval_s * rate)
-    for model, fifo in (("lagged_level", 30), ("linear", 5)):
-        df, _ = correlate_recording(shared_data / "respiratory" / "interact_lark" / f"{name}.txt", model=model,
-                                    fifo=fifo, init_xrays=tr.init_xrays, init_interval_s=step / rate,
-                                    xray_every_s=cfg.sensor.xray_interval_s)
-        assert np.all(np.diff(df["t"]) == pytest.approx(1 / rate))
-        t0, L = tr.init_xrays * step, round(cfg.sensor.xray_interval_s * rate)
-        err = df["err_mm"].to_numpy()[t0:t0 + (len(df) - t0) // L * L]
-        assert df["beam"].to_numpy()[t0:].all() and not df["beam"].to_numpy()[:t0].any()
-        assert table.loc[(model, fifo), "rmse_mean_mm"] == pytest.approx(np.sqrt(np.mean(err ** 2)), rel=1e-4)
+    tr = cfg.treatment
+    t0 = int(np.ceil(tr.init_xrays * tr.init_interval_s * rate - 1e-6))   # the first sample at or after 31.5 s
+    L = round(cfg.sensor.xray_interval_s * rate)
+    for name in names:
+        files = []
+        for off in offsets:   # the recording started off s later: its first off x rate rows dropped
+            cut = int(round(off * rate))
+            for suffix in ("", "_resp"):
+                rows = (folder / f"{name}{suffix}.txt").read_text().splitlines()[cut:]
+                (tmp_path / f"{name}_{cut}{suffix}.txt").write_text("\n".join(rows) + "\n")
+            files.append(tmp_path / f"{name}_{cut}.txt")
+        for model, fifo in models:
+            want = []
+            for f in files:
+                df, _ = correlate_recording(f, model=model, fifo=fifo, dtype="float64")  # protocol: the defaults
+                err = df["err_mm"].to_numpy()[t0:t0 + (len(df) - t0) // L * L]
+                beam = df["beam"].to_numpy()
+                assert beam[t0:].all() and not beam[:t0].any()
+                want.append(np.sqrt(np.mean(err ** 2)))
+            row = table.loc[(name, model, fifo)]
+            assert row["n"] == len(offsets) and want[0] != pytest.approx(want[1], rel=1e-3)
+            assert row["rmse_mean_mm"] == pytest.approx(np.mean(want), rel=1e-5), (name, model)
+
 
 
 @pytest.mark.parametrize("text", [None, "{not json", '{"other": 1}', '{"recommended": {"model": "kalman", "fifo": 5}}',
