@@ -1,7 +1,10 @@
 """The registry of studies: kind -> ``Study`` (in the spirit of mujoco_playground's registry).
 
 Every module of ``mocomp.experiments.studies`` that defines ``STUDY`` is registered under
-``STUDY.kind``; a config names its study with ``kind = "..."``.
+``STUDY.kind``; a config names its study with ``kind = "..."``.  ``get_study(kind)`` first tries
+the module named like the kind (every shipped study lives in ``studies/<kind>.py``), so running
+one study imports only its own module (a sweep does not import MuJoCo); listing the kinds, or a
+kind no module is named after, imports them all.
 """
 from __future__ import annotations
 
@@ -49,11 +52,23 @@ def kinds() -> list[str]:
     return sorted(STUDIES)
 
 
+def _named_after(kind: str) -> Study | None:
+    """The ``STUDY`` of ``studies/<kind>.py`` if that module exists and registers ``kind``."""
+    from . import studies
+
+    if not kind.isidentifier() or kind not in {i.name for i in pkgutil.iter_modules(studies.__path__)}:
+        return None
+    study = getattr(importlib.import_module(f"{studies.__name__}.{kind}"), "STUDY", None)
+    return study if isinstance(study, Study) and study.kind == kind else None
+
+
 def get_study(kind) -> Study:
     """The study registered as ``kind``; a missing or unknown kind lists the known ones."""
     if not kind:
         raise ConfigError(f"kind is missing: the config must say which study it is, "
                           f"kind = one of {kinds()}")
+    if isinstance(kind, str) and not _STUDIES and (study := _named_after(kind)) is not None:
+        return study
     if not isinstance(kind, str) or kind not in STUDIES:
         raise ConfigError(f"kind = {kind!r} is not a known study; known kinds {kinds()}")
     return STUDIES[kind]

@@ -45,3 +45,21 @@ def test_config_runs_tiny_with_two_trials(path, tmp_path):
     for png in tmp_path.glob("*.png"):
         png.unlink()
     runner.plot_result(tmp_path / f"{name}.json")
+
+
+def test_one_study_imports_only_its_own_module():
+    """``get_study(kind)`` imports ``studies/<kind>.py`` alone: a sweep (Fig. 9) run does not
+    import MuJoCo or the other studies; the study is the one full discovery registers."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from mocomp.experiments.registry import get_study; s = get_study('sweep'); "
+            "others = sorted(m for m in sys.modules if m.startswith('mocomp.experiments.studies.') "
+            "and m != 'mocomp.experiments.studies.sweep'); "
+            "print(s.kind, 'mujoco' in sys.modules, others)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split()[:2] == ["sweep", "False"] and out.strip().endswith("[]"), out
+    from mocomp.experiments import registry
+
+    for kind in registry.kinds():
+        assert registry._named_after(kind) is registry.STUDIES[kind]
