@@ -396,7 +396,8 @@ def _validate(cfg: RespCorrelationConfig) -> None:
         for i, n in enumerate(cc.held_out):
             if names and n not in names:
                 raise ConfigError(f"correlation_study.held_out[{i}] = {n!r} is not one of the IntERAct "
-                                  f"pairs of real.folder; choose among {names}")
+                                  f"pairs of real.folder; choose among {names} (on other pairs than "
+                                  "the shared set: --set 'correlation_study.held_out=[]')")
 
 
 def _inputs(cfg: RespCorrelationConfig) -> list:
