@@ -362,7 +362,10 @@ def compare_with_reference(out_dir: str | Path, name: str,
     note = ""
     with contextlib.suppress(OSError, ValueError, KeyError):
         d_new = json.loads(new.with_suffix(".json").read_text())["config"]
-        d_ref = json.loads(ref.with_suffix(".json").read_text())["config"]
+        meta_ref = json.loads(ref.with_suffix(".json").read_text())
+        d_ref = meta_ref["config"]
+        with contextlib.suppress(ConfigError, TypeError):  # keys added since hold their defaults
+            d_ref = schema.to_dict(schema.parse(get_study(meta_ref["kind"]).config, d_ref))
         changed = sorted(_diff_keys(d_new, d_ref))
         if changed:
             note = f" (made with other settings: {', '.join(changed[:6])})"

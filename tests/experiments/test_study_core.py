@@ -236,6 +236,12 @@ def test_run_compares_with_the_committed_reference(tiny, tmp_path, capsys):
     runner.run_study(tiny, out, overrides=["seed=4"])
     line = runner.compare_with_reference(out, "tiny", ref)
     assert "largest difference" in line and "seed" in line
+    # a reference written before a key existed (it holds its default now) is not "other settings"
+    meta = json.loads((ref / "tiny.json").read_text())
+    assert meta["config"]["motion"].pop("template") == "default"
+    (ref / "tiny.json").write_text(json.dumps(meta))
+    line = runner.compare_with_reference(out, "tiny", ref)
+    assert "settings: seed)" in line and "template" not in line
 
 
 def test_plot_redraws_from_any_file_of_the_set(tiny, tmp_path):
