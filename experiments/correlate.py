@@ -110,11 +110,22 @@ def recommended_protocol(path: str | Path = RECOMMENDATION_JSON) -> tuple[int, f
     fb = FALLBACK_PROTOCOL
     try:
         n, gap, every = pr["init_xrays"], float(pr["init_interval_s"]), float(pr["xray_interval_s"])
-        ok = (isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 1000 and 0 < gap <= 600
-              and 0 < every < math.inf)
-    except (KeyError, TypeError, ValueError):
+        check_stage(n, gap)
+        ok = 0 < every < math.inf
+    except (KeyError, TypeError, ValueError, ConfigError):
         ok = False
     return (n, gap, every) if ok else (fb["init_xrays"], fb["init_interval_s"], fb["xray_interval_s"])
+
+
+def check_stage(init_xrays, init_interval_s) -> None:
+    """The initialisation stage's ranges: ``init_xrays`` an integer in [0, 1000] (0: none),
+    ``init_interval_s`` in (0, 600] s; ``ConfigError`` naming the field otherwise."""
+    if isinstance(init_xrays, bool) or not isinstance(init_xrays, (int, np.integer)) or not 0 <= init_xrays <= 1000:
+        raise ConfigError(f"init_xrays = {init_xrays!r} is out of range; allowed integers [0, 1000] "
+                          "(0: no initialisation stage)")
+    if not (isinstance(init_interval_s, (int, float)) and not isinstance(init_interval_s, bool)
+            and 0 < init_interval_s <= 600):
+        raise ConfigError(f"init_interval_s = {init_interval_s!r} is out of range; allowed (0, 600] s")
 
 
 #: The model the respiratory studies recommend and the protocol it was ranked under (computed
@@ -224,12 +235,7 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     ``out`` (CSV, atomically) only when everything succeeded.  Bad files raise
     ``mocap.io.TraceFileError`` (file and line), bad options ``ConfigError`` (option, range)."""
     check_options(model, xray_every_s, fifo, delta_mm, dtype)
-    if isinstance(init_xrays, bool) or not isinstance(init_xrays, (int, np.integer)) or not 0 <= init_xrays <= 1000:
-        raise ConfigError(f"init_xrays = {init_xrays!r} is out of range; allowed integers [0, 1000] "
-                          "(0: no initialisation stage)")
-    if not (isinstance(init_interval_s, (int, float)) and not isinstance(init_interval_s, bool)
-            and 0 < init_interval_s <= 600):
-        raise ConfigError(f"init_interval_s = {init_interval_s!r} is out of range; allowed (0, 600] s")
+    check_stage(init_xrays, init_interval_s)
     if not (isinstance(vel_window_s, (int, float)) and 0 < vel_window_s <= 10):
         raise ConfigError(f"vel_window_s = {vel_window_s!r} is out of range; allowed (0, 10] s")
     (t, ext_raw, ext, intl, ext_names, int_names, source, alignment), said = \

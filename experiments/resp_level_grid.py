@@ -43,7 +43,7 @@ def run(config: str | Path, overrides=()) -> pd.DataFrame:
     from ..models.correlation_models import make_correlation_model
     from . import runner
     from .resp_common import interact_folder, interact_paths, monitor_params, track_jit, track_kwargs
-    from .studies.resp_correlation import _fifo_setup, offset_snapshots
+    from .studies.resp_correlation import _fifo_setup, offset_snapshots, score_offsets
 
     _, cfg = runner.load_config(Path(config), list(overrides))
     paths = interact_paths(cfg.real)
@@ -64,12 +64,7 @@ def run(config: str | Path, overrides=()) -> pd.DataFrame:
         params = jax.tree.map(lambda v: jnp.asarray(v, dtype), est.default_params())
         fn = track_jit(est, **track_kwargs(name, setup.treatment))
         for pair, runs in zip(pairs, snaps):
-            rmse, frac = [], []
-            for _, args in runs:   # the study's X-ray offsets: their mean, as its rows
-                o = fn(params, mp, *args)
-                err, beam = np.asarray(o.err, float), np.asarray(o.beam)
-                rmse.append(float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan"))
-                frac.append(float(beam.mean()))
+            rmse, frac, _ = score_offsets(fn, params, mp, runs)   # the study's X-ray offsets: their mean
             rows.append({"model": name, "drift": est.drift, "fade_s": est.fade_s,
                          "shape_fade_s": est.shape_fade_s if est.shape_fade_s is not None else float("nan"),
                          "fifo": FIFO, "trace": pair.name, "held_out": pair.name in held,

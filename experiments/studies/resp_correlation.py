@@ -264,17 +264,31 @@ def _synthetic(cfg, ctx, rows, series, reg) -> None:
     reg.extend(unpack_rows(ctx.piece("regression_synthetic", regression, "synthetic regression-line test")))
 
 
-def offset_snapshots(cfg, setup, pair, key, i: int, dtype):
-    """[(offset_s, real_snapshots of ``pair`` started ``offset_s`` later)] for every
-    ``correlation_study.xray_offsets_s`` (keys: ``fold_in(key, i)`` at the first offset, then
-    ``fold_in(fold_in(key, i), j)`` for offset j)."""
+def offset_snapshots(cfg, setup, pair, key, i: int, dtype) -> list:
+    """The ``real_snapshots`` of ``pair`` started each ``correlation_study.xray_offsets_s`` later
+    (keys: ``fold_in(key, i)`` at the first offset, then ``fold_in(fold_in(key, i), j)`` for
+    offset j)."""
     out = []
     for j, off in enumerate(cfg.correlation_study.xray_offsets_s):
         i0 = int(np.searchsorted(pair.t - pair.t[0], off - 1e-9))
         k = jax.random.fold_in(key, i) if j == 0 else jax.random.fold_in(jax.random.fold_in(key, i), j)
-        out.append((off, real_snapshots(pair.t[i0:], pair.internal[i0:], pair.external[i0:], setup.sensor,
-                                        setup.treatment, k, dtype)))
+        out.append(real_snapshots(pair.t[i0:], pair.internal[i0:], pair.external[i0:], setup.sensor,
+                                  setup.treatment, k, dtype))
     return out
+
+
+def score_offsets(fn, params, mp, runs) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """(beam-on RMSE per run, beam-on fraction per run, (err, beam) of the first run) of the
+    tracker ``fn`` over the ``offset_snapshots`` ``runs`` (RMSE NaN where the beam never is on)."""
+    rmse, frac, first = [], [], None
+    for snaps in runs:
+        o = fn(params, mp, *snaps)
+        err, beam = np.asarray(o.err, float), np.asarray(o.beam)
+        rmse.append(float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan"))
+        frac.append(float(beam.mean()))
+        if first is None:
+            first = (err, beam)
+    return np.asarray(rmse), np.asarray(frac), first
 
 
 def _real_trace(cfg, ctx, i, pair, key):
@@ -294,22 +308,15 @@ def _real_trace(cfg, ctx, i, pair, key):
             runs = offset_snapshots(cfg, setup, pair, key, i, dtype)
             for mname, est, params in method_setup(setup, dtype):
                 fn = track_jit(est, **track_kwargs(mname, setup.treatment))
-                rmse, frac = [], []
-                for j, (_, snaps) in enumerate(runs):
-                    o = fn(params, mp, *snaps)
-                    err, beam = np.asarray(o.err, float), np.asarray(o.beam)
-                    rmse.append(float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan"))
-                    frac.append(float(beam.mean()))
-                    if j:
-                        continue
-                    L = err.shape[1] * dt   # the X-ray interval in whole samples (s)
-                    for q in range(err.shape[0]):
-                        bq = beam[q]
-                        t_series.append({
-                            "source": "interact", "trace": pair.name, "method": mname, "fifo": k, "t_s": q * L,
-                            "rmse_mean_mm": float(np.sqrt(np.mean(err[q][bq] ** 2))) if bq.any() else float("nan"),
-                            "rmse_median_mm": float("nan"), "n": int(bq.sum())})
-                t_rows.append(_corr_row(cfg, "interact", pair.name, mname, k, np.asarray(rmse), np.asarray(frac)))
+                rmse, frac, (err, beam) = score_offsets(fn, params, mp, runs)
+                t_rows.append(_corr_row(cfg, "interact", pair.name, mname, k, rmse, frac))
+                L = err.shape[1] * dt   # the X-ray interval in whole samples (s); the first offset's run
+                for q in range(err.shape[0]):
+                    bq = beam[q]
+                    t_series.append({
+                        "source": "interact", "trace": pair.name, "method": mname, "fifo": k, "t_s": q * L,
+                        "rmse_mean_mm": float(np.sqrt(np.mean(err[q][bq] ** 2))) if bq.any() else float("nan"),
+                        "rmse_median_mm": float("nan"), "n": int(bq.sum())})
         return {**pack_rows([t_reg], "reg"), **pack_rows(t_rows), **pack_rows(t_series, "series")}
 
     return ctx.piece(f"interact{i:03d}", compute, pair.name)
