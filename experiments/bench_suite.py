@@ -13,6 +13,8 @@ what is measured):
    (``mocomp bench mjx --systems arm arm_step``), default and ``--arm-fast``.
 3. **The fused EKF kernel**: cold compile (empty cache) and trace-steps/s beside the XLA EKF
    (``mocomp bench predictors --predictors ekf ekf_fused``).
+4. **The fused kernel's variants** (``mocomp bench fused``): compile seconds,
+   trace-steps/s and registers/spills for each way of writing the kernel, each in a cold process.
 
 Writes ``suite_<platform>.csv`` (one row per measurement: what, wall seconds, the command) and
 one log per step under ``--out``; the benchmarks themselves write their usual CSVs there too.
@@ -46,7 +48,7 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=10000)
     ap.add_argument("--arm-batch", type=int, default=32768)
     ap.add_argument("--ekf-batch", type=int, default=100000)
-    ap.add_argument("--skip", nargs="*", default=[], choices=["fig9a", "arm", "ekf"])
+    ap.add_argument("--skip", nargs="*", default=[], choices=["fig9a", "arm", "ekf", "fused"])
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -80,6 +82,9 @@ def main(argv=None) -> int:
                  [*mocomp, "bench", "predictors", "--predictors", "ekf", "ekf_fused", "--batch",
                   str(args.ekf_batch), "--repeat", "2", "--out", str(out)], "suite_ekf.log",
                  JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_ekf"))
+        if "fused" not in args.skip:
+            step("fused EKF kernel variants, each cold",
+                 [*mocomp, "bench", "fused", "--batch", str(args.ekf_batch), "--out", str(out)], "suite_fused_compile.log")
     import jax
 
     table = pd.DataFrame(rows)

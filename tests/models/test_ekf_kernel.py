@@ -30,8 +30,8 @@ def _batch(dtype, n=5, steps=380):
 
 
 @pytest.mark.parametrize("dtype,tol", [("float64", 1e-12), ("float32", 2e-5)])
-@pytest.mark.parametrize("horizon", [1, 3])
-def test_fused_kernel_equals_xla_ekf(dtype, tol, horizon):
+@pytest.mark.parametrize("horizon,trig", [(1, "libdevice"), (3, "libdevice"), (3, "poly")])
+def test_fused_kernel_equals_xla_ekf(dtype, tol, horizon, trig):
     with jax.enable_x64(dtype == "float64"):
         dt = jnp.dtype(dtype)
         ekf = make_predictor("ekf", RATE, harmonics=4, n_init=252)
@@ -40,7 +40,7 @@ def test_fused_kernel_equals_xla_ekf(dtype, tol, horizon):
         z = z.at[4, 300].set(jnp.nan)  # a diverged trace must be flagged by both
         n_init = 280
         ref_r, ref_ok = jax.jit(jax.vmap(lambda zz, yy: rmse_checked(ekf, params, zz, yy, n_init, horizon)))(z, y)
-        r, ok = rmse_checked_batch(ekf, params, z, y, n_init, horizon, block=4, interpret=True)
+        r, ok = rmse_checked_batch(ekf, params, z, y, n_init, horizon, block=4, interpret=True, trig=trig)
         assert r.dtype == dt
         np.testing.assert_array_equal(np.asarray(ok), np.asarray(ref_ok))
         assert list(np.asarray(ok)) == [True, True, True, True, False]
@@ -87,8 +87,8 @@ def test_backend_is_no_part_of_the_model():
 
 
 @pytest.mark.parametrize("dtype,tol", [("float64", 1e-11), ("float32", 5e-5)])
-@pytest.mark.parametrize("n0", [252, 300])
-def test_fused_prediction_table_equals_xla(dtype, tol, n0):
+@pytest.mark.parametrize("n0,trig", [(252, "libdevice"), (300, "libdevice"), (300, "poly")])
+def test_fused_prediction_table_equals_xla(dtype, tol, n0, trig):
     """The table kernel equals ``prediction_table`` (vmapped XLA scan): every prediction 1..k_max
     samples ahead after every measurement, including the first row (the state after z[:n0]).
     n0 = n_init: no silent steps before the first row."""
@@ -102,6 +102,29 @@ def test_fused_prediction_table_equals_xla(dtype, tol, n0):
         _, z = _batch(dt, n=3, steps=330)
         k_max = 7
         ref = jax.jit(jax.vmap(lambda zz: prediction_table(ekf, params, zz, n0, k_max)))(z)
-        got = prediction_table_batch(ekf, params, z, n0, k_max, block=4, interpret=True)
+        got = prediction_table_batch(ekf, params, z, n0, k_max, block=4, interpret=True, trig=trig)
         assert got.shape == ref.shape == (3, 330 - n0 + 1, k_max) and got.dtype == dt
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=tol)
+
+
+@pytest.mark.parametrize("dtype,tol", [("float32", 2.5e-7), ("float64", 5e-16)])
+def test_poly_sincos_against_numpy(dtype, tol):
+    """The kernels' branch-free sin/cos (``trig="poly"``) against NumPy's float64 sin/cos on
+    [-60, 60] rad (the kernels' angles lie within a few cycles of [-pi, pi)).  Tolerances:
+    2.5e-7 in float32 (a few ulp at 1; measured 1.9e-7), 5e-16 in float64 (measured 3.3e-16)."""
+    from mocomp.models.predictors.ekf.gpu import _poly_sincos
+
+    with jax.enable_x64(dtype == "float64"):
+        a = jnp.asarray(np.linspace(-60.0, 60.0, 200_001), dtype)
+        s, c = jax.jit(lambda v: _poly_sincos(v, v.dtype))(a)
+        exact = np.asarray(a, np.float64)
+        assert s.dtype == c.dtype == jnp.dtype(dtype)
+        np.testing.assert_allclose(np.asarray(s, np.float64), np.sin(exact), rtol=0, atol=tol)
+        np.testing.assert_allclose(np.asarray(c, np.float64), np.cos(exact), rtol=0, atol=tol)
+
+
+def test_unknown_trig_is_refused():
+    from mocomp.models.predictors.ekf.gpu import _Unrolled
+
+    with pytest.raises(ValueError, match="trig must be one of"):
+        _Unrolled(4, 1 / RATE, jnp.zeros(8), trig="fast")

@@ -47,14 +47,49 @@ def _pow2(n: int) -> int:
     return 1 << max(0, (n - 1).bit_length())
 
 
+TRIG = ("libdevice", "poly")                       # how the kernels take sin / cos (_Unrolled.sincos)
+DEFAULT_TRIG = "libdevice"
+_PI_HI = 3.140625
+_PI_MID = 3.141592653589793 - _PI_HI               # exact in float64
+_PI_LO = 1.2246467991473532e-16                    # pi - float64(pi)
+
+
+def _poly_sincos(a, dtype):
+    """(sin a, cos a) by reduction to r = a - q pi in [-pi/2, pi/2] (q = round(a / pi), pi split
+    in three parts so that q times the first is exact) and Taylor polynomials in r, signs (-1)^q: straight-line
+    arithmetic, no branch and no Payne-Hanek slow path (libdevice's ``sinf`` inlines one per call).
+    Truncation error at |r| = pi/2: float32 (sin to r^11, cos to r^12) 5.7e-8 / 6.4e-9, float64
+    (to r^21 / r^20) 1.2e-18 / 1.8e-17, below each type's round-off; measured against NumPy's
+    float64 sin/cos on [-60, 60] rad (tests/models/test_ekf_kernel.py): 1.9e-7 in float32 (jnp.sin:
+    3e-8), 3.3e-16 in float64.  The states' angles are wrapped to [-pi, pi) and advanced by at most
+    a few cycles, so q stays small and the reduction exact to a few ulp."""
+    wide = jnp.dtype(dtype) == jnp.float64
+    q = jnp.floor(a * (1.0 / jnp.pi) + 0.5)
+    r = (a - q * _PI_HI) - q * _PI_MID           # pi = _PI_HI (8 bits: q * _PI_HI exact) + _PI_MID + _PI_LO
+    if wide:
+        r = r - q * _PI_LO
+    r2 = r * r
+    n_s, n_c = (11, 11) if wide else (6, 7)        # terms: sin r^1..r^(2 n_s - 1), cos r^0..r^(2 n_c - 2)
+    s = 1.0
+    for k in range(n_s - 1, 0, -1):                # Horner in r^2: 1 - r^2/(2*3) (1 - r^2/(4*5) (...))
+        s = 1.0 - r2 * (1.0 / ((2 * k) * (2 * k + 1))) * s
+    c = 1.0
+    for k in range(n_c - 1, 0, -1):
+        c = 1.0 - r2 * (1.0 / ((2 * k - 1) * (2 * k))) * c
+    sign = 1.0 - 2.0 * (q - 2.0 * jnp.floor(0.5 * q))
+    return sign * (r * s), sign * c
+
+
 class _Unrolled:
     """The EKF recursion on per-entry values (one per trace of a block), unrolled at trace time.
 
     ``x`` is a list of the n state entries, ``p`` of the covariance's upper triangle (``pairs``
     order).  Used inside the Pallas kernels; every operation is elementwise over the block."""
 
-    def __init__(self, m: int, dt: float, par_ref):
-        self.m, self.dt, self.n = m, dt, 2 * m + 2
+    def __init__(self, m: int, dt: float, par_ref, trig: str = "libdevice"):
+        if trig not in TRIG:
+            raise ValueError(f"trig must be one of {TRIG}, not {trig!r}")
+        self.m, self.dt, self.n, self.trig = m, dt, 2 * m + 2, trig
         self.w = m + 1                                   # index of omega
         self.theta = range(m + 2, self.n)
         self.e = [0.0] * self.n
@@ -65,13 +100,21 @@ class _Unrolled:
         self.r2 = par_ref[0]
         self.q = [par_ref[1]] + [par_ref[2]] * m + [par_ref[3]] + [par_ref[4]] * m  # q_c, q_r, q_omega, q_theta
 
+    def sincos(self, a):
+        if self.trig == "poly":
+            return _poly_sincos(a, a.dtype)
+        return jnp.sin(a), jnp.cos(a)
+
+    def sin(self, a):
+        return self.sincos(a)[0] if self.trig == "poly" else jnp.sin(a)
+
     def pidx(self, a, b):
         return self.index[(a, b) if a <= b else (b, a)]
 
     def predict(self, x, k: int):
         """h(F^k x): every theta_i advanced by i omega k dt (eq. 5)."""
         m, om = self.m, x[self.w]
-        return x[0] + sum(x[1 + i] * jnp.sin(x[m + 2 + i] + (self.dt * k * (i + 1)) * om) for i in range(m))
+        return x[0] + sum(x[1 + i] * self.sin(x[m + 2 + i] + (self.dt * k * (i + 1)) * om) for i in range(m))
 
     def step(self, x, p, z):
         """One predict + update with measurement ``z``; returns (x, p, h(F x))."""
@@ -80,8 +123,7 @@ class _Unrolled:
         xp = list(x)                            # x- = F x: every theta_i advances by i omega dt
         for j in self.theta:
             xp[j] = x[j] + (dt * e[j]) * om
-        s = [jnp.sin(xp[j]) for j in self.theta]
-        c = [jnp.cos(xp[j]) for j in self.theta]
+        s, c = zip(*(self.sincos(xp[j]) for j in self.theta))
         h = xp[0] + sum(xp[1 + i] * s[i] for i in range(m))
         # P- = F P F^T + Q = P + dt (e v^T + v e^T) + dt^2 P_ww e e^T + Q, v = P[:, omega]
         v = [p[self.pidx(a, w)] for a in range(n)]
@@ -128,9 +170,9 @@ def _store_state(f: _Unrolled, x, p, xo_ref, po_ref):
 
 
 def _rmse_kernel(par_ref, x_ref, p_ref, z_ref, y_ref, acc_ref, xo_ref, po_ref, *, m: int, n_steps: int,
-                 horizon: int, dt: float):
+                 horizon: int, dt: float, trig: str):
     """Squared prediction errors at ``horizon`` summed over the rollout (``base.rollout``)."""
-    f = _Unrolled(m, dt, par_ref)
+    f = _Unrolled(m, dt, par_ref, trig)
 
     def body(t, carry):
         x, p, acc = carry
@@ -146,13 +188,13 @@ def _rmse_kernel(par_ref, x_ref, p_ref, z_ref, y_ref, acc_ref, xo_ref, po_ref, *
 
 
 def _table_kernel(par_ref, x_ref, p_ref, z_ref, o_ref, xo_ref, po_ref, *, m: int, n_pre: int, n_rows: int,
-                  k_max: int, dt: float):
+                  k_max: int, dt: float, trig: str):
     """``base.prediction_table``: absorb z[:n_pre] silently, then row 0 = predictions 1..k_max of
     that state and row u = those after absorbing z[n_pre + u - 1].  One loop (the step is
     unrolled once, which halves Triton's compile): step t writes row max(t - n_pre + 1, 0), so
     the silent steps write row 0 and the last of them (or the state before the loop, n_pre = 0)
     leaves the right one."""
-    f = _Unrolled(m, dt, par_ref)
+    f = _Unrolled(m, dt, par_ref, trig)
 
     def write(row, x):
         for k in range(1, k_max + 1):
@@ -219,9 +261,10 @@ def _check(ekf: FourierEKF, k: int, what: str):
         raise ValueError(f"harmonics and {what} must be >= 1")
 
 
-@functools.partial(jax.jit, static_argnames=("ekf", "n_init", "horizon", "block", "interpret", "num_warps"))
+@functools.partial(jax.jit, static_argnames=("ekf", "n_init", "horizon", "block", "interpret", "num_warps", "trig"))
 def rmse_checked_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, y: jax.Array, n_init: int,
-                       horizon: int, block: int = 128, interpret: bool = False, num_warps: int = 4):
+                       horizon: int, block: int = 128, interpret: bool = False, num_warps: int = 4,
+                       trig: str = DEFAULT_TRIG):
     """(RMSE, sound) per trace of ``z``, ``y`` (B, T): the batched equal of
     ``jax.vmap(models.predictors.rmse_checked)`` for the EKF, through the fused kernel."""
     _check(ekf, horizon, "horizon")
@@ -230,16 +273,17 @@ def rmse_checked_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, y: jax.
     n_out = steps - n_init
     state = jax.vmap(lambda zz: ekf.init(params, zz[:start]))(z)
     kernel = functools.partial(_rmse_kernel, m=ekf.harmonics, n_steps=n_out, horizon=horizon,
-                               dt=1.0 / ekf.rate_hz)
+                               dt=1.0 / ekf.rate_hz, trig=trig)
     (acc,), final = _fused_call(ekf, params, state, kernel, [z[:, start:start + n_out], y[:, n_init:]],
                                 [()], bsz, block, interpret, num_warps)
     r = jnp.sqrt(acc / n_out)
     return r, jnp.isfinite(r) & jax.vmap(state_is_sound)(final)
 
 
-@functools.partial(jax.jit, static_argnames=("ekf", "n0", "k_max", "block", "interpret", "num_warps"))
+@functools.partial(jax.jit, static_argnames=("ekf", "n0", "k_max", "block", "interpret", "num_warps", "trig"))
 def prediction_table_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, n0: int, k_max: int,
-                           block: int = 128, interpret: bool = False, num_warps: int = 4) -> jax.Array:
+                           block: int = 128, interpret: bool = False, num_warps: int = 4,
+                           trig: str = DEFAULT_TRIG) -> jax.Array:
     """``models.predictors.prediction_table`` for every trace of ``z`` (B, T), through the fused
     kernel: (B, T - n0 + 1, k_max).  The filter starts from the FFT + least-squares
     initialisation on z[:n_init] (XLA); every later step runs in the kernel."""
@@ -250,7 +294,7 @@ def prediction_table_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, n0:
     n_rows = steps - n0 + 1
     state = jax.vmap(lambda zz: ekf.init_from_samples(params, zz[:ekf.n_init]))(z)
     kernel = functools.partial(_table_kernel, m=ekf.harmonics, n_pre=n0 - ekf.n_init, n_rows=n_rows,
-                               k_max=k_max, dt=1.0 / ekf.rate_hz)
+                               k_max=k_max, dt=1.0 / ekf.rate_hz, trig=trig)
     (tab,), _ = _fused_call(ekf, params, state, kernel, [z[:, ekf.n_init:]],
                             [(_pow2(k_max), _pow2(n_rows))], bsz, block, interpret, num_warps)
     return jnp.transpose(tab[:k_max, :n_rows], (2, 1, 0))

@@ -1,0 +1,200 @@
+"""Where the fused EKF kernel's compile time goes, and what each way of writing it costs and gives.
+
+    python -m mocomp.experiments.bench_fused_compile [--variants NAME ...] [--batch 100000]
+        [--steps 1120] [--timeout 240] [--out results/bench]
+
+Each variant runs in a fresh process with the persistent compilation cache off (every compile is
+cold): the Fig. 9A EKF (``rmse_checked_batch`` at horizon 1, sigma_R 1.3 mm, the traces of
+``mocomp bench predictors``) is lowered, compiled and run; the table gives the seconds of each
+phase, trace-steps/s (best of ``--repeat`` runs after the first), and the largest per-trace RMSE
+difference against the XLA scan (variant ``xla``, same traces).  Variants (``VARIANTS``) change
+one thing at a time against ``libdevice`` (the kernel as it shipped): how sin/cos are taken
+(``trig``: libdevice's ``sinf``/``cosf``, or the branch-free polynomial ``gpu._poly_sincos``),
+traces per program and warps (``block``, ``num_warps``; one trace per thread throughout), the
+harmonics m (the size of the unrolled step grows as m^2), and ptxas' optimisation
+(``xla_gpu_disable_gpuasm_optimizations``: -O0).  Where ``--ptx`` names a variant, its PTX is
+dumped (``--xla_dump_to``) and ptxas is run on it alone (-O3, timed) for registers and spills.
+
+Writes ``<out>/fused_compile_<platform>.csv`` after every variant (a variant past ``--timeout``
+is recorded as such), so an interrupted run keeps what it measured.  Needs a CUDA GPU.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pandas as pd
+
+# name -> (harmonics, trig, block, num_warps, ptxas optimisations); "xla" is the XLA scan
+BASE = {"harmonics": 8, "trig": "libdevice", "block": 128, "num_warps": 4, "ptxas_opt": True}
+VARIANTS = {
+    "xla": {**BASE, "backend": "xla"},
+    "poly": {**BASE, "trig": "poly"},
+    "poly_b64_w2": {**BASE, "trig": "poly", "block": 64, "num_warps": 2},
+    "poly_b32_w1": {**BASE, "trig": "poly", "block": 32, "num_warps": 1},
+    "poly_O0": {**BASE, "trig": "poly", "ptxas_opt": False},
+    "libdevice": dict(BASE),
+    "libdevice_O0": {**BASE, "ptxas_opt": False},
+    "libdevice_m4": {**BASE, "harmonics": 4},
+    "poly_m4": {**BASE, "harmonics": 4, "trig": "poly"},
+}
+DEFAULT_ORDER = ["xla", "poly", "libdevice", "poly_O0", "libdevice_O0", "poly_b64_w2", "poly_b32_w1",
+                 "poly_m4", "libdevice_m4"]
+
+
+def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
+    """One variant in this (fresh) process; returns its row."""
+    import jax
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ..mocap.sensor import sample_times
+    from ..mocap.template import default_template
+    from ..mocap.traces import cardiac_batch, make_condition
+    from ..models.predictors import batch_rmse_checked, make_predictor
+    from ..models.predictors.ekf import gpu
+
+    rate, dtype = 28.0, jnp.float32
+    seconds = steps / rate
+    t = sample_times(seconds, rate, dtype)
+    tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
+    ekf = make_predictor("ekf", rate, harmonics=spec["harmonics"])
+    params = jax.tree.map(lambda v: jnp.asarray(v, dtype), ekf.default_params()._replace(sigma_r=jnp.asarray(1.3)))
+    n_init = ekf.min_history()
+    y, z = jax.block_until_ready(jax.jit(lambda k: cardiac_batch(
+        k, t, tpl, make_condition(sigma_mm=1.3, dtype=dtype), seconds, 80.0))(jax.random.split(jax.random.PRNGKey(0), batch)))
+    if spec.get("backend") == "xla":
+        fn = jax.jit(lambda zz, yy: batch_rmse_checked(ekf, params, zz, yy, n_init, 1, backend="xla"))
+    else:
+        fn = jax.jit(lambda zz, yy: gpu.rmse_checked_batch(ekf, params, zz, yy, n_init, 1, block=spec["block"],
+                                                           num_warps=spec["num_warps"], trig=spec["trig"]))
+    t0 = time.perf_counter()
+    lowered = fn.lower(z, y)
+    t1 = time.perf_counter()
+    opts = None if spec["ptxas_opt"] else {"xla_gpu_disable_gpuasm_optimizations": True}
+    compiled = lowered.compile(opts) if opts else lowered.compile()
+    t2 = time.perf_counter()
+    r, ok = jax.block_until_ready(compiled(z, y))
+    t3 = time.perf_counter()
+    best = float("inf")
+    for _ in range(repeat):
+        s = time.perf_counter()
+        jax.block_until_ready(compiled(z, y))
+        best = min(best, time.perf_counter() - s)
+    np.savez(npz, r=np.asarray(r), ok=np.asarray(ok))
+    return {"lower_s": t1 - t0, "compile_s": t2 - t1, "first_run_s": t3 - t2, "run_s": best,
+            "trace_steps_per_s": batch * steps / best, "sound": int(np.asarray(ok).sum()),
+            "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}",
+            "compute_capability": getattr(jax.devices()[0], "compute_capability", "")}
+
+
+def _ptxas() -> str | None:
+    found = shutil.which("ptxas")
+    if found:
+        return found
+    for pattern in [os.path.join(p, "nvidia", "cuda_nvcc", "bin", "ptxas") for p in sys.path if p] + \
+                   ["/usr/local/cuda*/bin/ptxas"]:
+        hits = sorted(glob.glob(pattern))
+        if hits:
+            return hits[-1]
+    return None
+
+
+def ptx_stats(dump: Path, arch: str, timeout: float) -> dict:
+    """ptxas -O3 -v on the dumped PTX holding the kernel: seconds, registers, spill bytes."""
+    files = [f for f in sorted(dump.rglob("*.ptx")) if "_rmse_kernel" in f.read_text(errors="ignore")]
+    exe = _ptxas()
+    if not files or not exe:
+        return {"ptx_note": "no PTX dumped" if not files else "no ptxas found"}
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        try:
+            res = subprocess.run([exe, f"-arch=sm_{arch}", "-O3", "-v", str(files[-1]), "-o",
+                                  str(Path(tmp) / "k.cubin")], capture_output=True, text=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return {"ptxas_O3_s": float("nan"), "ptx_note": f"ptxas past {timeout:.0f} s"}
+        wall = time.perf_counter() - t0
+    text = res.stdout + res.stderr
+    row = {"ptxas_O3_s": wall, "ptx_lines": sum(1 for _ in files[-1].open())}
+    block = text[text.find("_rmse_kernel"):] if "_rmse_kernel" in text else text
+    if m := re.search(r"Used (\d+) registers", block):
+        row["registers"] = int(m.group(1))
+    if m := re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", block):
+        row["spill_store_bytes"], row["spill_load_bytes"] = int(m.group(1)), int(m.group(2))
+    if res.returncode:
+        row["ptx_note"] = f"ptxas exit {res.returncode}: {text.strip()[-200:]}"
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--variants", nargs="+", default=DEFAULT_ORDER, choices=list(VARIANTS))
+    ap.add_argument("--ptx", nargs="*", default=["libdevice", "poly"], choices=list(VARIANTS),
+                    help="variants whose PTX is dumped and run through ptxas alone")
+    ap.add_argument("--batch", type=int, default=100_000)
+    ap.add_argument("--steps", type=int, default=1120)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--timeout", type=float, default=240.0, help="seconds per variant")
+    ap.add_argument("--out", default="results/bench")
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    ap.add_argument("--npz", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print("ROW " + json.dumps(_child(VARIANTS[args.one], args.batch, args.steps, args.repeat, args.npz)))
+        return 0
+    import numpy as np
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, ref = [], None
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.variants:
+            spec = VARIANTS[name]
+            env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+            dump = Path(tmp) / f"dump_{name}"
+            if name in args.ptx:
+                env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_dump_to={dump}").strip()
+            npz = str(Path(tmp) / f"{name}.npz")
+            cmd = [sys.executable, "-m", "mocomp.experiments.bench_fused_compile", "--one", name, "--npz", npz,
+                   "--batch", str(args.batch), "--steps", str(args.steps), "--repeat", str(args.repeat)]
+            row = {"variant": name, **{k: spec.get(k, "") for k in ("backend", *BASE)}}
+            t0 = time.perf_counter()
+            try:
+                res = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env)
+                line = [ln for ln in res.stdout.splitlines() if ln.startswith("ROW ")]
+                if res.returncode or not line:
+                    row["note"] = f"exit {res.returncode}: {(res.stderr or res.stdout).strip()[-300:]}"
+                else:
+                    row.update(json.loads(line[-1][4:]))
+                    r = np.load(npz)["r"]
+                    if name == "xla":
+                        ref = r
+                    elif ref is not None:
+                        row["max_abs_diff_vs_xla_mm"] = float(np.nanmax(np.abs(r - ref)))
+            except subprocess.TimeoutExpired:
+                row["note"] = f"past --timeout {args.timeout:.0f} s"
+            row["process_s"] = time.perf_counter() - t0
+            if name in args.ptx and "compute_capability" in row:
+                row.update(ptx_stats(dump, str(row["compute_capability"]).replace(".", ""), args.timeout))
+            rows.append(row)
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+            table = pd.DataFrame(rows)
+            platform = str(row.get("device", "gpu")).split(":")[0] or "gpu"
+            table.to_csv(out / f"fused_compile_{platform}.csv", index=False)
+    print(pd.DataFrame(rows).drop(columns=["device"], errors="ignore").to_string(index=False))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
