@@ -4,7 +4,7 @@
         [--steps 1120] [--timeout 240] [--out results/bench]
 
 Each variant runs in a fresh process with the persistent compilation cache off (every compile is
-cold): the Fig. 9A EKF (``rmse_checked_batch`` at horizon 1, sigma_R 1.3 mm, the traces of
+cold): a Fig. 9A predictor, mostly the EKF (``rmse_checked_batch`` at horizon 1, sigma_R 1.3 mm, the traces of
 ``mocomp bench predictors``) is lowered, compiled and run; the table gives the seconds of each
 phase, trace-steps/s (best of ``--repeat`` runs after the first), and the largest per-trace RMSE
 difference against the XLA scan (variant ``xla``, same traces).  Variants (``VARIANTS``) change
@@ -12,7 +12,8 @@ one thing at a time against ``libdevice`` (the kernel as it shipped): how sin/co
 (``trig``: libdevice's ``sinf``/``cosf``, or the branch-free polynomial ``gpu._poly_sincos``),
 traces per program and warps (``block``, ``num_warps``; one trace per thread throughout), the
 harmonics m (the size of the unrolled step grows as m^2), and ptxas' optimisation
-(``xla_gpu_disable_gpuasm_optimizations``: -O0).  Where ``--ptx`` names a variant, its PTX is
+(``xla_gpu_disable_gpuasm_optimizations``: -O0).  The ``xla_*`` rows compile each Fig. 9A
+predictor's XLA program with XLA's autotuning as it is and off (``xla_gpu_autotune_level = 0``).  Where ``--ptx`` names a variant, its PTX is
 dumped (``--xla_dump_to``) and ptxas is run on it alone (-O3, timed) for registers and spills.
 
 Writes ``<out>/fused_compile_<platform>.csv`` after every variant (a variant past ``--timeout``
@@ -34,10 +35,16 @@ from pathlib import Path
 
 import pandas as pd
 
-# name -> (harmonics, trig, block, num_warps, ptxas optimisations); "xla" is the XLA scan
-BASE = {"harmonics": 8, "trig": "libdevice", "block": 128, "num_warps": 4, "ptxas_opt": True}
+# name -> (predictor, harmonics, trig, block, num_warps, ptxas optimisations, XLA autotuning level);
+# backend "xla" is the vmapped XLA scan (every predictor), the others the EKF's fused kernel
+BASE = {"predictor": "ekf", "harmonics": 8, "trig": "libdevice", "block": 128, "num_warps": 4,
+        "ptxas_opt": True, "autotune": ""}
+XLA = {**BASE, "backend": "xla"}
 VARIANTS = {
-    "xla": {**BASE, "backend": "xla"},
+    "xla": XLA,
+    "xla_at0": {**XLA, "autotune": 0},
+    **{f"xla_{p}{sfx}": {**XLA, "predictor": p, "autotune": at} for p in ("ar", "fading_ar", "wflc", "last_cycle")
+       for sfx, at in (("", ""), ("_at0", 0))},
     "poly": {**BASE, "trig": "poly"},
     "poly_b64_w2": {**BASE, "trig": "poly", "block": 64, "num_warps": 2},
     "poly_b32_w1": {**BASE, "trig": "poly", "block": 32, "num_warps": 1},
@@ -47,8 +54,9 @@ VARIANTS = {
     "libdevice_m4": {**BASE, "harmonics": 4},
     "poly_m4": {**BASE, "harmonics": 4, "trig": "poly"},
 }
-DEFAULT_ORDER = ["xla", "poly", "libdevice", "poly_O0", "libdevice_O0", "poly_b64_w2", "poly_b32_w1",
-                 "poly_m4", "libdevice_m4"]
+DEFAULT_ORDER = ["xla", "xla_at0", "poly", "libdevice", "poly_O0", "poly_b64_w2", "poly_b32_w1",
+                 *[f"xla_{p}{sfx}" for p in ("ar", "fading_ar", "wflc", "last_cycle") for sfx in ("", "_at0")],
+                 "poly_m4", "libdevice_m4", "libdevice_O0"]
 
 
 def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
@@ -69,8 +77,13 @@ def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
     seconds = steps / rate
     t = sample_times(seconds, rate, dtype)
     tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
-    ekf = make_predictor("ekf", rate, harmonics=spec["harmonics"])
-    params = jax.tree.map(lambda v: jnp.asarray(v, dtype), ekf.default_params()._replace(sigma_r=jnp.asarray(1.3)))
+    if spec["predictor"] == "ekf":
+        ekf = make_predictor("ekf", rate, harmonics=spec["harmonics"])
+        params = ekf.default_params()._replace(sigma_r=jnp.asarray(1.3))
+    else:
+        ekf = make_predictor(spec["predictor"], rate)
+        params = ekf.default_params()
+    params = jax.tree.map(lambda v: jnp.asarray(v, dtype), params)
     n_init = ekf.min_history()
     y, z = jax.block_until_ready(jax.jit(lambda k: cardiac_batch(
         k, t, tpl, make_condition(sigma_mm=1.3, dtype=dtype), seconds, 80.0))(jax.random.split(jax.random.PRNGKey(0), batch)))
@@ -82,7 +95,9 @@ def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
     t0 = time.perf_counter()
     lowered = fn.lower(z, y)
     t1 = time.perf_counter()
-    opts = None if spec["ptxas_opt"] else {"xla_gpu_disable_gpuasm_optimizations": True}
+    opts = {} if spec["ptxas_opt"] else {"xla_gpu_disable_gpuasm_optimizations": True}
+    if spec["autotune"] != "":
+        opts["xla_gpu_autotune_level"] = int(spec["autotune"])
     compiled = lowered.compile(opts) if opts else lowered.compile()
     t2 = time.perf_counter()
     r, ok = jax.block_until_ready(compiled(z, y))
@@ -180,7 +195,7 @@ def main(argv=None) -> int:
                     r = np.load(npz)["r"]
                     if name == "xla":
                         ref = r
-                    elif ref is not None:
+                    elif ref is not None and spec["predictor"] == "ekf":
                         row["max_abs_diff_vs_xla_mm"] = float(np.nanmax(np.abs(r - ref)))
             except subprocess.TimeoutExpired:
                 row["note"] = f"past --timeout {args.timeout:.0f} s"
