@@ -22,6 +22,7 @@ import os
 import platform
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 from typing import Any, Callable
@@ -227,12 +228,16 @@ def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, log) -> Resul
             results = Results(tables={"": pd.read_csv(out_dir / f"{cfg.name}.csv")})
         else:
             ctx.store = store
+            t0 = time.perf_counter()
             with precision(cfg.dtype):
                 results = study.run(cfg, ctx)
+            t1 = time.perf_counter()
             meta = {"kind": study.kind, "config": manifest["config"], "digest": dig,
                     "inputs": manifest["inputs"], "environment": manifest["environment"], **results.meta}
-            _stage(study, cfg.name, results, meta, work / "publish")
+            plot_s = _stage(study, cfg.name, results, meta, work / "publish")
             _publish(work, out_dir)
+            log(f"[{cfg.name}] computed in {t1 - t0:.1f} s; written in {time.perf_counter() - t1:.1f} s "
+                f"(plots {plot_s:.1f} s)")
         store.finish()
     return results
 
@@ -276,9 +281,10 @@ def _write_csv(df: pd.DataFrame, p: Path) -> None:
     df.to_csv(p, index=False, float_format="%.6g", lineterminator="\n")
 
 
-def _stage(study: Study, name: str, results: Results, meta: dict, stage: Path) -> None:
-    """Write the whole result set and its plots into ``stage``."""
+def _stage(study: Study, name: str, results: Results, meta: dict, stage: Path) -> float:
+    """Write the whole result set and its plots into ``stage``; returns the plots' seconds."""
     import shutil
+    import time
 
     if stage.exists():
         shutil.rmtree(stage)
@@ -290,7 +296,9 @@ def _stage(study: Study, name: str, results: Results, meta: dict, stage: Path) -
     for fname, write in results.files.items():
         write(stage / f"{name}{fname}")
     (stage / f"{name}.json").write_text(json.dumps(meta, indent=2, default=str))
+    t0 = time.perf_counter()
     study.plot(ResultFiles(stage, name))
+    return time.perf_counter() - t0
 
 
 def _publish(work: Path, out_dir: Path) -> None:
