@@ -1,7 +1,8 @@
 """Benchmark: throughput of the MJX rollouts, batched over traces, compile separately.
 
     python -m mocomp.experiments.bench_mjx [--systems mci servo arm arm_step] [--batch 1 16 256] [--seconds 2]
-                                    [--dtype float32] [--repeat 3] [--out results/bench]
+                                    [--dtype float32] [--repeat 3] [--arm-fast] [--arm-ik-every 1 3]
+                                    [--out results/bench]
 
 Systems, each timed as the batched jitted function the library / study code builds:
 
@@ -18,7 +19,10 @@ Systems, each timed as the batched jitted function the library / study code buil
   ``predictor_s`` / ``predictor_frac``;
 * ``arm``   -- the 6-DOF gantry tracking a 3-D breathing-like target at 250 Hz
   (``models.arm.batch_rollout``: latency, envelope, trajectory generator, DLS IK, joint servo;
-  ``--arm-fast``: ``make_arm(fast=True)``, the same equations without LAPACK / cuSolver calls);
+  ``--arm-fast``: ``make_arm(fast=True)``, the same equations without LAPACK / cuSolver calls;
+  ``--arm-ik-every K [K ...]``: ``make_arm(ik_every=K)``, the differential IK once per
+  interpolation cycle of K control periods, the servo every period -- a changed controller, see
+  ``models.arm.rollout``; one row per K, variant ``<default|fast>_ik<K>`` for K > 1);
 * ``arm_step`` -- the ceiling of ``arm``: the same MJX model stepped alone (``mjx.step`` and
   nothing else, no controller) from the treatment pose plus a small random joint offset, at rest,
   under the constant torque that holds gravity at the treatment pose (``--arm-fast``: the sparse
@@ -261,15 +265,15 @@ def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "
 
 def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, amplitude_mm: float = 10.0,
              period_s: float = 4.0, latency_s: float = 0.043, tau_s: float = 0.223, fast: bool = False,
-             unroll: int = 1) -> Case:
+             unroll: int = 1, ik_every: int = 1) -> Case:
     """The 6-DOF gantry from its treatment pose tracking a breathing-like target: the focus
     moved sinusoidally (``period_s``, amplitude up to ``amplitude_mm``, random 3-D direction and
     phase per trace, zero displacement at t = 0) at the 250 Hz control rate for ``seconds``.
     L (pipeline latency) and T (generator time constant) default to results/table1_robot_lag.json;
-    the cost does not depend on them."""
+    the cost does not depend on them.  ``fast``, ``ik_every``: ``arm.make_arm``'s options."""
     _check_dtype(dtype)
     mj = arm.load_model(differentiable=False)
-    a = arm.make_arm(dtype, fast=fast)
+    a = arm.make_arm(dtype, fast=fast, ik_every=ik_every)
     dt = float(mj.opt.timestep)
     n = int(round(seconds / dt))
     q_home = arm.home_qpos(mj)
@@ -415,29 +419,36 @@ def main(argv=None) -> int:
                     help="servo: the EKF's prediction table through the fused GPU kernel (XLA off a GPU)")
     ap.add_argument("--arm-fast", action="store_true",
                     help="arm: models.arm.make_arm(fast=True) (same equations, no LAPACK/cuSolver calls)")
+    ap.add_argument("--arm-ik-every", type=int, nargs="+", default=[1], metavar="K",
+                    help="arm: models.arm.make_arm(ik_every=K), the IK once per K control periods (a lower-rate "
+                         "IK, e.g. 3 = the 12 ms interpolation cycle; 1 = the default controller); one row per K")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
-    if any(b < 1 for b in args.batch + args.unroll) or args.seconds <= 0 or args.repeat < 1:
-        ap.error("--batch, --unroll, --seconds and --repeat must be positive")
+    if any(b < 1 for b in args.batch + args.unroll + args.arm_ik_every) or args.seconds <= 0 or args.repeat < 1:
+        ap.error("--batch, --unroll, --arm-ik-every, --seconds and --repeat must be positive")
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     configure_compile_cache()
     print(header(), flush=True)
     rows = []
     for system in args.systems:
         for unroll in args.unroll:
-            if system == "servo":
-                kw, variant = {"predictor": args.predictor, "fused": args.fused}, ("fused" if args.fused else "xla")
-            elif system in ("arm", "arm_step"):
-                kw, variant = {"fast": args.arm_fast}, ("fast" if args.arm_fast else "default")
-            else:
-                kw, variant = {}, ""
-            kw["unroll"] = unroll
-            for b in args.batch:
-                rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll,
-                                 variant=variant))
-                r = rows[-1]
-                print(f"  {system} batch {b} unroll {unroll}: {r['steps_per_s']:.3g} steps/s "
-                      f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
+            for ik_every in (args.arm_ik_every if system == "arm" else [1]):
+                if system == "servo":
+                    kw, variant = {"predictor": args.predictor, "fused": args.fused}, ("fused" if args.fused else "xla")
+                elif system in ("arm", "arm_step"):
+                    kw, variant = {"fast": args.arm_fast}, ("fast" if args.arm_fast else "default")
+                else:
+                    kw, variant = {}, ""
+                if system == "arm" and ik_every > 1:
+                    kw["ik_every"], variant = ik_every, f"{variant}_ik{ik_every}"
+                kw["unroll"] = unroll
+                for b in args.batch:
+                    rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll,
+                                     variant=variant))
+                    r = rows[-1]
+                    name = f"{system} {variant}" if ik_every > 1 else system
+                    print(f"  {name} batch {b} unroll {unroll}: {r['steps_per_s']:.3g} steps/s "
+                          f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
     report(pd.DataFrame(rows).reindex(columns=COLUMNS), args.out, "mjx", args.dtype)
     return 0
 

@@ -17,8 +17,9 @@ stiff smooth spring beyond each limit (``limit_torque``) and the controller keep
 reference inside the range with a margin.  The plain model keeps the real limits and contacts for
 viewing and for the kinematic check (``check_envelope``).
 
-Controller (one update per control period, 250 Hz = the model time step), the chain a tracked
-target goes through -- the robot's lag comes from these stages, not from a fitted lag model:
+Controller (one update per control period, 250 Hz = the model time step; ``make_arm(ik_every=K)``
+runs step 4 once per interpolation cycle of K periods, ``rollout``), the chain a tracked target
+goes through -- the robot's lag comes from these stages, not from a fitted lag model:
 
 1. pipeline latency L: the generator acts on the target position of L seconds ago (fractional,
    by interpolation, ``delay_signal``), the sum of the mean latencies of the chain
@@ -295,22 +296,29 @@ def dls(jac: jax.Array, v: jax.Array, lam, solve: str = "linalg") -> jax.Array:
 @jax.tree_util.register_static
 @dataclasses.dataclass(frozen=True)
 class ArmOptions:
-    """Compile-time choices of how ``control`` computes the same quantities (a static pytree
-    node: no leaves, part of the tree structure, so jit retraces when they change).
+    """Compile-time choices of how ``control`` / ``rollout`` compute the controller (a static
+    pytree node: no leaves, part of the tree structure, so jit retraces when they change).
 
     dls_solve: "linalg" (default, ``jnp.linalg.solve``) or "spd" (``spd_solve``) for the DLS
       6 x 6 system;
     mass_mul:  "full_m" (default, ``mjx.full_m(model, d) @ acc``) or "mul_m" (``mjx.mul_m(model,
-      d, acc)``, no dense M built when the model is sparse) for M(q) acc of the computed torque."""
+      d, acc)``, no dense M built when the model is sparse) for M(q) acc of the computed torque;
+    ik_every:  K >= 1 control periods per update of the differential IK (``rollout``, module
+      docstring step 4: the IK at an interpolation cycle of K dt, the joint servo at every period).
+      1 (default) is the original controller; K > 1 changes the result (a lower-rate IK), the
+      other two options do not."""
 
     dls_solve: str = "linalg"
     mass_mul: str = "full_m"
+    ik_every: int = 1
 
     def __post_init__(self):
         if self.dls_solve not in ("linalg", "spd"):
             raise ValueError(f"dls_solve must be 'linalg' or 'spd', not {self.dls_solve!r}")
         if self.mass_mul not in ("full_m", "mul_m"):
             raise ValueError(f"mass_mul must be 'full_m' or 'mul_m', not {self.mass_mul!r}")
+        if isinstance(self.ik_every, bool) or not isinstance(self.ik_every, int) or self.ik_every < 1:
+            raise ValueError(f"ik_every must be an int >= 1, not {self.ik_every!r}")
 
 
 def initial_state(x0: jax.Array, q0: jax.Array) -> TrackState:
@@ -319,13 +327,13 @@ def initial_state(x0: jax.Array, q0: jax.Array) -> TrackState:
     return TrackState(gen=trajgen.TrajGenState(p=x0, v=z, a=z), q_ref=q0, qd_ref=jnp.zeros_like(q0))
 
 
-def control(model: mjx.Model, d: mjx.Data, st: TrackState, p_cmd: jax.Array, r0: jax.Array, g: TrackGains, phys: ArmPhysics, idx: Ids, dt, opts: ArmOptions | None = None):
-    """One control period (module docstring, steps 3-5): trajectory generator toward ``p_cmd``,
-    DLS differential IK of the generator's reference, joint servo through computed torque;
-    ``opts`` (default ``ArmOptions()``) picks how the linear algebra is done.  Returns (torques,
-    new state, generator jerk)."""
+def ik_velocity(model: mjx.Model, d: mjx.Data, st: TrackState, gen: trajgen.TrajGenState, r0: jax.Array,
+                g: TrackGains, idx: Ids, opts: ArmOptions | None = None) -> jax.Array:
+    """Differential IK (module docstring, step 4): the joint velocity reference (6,) that moves the
+    joint reference's focus pose with the generator's velocity ``gen.v`` (``gen``: the generator
+    after this period's step, ``st.gen`` before it) plus the drift correction toward the
+    generator's previous position and the held orientation ``r0``; DLS on ``mjx.jac`` of ``d``."""
     opts = ArmOptions() if opts is None else opts
-    gen, jerk = trajgen.trajgen_step(st.gen, p_cmd, generator_params(g), dt)
     x, r = d.site_xpos[idx.focus], d.site_xmat[idx.focus]
     jp, jr = mjx.jac(model, d, x, idx.linac)
     jac = jnp.concatenate([jp.T, jr.T], axis=0)  # (6, nv)
@@ -335,15 +343,40 @@ def control(model: mjx.Model, d: mjx.Data, st: TrackState, p_cmd: jax.Array, r0:
     # (the previous reference against the previous generator position: both one period old)
     v = jnp.concatenate([gen.v + g.k_task * (st.gen.p - x - lag[:3]),
                          g.k_task * (orientation_error(r, r0) - lag[3:])])
-    qd_ref = dls(jac, v, g.damping_dls, opts.dls_solve)
+    return dls(jac, v, g.damping_dls, opts.dls_solve)
+
+
+def advance_reference(q_ref: jax.Array, qd_ik: jax.Array, g: TrackGains, phys: ArmPhysics, dt):
+    """One period of the joint reference: q_ref + dt qd_ik kept ``q_margin`` inside the range;
+    returns (new q_ref, the velocity it actually moved with)."""
     lo, hi = phys.q_min + g.q_margin, phys.q_max - g.q_margin
-    q_ref = jnp.clip(st.q_ref + dt * qd_ref, lo, hi)
-    qd_ref = (q_ref - st.q_ref) / dt
+    q_new = jnp.clip(q_ref + dt * qd_ik, lo, hi)
+    return q_new, (q_new - q_ref) / dt
+
+
+def servo_torque(model: mjx.Model, d: mjx.Data, q_ref: jax.Array, qd_ref: jax.Array, g: TrackGains,
+                 phys: ArmPhysics, opts: ArmOptions | None = None) -> jax.Array:
+    """Joint servo (module docstring, step 5): computed torque of the cascaded position / velocity
+    loop toward (``q_ref``, ``qd_ref``) with M(q) and the bias of ``d``, clipped to the limits."""
+    opts = ArmOptions() if opts is None else opts
     q, qd = d.qpos, d.qvel
     acc = g.omega_vel * (g.kv_pos * (q_ref - q) + g.k_ff * qd_ref - qd)
     m_acc = mjx.mul_m(model, d, acc) if opts.mass_mul == "mul_m" else mjx.full_m(model, d) @ acc
     tau = m_acc + d.qfrc_bias + phys.damping * qd
-    tau = jnp.clip(tau, -phys.torque_max, phys.torque_max)
+    return jnp.clip(tau, -phys.torque_max, phys.torque_max)
+
+
+def control(model: mjx.Model, d: mjx.Data, st: TrackState, p_cmd: jax.Array, r0: jax.Array, g: TrackGains, phys: ArmPhysics, idx: Ids, dt, opts: ArmOptions | None = None):
+    """One control period (module docstring, steps 3-5): trajectory generator toward ``p_cmd``,
+    DLS differential IK of the generator's reference (``ik_velocity``), joint servo through
+    computed torque (``servo_torque``); ``opts`` (default ``ArmOptions()``) picks how the linear
+    algebra is done (``opts.ik_every`` is ``rollout``'s: here the IK runs every period).  Returns
+    (torques, new state, generator jerk)."""
+    opts = ArmOptions() if opts is None else opts
+    gen, jerk = trajgen.trajgen_step(st.gen, p_cmd, generator_params(g), dt)
+    qd_ref = ik_velocity(model, d, st, gen, r0, g, idx, opts)
+    q_ref, qd_ref = advance_reference(st.q_ref, qd_ref, g, phys, dt)
+    tau = servo_torque(model, d, q_ref, qd_ref, g, phys, opts)
     return tau, TrackState(gen=gen, q_ref=q_ref, qd_ref=qd_ref), jerk
 
 
@@ -364,20 +397,24 @@ FAST = {"jacobian": "sparse", "dls_solve": "spd", "mass_mul": "mul_m"}
 
 
 def make_arm(dtype=jnp.float32, *, jacobian: str | None = None, dls_solve: str = "linalg",
-             mass_mul: str = "full_m", fast: bool = False) -> Arm:
+             mass_mul: str = "full_m", fast: bool = False, ik_every: int = 1) -> Arm:
     """The differentiable arm for ``rollout``.  The defaults are the original computation; the
-    options change only how the same equations are evaluated (results equal up to rounding):
+    options ``jacobian``, ``dls_solve``, ``mass_mul`` and ``fast`` change only how the same
+    equations are evaluated (results equal up to rounding):
 
     jacobian:  MJX mass-matrix storage, "sparse" = pure-JAX LDL^T in MJX's factor_m / solve_m
                (``load_model``); None keeps the XML's (auto: dense Cholesky here);
     dls_solve: "spd" = ``spd_solve`` for the DLS system (``dls``);
     mass_mul:  "mul_m" = ``mjx.mul_m`` for M(q) acc in ``control``;
     fast:      all three (``FAST``), overriding the others: no LAPACK / cuSolver factorisation
-               or triangular solve per step (for throughput on a GPU)."""
+               or triangular solve per step (for throughput on a GPU).
+
+    ``ik_every`` = K > 1 changes the controller (not part of ``fast``): the differential IK runs
+    once per interpolation cycle of K control periods, the servo every period (``rollout``)."""
     if fast:
         jacobian, dls_solve, mass_mul = FAST["jacobian"], FAST["dls_solve"], FAST["mass_mul"]
     return Arm(model=put_model(load_model(differentiable=True, jacobian=jacobian)),
-               phys=default_physics(_plain(), dtype), opts=ArmOptions(dls_solve, mass_mul))
+               phys=default_physics(_plain(), dtype), opts=ArmOptions(dls_solve, mass_mul, ik_every))
 
 
 def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: jax.Array | None = None,
@@ -387,7 +424,45 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
     current focus.  ``center`` is the nominal target (default ``target[0]``) of the 5 cm envelope.
     Returns (focus position (T, 3), joint angles (T, 6), joint torques (T, 6)) at the start of
     every period.  vmap over trials; differentiable (no constraint rows).  ``unroll`` control
-    periods per scan iteration (``lax.scan(unroll=...)``) change the schedule, not the result."""
+    periods per scan iteration (``lax.scan(unroll=...)``) change the schedule, not the result.
+
+    Interpolation cycle (``arm.opts.ik_every`` = K > 1, ``make_arm(ik_every=K)``).  An industrial
+    controller does not solve the inverse kinematics at its servo rate: the KR C's interpolator
+    (IPO) computes the Cartesian path and its joint set-points every interpolation cycle -- 12 ms
+    on the KR C2 and in RSI's IPO mode, the command cycle already in the pipeline latency L
+    (``trajgen.PipelineLatency``), 4 ms on the KR C4 --, and the joint servo, faster, interpolates
+    between them.  With K > 1 the scan runs over interpolation cycles of K control periods (dt
+    each, an inner ``lax.scan`` with ``unroll`` periods per iteration, so that at unroll 1 the
+    physics loop has one ``mjx.step`` per iteration as the default's; T need not be a multiple of
+    K, the last cycle is completed with the last command and its extra outputs dropped):
+
+    * the trajectory generator and the envelope clip still run every period on every period's
+      command (the generator is an open-loop filter of the command stream; it is evaluated for the
+      whole cycle at its start, which changes nothing);
+    * the differential IK (``ik_velocity``: ``mjx.jac``, the pose of the joint reference, the DLS
+      solve) runs at the first period of each cycle only, on that period's ``mjx.Data`` and
+      generator velocity -- nothing later than the default controller would use there;
+    * in between, the joint reference moves on with that joint velocity (linear fine
+      interpolation of the set-point over the cycle, kept inside the range as every period);
+    * the computed-torque servo (``servo_torque``: M(q), bias, damping) and the end stops run every
+      period, as before.
+
+    K = 1 is the default controller (the same operations).  With K > 1 the joint velocity is held
+    for K dt; the generator's velocity changes by a K dt over that (at most a_max K dt = 24 mm/s at
+    K = 3; 0.3 mm/s on a 10 mm, 4 s breathing motion), which the drift correction (k_task K dt =
+    0.1 at K = 3) takes out at the next cycle; the Jacobian is up to K dt stale instead of dt.  At
+    K = 3 on the benchmark's 10 mm breathing motion the focus path moves by 0.013 mm and the RMS
+    tracking error by +0.005 mm of 2.6 mm (``tests/test_arm_fast.py``); the rollout stays
+    differentiable (``tests/test_arm.py``).  The IK's cost per physics step falls to 1 / K; the
+    generator, the servo and ``mjx.step`` cost what they did."""
+    k = arm.opts.ik_every
+    return _rollout(arm, target, q0, g, center, unroll, None if k == 1 else k)
+
+
+def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
+    """``rollout``: the scan over control periods (``cycle`` None) or over interpolation cycles
+    of ``cycle`` periods (``_cycle_scan``; at ``cycle`` = 1 the same controller, which the tests
+    use to check the cycle machinery against the default scan)."""
     model, phys, opts = arm
     idx = ids(_plain())
     dt = model.opt.timestep
@@ -399,6 +474,11 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
     r0 = data.site_xmat[idx.focus]
     st = initial_state(data.site_xpos[idx.focus], data.qpos)
 
+    def physics(d, tau, tgt_k):
+        d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys),
+                      mocap_pos=d.mocap_pos.at[idx.target_mocap].set(tgt_k))
+        return mjx.step(model, d)
+
     def body(carry, inp):
         d, s = carry
         p_k, tgt_k = inp
@@ -406,13 +486,52 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
         tau, s, _ = control(model, d, s, p_k, r0, g, phys, idx, dt, opts)
         x = d.site_xpos[idx.focus]
         q = d.qpos
-        d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys),
-                      mocap_pos=d.mocap_pos.at[idx.target_mocap].set(tgt_k))
-        d = mjx.step(model, d)
+        d = physics(d, tau, tgt_k)
         return (d, s), (x, q, tau)
 
-    _, (x, q, tau) = jax.lax.scan(body, (data, st), (cmd, target), unroll=unroll)
-    return x, q, tau
+    if cycle is None:
+        _, (x, q, tau) = jax.lax.scan(body, (data, st), (cmd, target), unroll=unroll)
+        return x, q, tau
+    return _cycle_scan(model, phys, opts, cycle, physics, data, st, cmd, target, r0, g, center,
+                       idx, dt, unroll)
+
+
+def _cycle_scan(model, phys, opts, k_ipo: int, physics, data, st, cmd, target, r0, g, center, idx, dt,
+                unroll):
+    """``rollout``'s scan over interpolation cycles of ``k_ipo`` periods (its docstring; any
+    ``k_ipo`` >= 1: at 1 it is the default controller, which the tests use)."""
+    prm = generator_params(g)
+
+    def cycle(carry, inp):  # one interpolation cycle: IK once, k_ipo servo periods
+        d, s = carry
+        p_c, tgt_c = inp  # (k_ipo, 3) each
+        gens, gen = [], s.gen
+        for i in range(k_ipo):  # the generator on every period's command
+            gen, _ = trajgen.trajgen_step(gen, clip_envelope(p_c[i], center, g.envelope_m), prm, dt)
+            gens.append(gen)
+        qd_ik = ik_velocity(model, d, s, gens[0], r0, g, idx, opts)
+
+        def period(c, tgt_k):  # the servo period: fine interpolation, computed torque, physics
+            d, q_ref, _ = c
+            q_ref, qd_ref = advance_reference(q_ref, qd_ik, g, phys, dt)
+            tau = servo_torque(model, d, q_ref, qd_ref, g, phys, opts)
+            out = (d.site_xpos[idx.focus], d.qpos, tau)
+            return (physics(d, tau, tgt_k), q_ref, qd_ref), out
+
+        (d, q_ref, qd_ref), out = jax.lax.scan(period, (d, s.q_ref, s.qd_ref), tgt_c,
+                                               unroll=min(unroll, k_ipo))
+        return (d, TrackState(gen=gen, q_ref=q_ref, qd_ref=qd_ref)), out
+
+    n = target.shape[0]
+    n_cyc = -(-n // k_ipo)
+    pad = n_cyc * k_ipo - n  # the last cycle is completed with the last command (outputs dropped)
+
+    def blocks(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+        return a.reshape((n_cyc, k_ipo) + a.shape[1:])
+
+    _, out = jax.lax.scan(cycle, (data, st), (blocks(cmd), blocks(target)))
+    return tuple(o.reshape((n_cyc * k_ipo,) + o.shape[2:])[:n] for o in out)
 
 
 def batch_rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains,

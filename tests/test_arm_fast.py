@@ -1,6 +1,8 @@
 """The arm's evaluation options (models/arm.py: ``make_arm(jacobian=, dls_solve=, mass_mul=, fast=)``,
-``spd_solve``): the same equations as the default rollout, equal up to rounding.  One compiled
-rollout per variant and dtype (~10 s each on 2 CPU cores)."""
+``spd_solve``): the same equations as the default rollout, equal up to rounding; and the
+lower-rate IK ``make_arm(ik_every=K)`` (the interpolation cycle of ``arm.rollout``), which changes
+the result: it must track as the default does.  One compiled rollout per variant and dtype (~10 s
+each on 2 CPU cores)."""
 import functools
 from concurrent.futures import ThreadPoolExecutor
 
@@ -29,8 +31,17 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0}
 # fast = all three options at once (each piece is also checked alone below)
 VARIANTS = {(jnp.float64, "default"): {}, (jnp.float64, "fast"): {"fast": True},
             (jnp.float32, "default"): {}, (jnp.float32, "fast"): {"fast": True},
-            (jnp.float64, "fast_unroll5"): {"fast": True}}
-UNROLL = {"fast_unroll5": 5}  # control periods per scan iteration (250 = 50 x 5)
+            (jnp.float64, "fast_unroll5"): {"fast": True},
+            # the interpolation-cycle scan at K = 1 (the default controller through arm._cycle_scan)
+            (jnp.float64, "cycle1"): {},
+            # the lower-rate IK: K = 3 (12 ms), 250 periods = 83 cycles + 1 (the padded last cycle)
+            (jnp.float64, "ik3"): {"ik_every": 3}, (jnp.float64, "ik3_unroll3"): {"ik_every": 3},
+            (jnp.float32, "fast_ik3"): {"fast": True, "ik_every": 3}}
+UNROLL = {"fast_unroll5": 5, "ik3_unroll3": 3}  # control periods per scan iteration (250 = 50 x 5)
+
+
+def _cycle1(a, target, q0, g, center):
+    return jax.vmap(lambda tt: arm._rollout(a, tt, q0, g, center, 1, 1))(target)
 
 
 def _compile_all(fns_args):
@@ -56,7 +67,7 @@ def runs():
         with jax.enable_x64(x64):
             case = _breathing_case(dtype)
             targets[dtype] = np.asarray(case[0], float)
-            fn = functools.partial(arm.batch_rollout, unroll=UNROLL.get(name, 1))
+            fn = _cycle1 if name == "cycle1" else functools.partial(arm.batch_rollout, unroll=UNROLL.get(name, 1))
             jobs.append((fn, (arm.make_arm(dtype, **VARIANTS[dtype, name]),) + case, x64))
     out = dict(zip(keys, _compile_all(jobs)))
     out["target"] = targets
@@ -94,6 +105,43 @@ def test_fast_rollout_matches_default_float32(runs):
     # and float32 agrees with float64 to the same level; it tracks (mm level)
     np.testing.assert_allclose(x, runs[jnp.float64, "default"][0], rtol=0, atol=1e-5)
     assert np.sqrt(np.mean(np.sum((x - runs["target"][jnp.float32]) ** 2, -1))) < 5e-3
+
+
+def test_interpolation_cycle_of_one_period_is_the_default(runs):
+    """The machinery of ``make_arm(ik_every=K)`` (scan over cycles, generator for the cycle at its
+    start, IK at its first period, inner scan of the servo periods) at K = 1 is the default
+    rollout up to rounding (float64)."""
+    x0, q0, tau0 = runs[jnp.float64, "default"]
+    x, q, tau = runs[jnp.float64, "cycle1"]
+    np.testing.assert_allclose(x, x0, rtol=0, atol=1e-12)     # m
+    np.testing.assert_allclose(q, q0, rtol=0, atol=1e-12)     # rad
+    np.testing.assert_allclose(tau, tau0, rtol=0, atol=1e-8)  # N m
+
+
+def test_ik_at_the_interpolation_cycle_tracks_as_the_default(runs):
+    """IK every 3 periods (12 ms), servo every period, on the benchmark's 10 mm breathing motion
+    (1 s, 250 periods: the last cycle is padded): the focus path differs from the default's by
+    micrometres (measured 1.3e-2 mm), the RMS tracking error by less than 0.01 mm (measured
+    +5.2e-3 mm of 2.64 mm: the joint velocity held over the cycle); joints by 1.5e-5 rad, torques
+    by 1.2 N m of 4.6e3.  Float32 with ``fast`` (the GPU benchmark's variant) gives the float64
+    path to float32 rounding (measured 5e-5 mm)."""
+    x0, q0, tau0 = runs[jnp.float64, "default"]
+    x, q, tau = runs[jnp.float64, "ik3"]
+    tg = runs["target"][jnp.float64]
+    assert x.shape == x0.shape == (2, N_STEPS, 3) and tau.shape == (2, N_STEPS, 6)
+    rms = lambda y: np.sqrt(np.mean(np.sum((y - tg) ** 2, -1)))  # noqa: E731
+    assert 1e-7 < np.max(np.abs(x - x0)) < 5e-5  # m: a different controller, the same path
+    assert abs(rms(x) - rms(x0)) < 1e-5
+    np.testing.assert_allclose(q, q0, rtol=0, atol=1e-4)  # rad
+    np.testing.assert_allclose(tau, tau0, rtol=0, atol=10.0)  # N m
+    # the cycle's inner scan unrolled (3 periods per iteration) is the same rollout
+    xu, qu, tauu = runs[jnp.float64, "ik3_unroll3"]
+    np.testing.assert_allclose(xu, x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(tauu, tau, rtol=0, atol=1e-6)
+    # float32 + fast (GPU benchmark variant) against float64
+    xf, _, _ = runs[jnp.float32, "fast_ik3"]
+    np.testing.assert_allclose(xf, x, rtol=0, atol=1e-5)
+    assert abs(rms(xf) - rms(x)) < 1e-5
 
 
 def test_mul_m_on_the_dense_model_is_the_default_computation():
@@ -224,5 +272,12 @@ def test_options_are_validated_and_default_unchanged():
     assert jax.tree.structure(a) != jax.tree.structure(f)  # static: jit retraces
     with pytest.raises(ValueError, match="dls_solve"):
         arm.ArmOptions(dls_solve="qr")
+    # the lower-rate IK is its own choice, never part of fast; K = 1 is the default options
+    assert a.opts.ik_every == 1 and f.opts.ik_every == 1 and arm.make_arm(ik_every=1).opts == a.opts
+    k3 = arm.make_arm(fast=True, ik_every=3)
+    assert k3.opts == arm.ArmOptions("spd", "mul_m", 3) and jax.tree.structure(k3) != jax.tree.structure(f)
+    for bad in (0, -2, 1.5, True, "3"):
+        with pytest.raises(ValueError, match="ik_every"):
+            arm.ArmOptions(ik_every=bad)
     with pytest.raises(KeyError):
         arm.load_model(jacobian="banded")

@@ -127,6 +127,20 @@ def test_cli_writes_csv(tmp_path, capsys):
     assert jnp.asarray(0.0).dtype == jnp.float32  # x64 is off again
 
 
+def test_cli_arm_ik_every_rows(tmp_path):
+    """``--arm-ik-every 1 3``: one arm row per K, the lower-rate IK named in the variant, the
+    arm_step row once (it has no controller); 0 is refused."""
+    assert bench_mjx.main(["--systems", "arm", "arm_step", "--batch", str(B), "--seconds", "0.02",
+                           "--repeat", "1", "--arm-ik-every", "1", "3", "--out", str(tmp_path)]) == 0
+    df = pd.read_csv(tmp_path / f"mjx_{jax.devices()[0].platform}_float32.csv")
+    assert df["system"].tolist() == ["arm", "arm", "arm_step"]
+    assert df["variant"].tolist() == ["default", "default_ik3", "default"]
+    assert (df["sim_steps_per_trace"] == 5).all() and np.isfinite(df["tracking_rmse_mm"]).all()
+    assert bench_mjx.arm_case(B, 0.02, ik_every=3).info["arm"].opts.ik_every == 3
+    with pytest.raises(SystemExit):
+        bench_mjx.main(["--systems", "arm", "--arm-ik-every", "0", "--out", str(tmp_path)])
+
+
 def test_servo_rejects_too_short_span():
     with pytest.raises(ValueError, match="seconds"):
         bench_mjx.servo_config(B, 0.1)
