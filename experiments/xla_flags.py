@@ -53,15 +53,22 @@ def configure_cpu_flags() -> None:
 def configure_compile_cache(path: str | None = None) -> None:
     """Keep compiled executables on disk (JAX's persistent compilation cache), so a second run of
     a study skips long compiles (the fused EKF kernel's Triton compile takes ~2 min on an H100).
-    Default folder ``~/.cache/mocomp/jax``; ``JAX_COMPILATION_CACHE_DIR`` wins if set."""
+    Default folder ``~/.cache/mocomp/jax``; ``JAX_COMPILATION_CACHE_DIR`` wins if set.
+
+    Every program is kept, however short its compile (``MIN_COMPILE_S``; JAX's default keeps only
+    those over 1 s): a Fig. 9A run compiles a dozen programs of 0.1-2 s each besides the
+    predictors, which is most of what a warm run would otherwise still compile."""
     import jax
 
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return
     folder = path or os.path.join(os.path.expanduser("~"), ".cache", "mocomp", "jax")
     try:
         os.makedirs(folder, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", folder)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
     except OSError:  # read-only home: run without the cache
         pass
+
+
+MIN_COMPILE_S = 0.0
