@@ -475,8 +475,10 @@ def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
     st = initial_state(data.site_xpos[idx.focus], data.qpos)
 
     def physics(d, tau, tgt_k):
-        d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys),
-                      mocap_pos=d.mocap_pos.at[idx.target_mocap].set(tgt_k))
+        # the target marker (a mocap body, no contact) is drawn by the viewer only: moving it in
+        # the rollout changes no output and cost a scatter per step, so it stays where it is
+        del tgt_k
+        d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys))
         return mjx.step(model, d)
 
     def body(carry, inp):
