@@ -8,7 +8,8 @@ what is measured):
 1. **Fig. 9A at ``--trials`` trials per point, cold**: the whole ``mocomp run`` (Python start-up
    included) with an empty persistent compilation cache, predictor programs compiled side by side
    (``experiments.compile_pool``); then the same **warm** (the cache the cold run filled); then
-   cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B.
+   cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B; then
+   cold with ``MOCOMP_XLA_AUTOTUNE=0`` (XLA's autotuning off, ``experiments.compile_pool``).
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
    (``mocomp bench mjx --systems arm arm_step``), default and ``--arm-fast``.
 3. **The fused EKF kernel**: cold compile (empty cache) and trace-steps/s beside the XLA EKF
@@ -72,9 +73,11 @@ def main(argv=None) -> int:
             step("fig9a warm (persistent cache)", run_f9, "suite_fig9a_warm.log", JAX_COMPILATION_CACHE_DIR=cache)
             step("fig9a cold (serial compile)", run_f9, "suite_fig9a_cold_serial.log",
                  JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_serial"), MOCOMP_PARALLEL_COMPILE="0")
+            step("fig9a cold (XLA autotuning off)", run_f9, "suite_fig9a_cold_at0.log",
+                 JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_at0"), MOCOMP_XLA_AUTOTUNE="0")
         if "arm" not in args.skip:
             arm = [*mocomp, "bench", "mjx", "--systems", "arm", "arm_step", "--batch", str(args.arm_batch),
-                   "--seconds", "1", "--repeat", "2", "--out", str(out)]
+                   "--seconds", "1", "--repeat", "2", "--arm-ik-every", "1", "3", "--out", str(out)]
             step("arm + arm_step (default)", arm, "suite_arm.log")
             step("arm + arm_step (--arm-fast)", [*arm, "--arm-fast"], "suite_arm_fast.log")
         if "ekf" not in args.skip:

@@ -8,6 +8,11 @@ and dtypes), so later conditions and pieces of the same shape compile nothing.  
 those of the plain ``jit`` call: the same program goes through the same XLA pipeline.
 
 ``MOCOMP_PARALLEL_COMPILE=0`` compiles one after the other (for measurements).
+``MOCOMP_XLA_AUTOTUNE=<level>`` compiles with XLA's ``xla_gpu_autotune_level`` set to it (0: no
+autotuning; unset: XLA's default).  On one H200 the Fig. 9A EKF program compiled in 3.1 s with 0
+against 6.3 s by default, at the same speed (3.61e8 vs 3.63e8 trace-steps/s) and per-trace RMSEs
+within 6e-6 mm (float32; ``mocomp bench fused``, results/bench/h200/lease2).  Opt-in: the other
+predictors' programs and the whole run were not measured with it.
 """
 from __future__ import annotations
 
@@ -27,10 +32,22 @@ def _key(fn, args) -> tuple:
     return (fn, tree, tuple((getattr(x, "shape", ()), str(getattr(x, "dtype", type(x)))) for x in leaves))
 
 
+def compiler_options() -> dict | None:
+    """XLA options every program here is compiled with (``MOCOMP_XLA_AUTOTUNE``), or None."""
+    level = os.environ.get("MOCOMP_XLA_AUTOTUNE", "").strip()
+    if not level:
+        return None
+    if level not in {"0", "1", "2", "3", "4"}:
+        raise ValueError(f"MOCOMP_XLA_AUTOTUNE = {level!r}: allowed 0-4 (XLA's autotune levels) or unset")
+    return {"xla_gpu_autotune_level": int(level)}
+
+
 def _compile(fn, args, x64: bool = False):
     # jax.enable_x64 is a thread-local context: a worker thread must enter the caller's
     with jax.enable_x64(x64):
-        return fn.lower(*args).compile()
+        lowered = fn.lower(*args)
+        opts = compiler_options()
+        return lowered.compile(opts) if opts else lowered.compile()
 
 
 def _x64() -> bool:

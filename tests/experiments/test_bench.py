@@ -59,4 +59,4 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     config = seen[0][seen[0].index("run") + 1]
     assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
     table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
-    assert len(table) == len(seen) == 7 and (table.rc == 0).all()
+    assert len(table) == len(seen) == 8 and (table.rc == 0).all()

@@ -22,6 +22,11 @@ the XLA scan, per-trace RMSEs equal to 6.3e-6 mm; but Triton takes ~120 s
 to compile the unrolled kernel, so it is opt-in (``fused = true`` in ``[predictors.ekf]``) and
 pays off from about 10^9 trace-steps per compile (the JAX compilation cache keeps it on disk).
 
+Where the compile goes is open.  Taking sin/cos by the branch-free polynomial (``trig="poly"``)
+instead of libdevice's ``sinf``/``cosf`` did not bring it down: on one H200 the ``poly`` kernel was
+still compiling after 150 s (``mocomp bench fused``, results/bench/h200/lease2), so the default
+stays ``libdevice``.  The unrolled step is ~3200 Triton ops with 190 loop-carried (128,) tensors.
+
 Layout: traces on the minor axis (``z``, ``y``: (T, B); state (n, B)), blocks of ``block``
 traces per program.  ``interpret=True`` runs the same kernel through JAX on any backend (how the
 tests check it on the CPU); compiled, it needs a CUDA GPU.

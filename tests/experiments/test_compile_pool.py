@@ -1,0 +1,28 @@
+"""``compile_pool``: programs compiled side by side equal the plain jit call; the XLA options
+taken from ``MOCOMP_XLA_AUTOTUNE`` are applied (CPU: accepted, same numbers) or refused by name."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mocomp.experiments import compile_pool
+
+
+@pytest.mark.parametrize("level", ["", "0"])
+def test_compiled_all_equals_jit(monkeypatch, level):
+    monkeypatch.setenv("MOCOMP_XLA_AUTOTUNE", level)
+    compile_pool.clear()
+    f = jax.jit(lambda x: jnp.cumsum(jnp.sin(x)) * 2.0)
+    g = jax.jit(lambda x: x @ x.T)
+    x = jnp.arange(12.0).reshape(3, 4)
+    pf, pg = compile_pool.compiled_all([(f, (x,)), (g, (x,))])
+    np.testing.assert_array_equal(np.asarray(pf(x)), np.asarray(f(x)))
+    np.testing.assert_array_equal(np.asarray(pg(x)), np.asarray(g(x)))
+    assert compile_pool.compiler_options() == ({"xla_gpu_autotune_level": 0} if level else None)
+    compile_pool.clear()
+
+
+def test_bad_autotune_level_is_refused(monkeypatch):
+    monkeypatch.setenv("MOCOMP_XLA_AUTOTUNE", "fast")
+    with pytest.raises(ValueError, match=r"MOCOMP_XLA_AUTOTUNE = 'fast': allowed 0-4"):
+        compile_pool.compiler_options()
