@@ -187,6 +187,8 @@ def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
     """
     import jax
 
+    from .xla_flags import cache_every_program
+
     log = log or _stderr
     study, cfg = load_config(config, overrides)
     out_dir = Path(out_dir)
@@ -199,6 +201,7 @@ def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
     if n_devices is not None and not 1 <= n_devices <= jax.device_count():
         raise ConfigError(f"--devices = {n_devices} is outside [1, {jax.device_count()}] "
                           f"(the devices JAX sees)")
+    cache_every_program()
     if resume and jax.process_count() > 1:
         raise ConfigError("--resume is not supported with several processes; resume the pieces "
                           "written by process 0 with a single-process run (same numbers)")

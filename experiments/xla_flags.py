@@ -55,9 +55,8 @@ def configure_compile_cache(path: str | None = None) -> None:
     a study skips long compiles (the fused EKF kernel's Triton compile takes ~2 min on an H100).
     Default folder ``~/.cache/mocomp/jax``; ``JAX_COMPILATION_CACHE_DIR`` wins if set.
 
-    Every program is kept, however short its compile (``MIN_COMPILE_S``; JAX's default keeps only
-    those over 1 s): a Fig. 9A run compiles a dozen programs of 0.1-2 s each besides the
-    predictors, which is most of what a warm run would otherwise still compile."""
+    Programs are kept from ``MIN_COMPILE_S`` seconds of compile; ``cache_every_program`` lowers
+    that to 0 once the backend is known to be a GPU (``runner.run_study``)."""
     import jax
 
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
@@ -71,4 +70,18 @@ def configure_compile_cache(path: str | None = None) -> None:
         pass
 
 
-MIN_COMPILE_S = 0.0
+#: Shortest compile (s) whose program the persistent cache keeps on a CPU, where the tiny programs
+#: compile in milliseconds (with every program kept, one run of the test suite wrote 7,400 cache
+#: entries, 216 MB, and was not faster).
+MIN_COMPILE_S = 2.0
+
+
+def cache_every_program() -> None:
+    """On a GPU, keep every program in the persistent cache, however short its compile: a Fig. 9A
+    run compiles a dozen programs of 0.1-2 s besides the predictors, which a warm run otherwise
+    compiles again (one H200: warm run 15.7 s before, 8.0 s with this and the registry change,
+    BENCHMARKS.md).  Call after the backend is initialised (it asks for it)."""
+    import jax
+
+    if jax.default_backend() == "gpu":
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

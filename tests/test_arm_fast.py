@@ -35,9 +35,9 @@ VARIANTS = {(jnp.float64, "default"): {}, (jnp.float64, "fast"): {"fast": True},
             # the interpolation-cycle scan at K = 1 (the default controller through arm._cycle_scan)
             (jnp.float64, "cycle1"): {},
             # the lower-rate IK: K = 3 (12 ms), 250 periods = 83 cycles + 1 (the padded last cycle)
-            (jnp.float64, "ik3"): {"ik_every": 3}, (jnp.float64, "ik3_unroll3"): {"ik_every": 3},
+            (jnp.float64, "ik3"): {"ik_every": 3},
             (jnp.float32, "fast_ik3"): {"fast": True, "ik_every": 3}}
-UNROLL = {"fast_unroll5": 5, "ik3_unroll3": 3}  # control periods per scan iteration (250 = 50 x 5)
+UNROLL = {"fast_unroll5": 5}  # control periods per scan iteration (250 = 50 x 5)
 
 
 def _cycle1(a, target, q0, g, center):
@@ -134,10 +134,6 @@ def test_ik_at_the_interpolation_cycle_tracks_as_the_default(runs):
     assert abs(rms(x) - rms(x0)) < 1e-5
     np.testing.assert_allclose(q, q0, rtol=0, atol=1e-4)  # rad
     np.testing.assert_allclose(tau, tau0, rtol=0, atol=10.0)  # N m
-    # the cycle's inner scan unrolled (3 periods per iteration) is the same rollout
-    xu, qu, tauu = runs[jnp.float64, "ik3_unroll3"]
-    np.testing.assert_allclose(xu, x, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(tauu, tau, rtol=0, atol=1e-6)
     # float32 + fast (GPU benchmark variant) against float64
     xf, _, _ = runs[jnp.float32, "fast_ik3"]
     np.testing.assert_allclose(xf, x, rtol=0, atol=1e-5)

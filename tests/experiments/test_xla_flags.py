@@ -33,3 +33,21 @@ def test_the_running_test_process_has_the_pool():
     want = int(os.environ.get("PJRT_NPROC") or os.environ.get("NPROC") or 0)
     if want and "tf_XLAEigen" in names:  # the pool's thread name in jaxlib 0.10
         assert names.count("tf_XLAEigen") == want
+
+
+def test_cache_keeps_every_program_on_a_gpu_only(monkeypatch):
+    """``cache_every_program``: threshold 0 on a GPU backend, ``MIN_COMPILE_S`` elsewhere."""
+    import jax
+
+    from mocomp.experiments import xla_flags
+
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    try:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", xla_flags.MIN_COMPILE_S)
+        xla_flags.cache_every_program()  # the CPU here
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == xla_flags.MIN_COMPILE_S
+        monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+        xla_flags.cache_every_program()
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
