@@ -15,6 +15,9 @@ harmonics m (the size of the unrolled step grows as m^2), and ptxas' optimisatio
 (``xla_gpu_disable_gpuasm_optimizations``: -O0).  The ``xla_*`` rows compile each Fig. 9A
 predictor's XLA program with XLA's autotuning as it is and off (``xla_gpu_autotune_level = 0``).  Where ``--ptx`` names a variant, its PTX is
 dumped (``--xla_dump_to``) and ptxas is run on it alone (-O3, timed) for registers and spills.
+``--ir`` lowers each kernel variant for CUDA without compiling it (any machine, the CPU too) and
+records the size of the Triton program's time loop: its ops, extern (libdevice) calls and
+loop-carried tensors (``ir_stats``); with ``--ir`` nothing is compiled or run.
 
 Writes ``<out>/fused_compile_<platform>.csv`` after every variant (a variant past ``--timeout``
 is recorded as such), so an interrupted run keeps what it measured.  Needs a CUDA GPU.
@@ -114,6 +117,40 @@ def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
             "compute_capability": getattr(jax.devices()[0], "compute_capability", "")}
 
 
+def ir_stats(spec: dict, batch: int = 256, steps: int = 1120) -> dict:
+    """Size of the fused kernel's Triton time loop for ``spec`` (lowered for CUDA, not compiled):
+    ops in the ``scf.for`` body, ``tt.extern_elementwise`` calls among them, loop-carried tensors."""
+    import contextlib
+    import io
+
+    import jax
+    import jax.numpy as jnp
+    from ..models.predictors import make_predictor
+    from ..models.predictors.ekf import gpu
+
+    ekf = make_predictor("ekf", 28.0, harmonics=spec["harmonics"])
+    params = ekf.default_params()
+    z = jnp.zeros((batch, steps), jnp.float32)
+    orig = gpu.pl.pallas_call
+    gpu.pl.pallas_call = lambda *a, **k: orig(*a, debug=True, **k)  # prints the Triton IR
+    try:
+        jax.clear_caches()  # a cached trace would lower (and print) nothing
+        fn = jax.jit(lambda zz, yy: gpu.rmse_checked_batch(
+            ekf, params, zz, yy, ekf.min_history(), 1, block=spec["block"], num_warps=spec["num_warps"],
+            trig=spec["trig"]))
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            fn.trace(z, z).lower(lowering_platforms=("cuda",))
+    finally:
+        gpu.pl.pallas_call = orig
+    text = buf.getvalue()
+    body = text[text.index("scf.for"):text.index("scf.yield")]
+    carried = re.search(r"scf\.for.*?-> \((.*?)\)", text, re.S)
+    return {"loop_body_ops": len(re.findall(r"= (?:arith|math|tt)\.", body)),
+            "extern_calls": body.count("tt.extern_elementwise"),
+            "loop_carried": carried.group(1).count("tensor") if carried else -1}
+
+
 def _ptxas() -> str | None:
     found = shutil.which("ptxas")
     if found:
@@ -162,6 +199,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--timeout", type=float, default=240.0, help="seconds per variant")
     ap.add_argument("--out", default="results/bench")
+    ap.add_argument("--ir", action="store_true", help="only the Triton loop's size per kernel variant (no GPU needed)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     ap.add_argument("--npz", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -172,6 +210,16 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.ir:
+        keys, rows = ("harmonics", "trig", "block", "num_warps"), []
+        for n in args.variants:  # one row per distinct kernel (ptxas and autotune options lower alike)
+            shape = {k: VARIANTS[n][k] for k in keys}
+            if VARIANTS[n].get("backend") != "xla" and all({k: r[k] for k in keys} != shape for r in rows):
+                rows.append({"variant": n, **shape, **ir_stats(VARIANTS[n])})
+        table = pd.DataFrame(rows)
+        table.to_csv(out / "fused_ir_size.csv", index=False)
+        print(table.to_string(index=False))
+        return 0
     rows, ref = [], None
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.variants:

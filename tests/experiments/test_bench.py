@@ -60,3 +60,18 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
     table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
     assert len(table) == len(seen) == 8 and (table.rc == 0).all()
+
+
+def test_fused_kernel_ir_size_counts_the_state_and_the_calls():
+    """``mocomp bench fused --ir``'s ``ir_stats`` (lowered for CUDA on any machine): the Triton time
+    loop carries the state (n = 2m + 2), the covariance's upper triangle and the error sum, n +
+    n(n+1)/2 + 1 tensors; its extern calls are 3 per harmonic (libdevice: sin, cos and the wrap's
+    floor; poly: two floors in the reduction and the wrap's); the polynomial adds ops."""
+    from mocomp.experiments.bench_fused_compile import BASE, ir_stats
+
+    m, n = 2, 6
+    lib = ir_stats({**BASE, "harmonics": m}, batch=128, steps=300)
+    poly = ir_stats({**BASE, "harmonics": m, "trig": "poly"}, batch=128, steps=300)
+    assert lib["loop_carried"] == poly["loop_carried"] == n + n * (n + 1) // 2 + 1
+    assert lib["extern_calls"] == poly["extern_calls"] == 3 * m
+    assert poly["loop_body_ops"] > lib["loop_body_ops"] > 0
