@@ -46,28 +46,41 @@ def device_peak_mb() -> float:
     return stats.get("peak_bytes_in_use", float("nan")) / 1e6
 
 
+RATE, SIGMA_MM, BPM = 28.0, 1.3, 80.0  # the traces every row is timed on
+
+
+def trace_maker(steps: int, dtype):
+    """(t, jitted keys -> (y, z)): the benchmark's cardiac traces, ``steps`` samples at ``RATE``
+    (default template, ``BPM``, measurement noise ``SIGMA_MM``), one per key."""
+    seconds = steps / RATE
+    t = sample_times(seconds, RATE, dtype)
+    tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
+    return t, jax.jit(lambda k: cardiac_batch(k, t, tpl, make_condition(sigma_mm=SIGMA_MM, dtype=dtype),
+                                              seconds, BPM))
+
+
+def bench_params(base: str, pred, dtype):
+    """``pred``'s default parameters in ``dtype``; the EKF's sigma_R set to the traces' noise."""
+    params = pred.default_params()
+    if base == "ekf":
+        params = params._replace(sigma_r=jnp.asarray(SIGMA_MM))
+    return jax.tree.map(lambda v: jnp.asarray(v, dtype), params)
+
+
 def bench_predictor(name: str, batch: int, steps: int, dtype, repeat: int = 3,
                     chunk: int = 100_000) -> dict:
     """Trace-steps/s of predictor ``name`` over ``batch`` traces, as a sweep runs it
     (``batch_rmse_checked``: per-trace RMSE and divergence check).  Batches above ``chunk`` run
     chunk by chunk (fresh traces per chunk, memory bounded by one chunk); only the predictor is
     timed, each chunk's traces are made and waited for first."""
-    rate = 28.0
-    seconds = steps / rate
-    t = sample_times(seconds, rate, dtype)
-    tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
+    t, gen = trace_maker(steps, dtype)
     base, static = VARIANTS.get(name, (name, {}))
-    pred, backend = make_predictor(base, rate, **static), backend_for(base, static)
-    params = pred.default_params()
-    if base == "ekf":
-        params = params._replace(sigma_r=jnp.asarray(1.3))
-    params = jax.tree.map(lambda v: jnp.asarray(v, dtype), params)
+    pred, backend = make_predictor(base, RATE, **static), backend_for(base, static)
+    params = bench_params(base, pred, dtype)
     n_init = pred.min_history()
     size = min(batch, chunk)
     n_chunks = -(-batch // size)
     keys = jax.random.split(jax.random.PRNGKey(0), n_chunks * size).reshape(n_chunks, size, -1)
-    gen = jax.jit(lambda k: cardiac_batch(k, t, tpl, make_condition(sigma_mm=1.3, dtype=dtype),
-                                          seconds, 80.0))
     fn = jax.jit(lambda zz, yy: batch_rmse_checked(pred, params, zz, yy, n_init, 1, backend=backend))
     y, z = jax.block_until_ready(gen(keys[0]))
     t0 = time.perf_counter()

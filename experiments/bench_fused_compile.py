@@ -70,26 +70,17 @@ def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from ..mocap.sensor import sample_times
-    from ..mocap.template import default_template
-    from ..mocap.traces import cardiac_batch, make_condition
     from ..models.predictors import batch_rmse_checked, make_predictor
     from ..models.predictors.ekf import gpu
+    from .bench import RATE, bench_params, trace_maker
 
-    rate, dtype = 28.0, jnp.float32
-    seconds = steps / rate
-    t = sample_times(seconds, rate, dtype)
-    tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
-    if spec["predictor"] == "ekf":
-        ekf = make_predictor("ekf", rate, harmonics=spec["harmonics"])
-        params = ekf.default_params()._replace(sigma_r=jnp.asarray(1.3))
-    else:
-        ekf = make_predictor(spec["predictor"], rate)
-        params = ekf.default_params()
-    params = jax.tree.map(lambda v: jnp.asarray(v, dtype), params)
+    dtype = jnp.float32
+    kw = {"harmonics": spec["harmonics"]} if spec["predictor"] == "ekf" else {}
+    ekf = make_predictor(spec["predictor"], RATE, **kw)
+    params = bench_params(spec["predictor"], ekf, dtype)
     n_init = ekf.min_history()
-    y, z = jax.block_until_ready(jax.jit(lambda k: cardiac_batch(
-        k, t, tpl, make_condition(sigma_mm=1.3, dtype=dtype), seconds, 80.0))(jax.random.split(jax.random.PRNGKey(0), batch)))
+    _, gen = trace_maker(steps, dtype)
+    y, z = jax.block_until_ready(gen(jax.random.split(jax.random.PRNGKey(0), batch)))
     if spec.get("backend") == "xla":
         fn = jax.jit(lambda zz, yy: batch_rmse_checked(ekf, params, zz, yy, n_init, 1, backend="xla"))
     else:
@@ -133,9 +124,8 @@ def ir_stats(spec: dict, batch: int = 256, steps: int = 1120) -> dict:
     z = jnp.zeros((batch, steps), jnp.float32)
     orig = gpu.pl.pallas_call
     gpu.pl.pallas_call = lambda *a, **k: orig(*a, debug=True, **k)  # prints the Triton IR
-    try:
-        jax.clear_caches()  # a cached trace would lower (and print) nothing
-        fn = jax.jit(lambda zz, yy: gpu.rmse_checked_batch(
+    try:  # the jitted function's body, traced afresh (its cached trace would lower and print nothing)
+        fn = jax.jit(lambda zz, yy: gpu.rmse_checked_batch.__wrapped__(
             ekf, params, zz, yy, ekf.min_history(), 1, block=spec["block"], num_warps=spec["num_warps"],
             trig=spec["trig"]))
         buf = io.StringIO()

@@ -287,7 +287,6 @@ def _write_csv(df: pd.DataFrame, p: Path) -> None:
 def _stage(study: Study, name: str, results: Results, meta: dict, stage: Path) -> float:
     """Write the whole result set and its plots into ``stage``; returns the plots' seconds."""
     import shutil
-    import time
 
     if stage.exists():
         shutil.rmtree(stage)

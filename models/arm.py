@@ -121,14 +121,12 @@ class Ids(NamedTuple):
     focus: int
     beam: int
     linac: int
-    target_mocap: int
 
 
 def ids(m: mujoco.MjModel) -> Ids:
     site = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)  # noqa: E731
     body = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731
-    return Ids(focus=site("focus"), beam=site("beam"), linac=body("linac"),
-               target_mocap=int(m.body_mocapid[body("target")]))
+    return Ids(focus=site("focus"), beam=site("beam"), linac=body("linac"))
 
 
 def home_qpos(m: mujoco.MjModel) -> np.ndarray:
@@ -474,57 +472,52 @@ def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
     r0 = data.site_xmat[idx.focus]
     st = initial_state(data.site_xpos[idx.focus], data.qpos)
 
-    def physics(d, tau, tgt_k):
+    def physics(d, tau):
         # the target marker (a mocap body, no contact) is drawn by the viewer only: moving it in
         # the rollout changes no output and cost a scatter per step, so it stays where it is
-        del tgt_k
         d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys))
         return mjx.step(model, d)
 
-    def body(carry, inp):
+    def body(carry, p_k):
         d, s = carry
-        p_k, tgt_k = inp
         p_k = clip_envelope(p_k, center, g.envelope_m)
         tau, s, _ = control(model, d, s, p_k, r0, g, phys, idx, dt, opts)
         x = d.site_xpos[idx.focus]
         q = d.qpos
-        d = physics(d, tau, tgt_k)
+        d = physics(d, tau)
         return (d, s), (x, q, tau)
 
     if cycle is None:
-        _, (x, q, tau) = jax.lax.scan(body, (data, st), (cmd, target), unroll=unroll)
+        _, (x, q, tau) = jax.lax.scan(body, (data, st), cmd, unroll=unroll)
         return x, q, tau
-    return _cycle_scan(model, phys, opts, cycle, physics, data, st, cmd, target, r0, g, center,
-                       idx, dt, unroll)
+    return _cycle_scan(model, phys, opts, cycle, physics, data, st, cmd, r0, g, center, idx, dt, unroll)
 
 
-def _cycle_scan(model, phys, opts, k_ipo: int, physics, data, st, cmd, target, r0, g, center, idx, dt,
-                unroll):
+def _cycle_scan(model, phys, opts, k_ipo: int, physics, data, st, cmd, r0, g, center, idx, dt, unroll):
     """``rollout``'s scan over interpolation cycles of ``k_ipo`` periods (its docstring; any
     ``k_ipo`` >= 1: at 1 it is the default controller, which the tests use)."""
     prm = generator_params(g)
 
-    def cycle(carry, inp):  # one interpolation cycle: IK once, k_ipo servo periods
+    def cycle(carry, p_c):  # one interpolation cycle (p_c: its k_ipo commands): IK once, k_ipo servo periods
         d, s = carry
-        p_c, tgt_c = inp  # (k_ipo, 3) each
         gens, gen = [], s.gen
         for i in range(k_ipo):  # the generator on every period's command
             gen, _ = trajgen.trajgen_step(gen, clip_envelope(p_c[i], center, g.envelope_m), prm, dt)
             gens.append(gen)
         qd_ik = ik_velocity(model, d, s, gens[0], r0, g, idx, opts)
 
-        def period(c, tgt_k):  # the servo period: fine interpolation, computed torque, physics
+        def period(c, _):  # the servo period: fine interpolation, computed torque, physics
             d, q_ref, _ = c
             q_ref, qd_ref = advance_reference(q_ref, qd_ik, g, phys, dt)
             tau = servo_torque(model, d, q_ref, qd_ref, g, phys, opts)
             out = (d.site_xpos[idx.focus], d.qpos, tau)
-            return (physics(d, tau, tgt_k), q_ref, qd_ref), out
+            return (physics(d, tau), q_ref, qd_ref), out
 
-        (d, q_ref, qd_ref), out = jax.lax.scan(period, (d, s.q_ref, s.qd_ref), tgt_c,
+        (d, q_ref, qd_ref), out = jax.lax.scan(period, (d, s.q_ref, s.qd_ref), None, length=k_ipo,
                                                unroll=min(unroll, k_ipo))
         return (d, TrackState(gen=gen, q_ref=q_ref, qd_ref=qd_ref)), out
 
-    n = target.shape[0]
+    n = cmd.shape[0]
     n_cyc = -(-n // k_ipo)
     pad = n_cyc * k_ipo - n  # the last cycle is completed with the last command (outputs dropped)
 
@@ -532,7 +525,7 @@ def _cycle_scan(model, phys, opts, k_ipo: int, physics, data, st, cmd, target, r
         a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
         return a.reshape((n_cyc, k_ipo) + a.shape[1:])
 
-    _, out = jax.lax.scan(cycle, (data, st), (blocks(cmd), blocks(target)))
+    _, out = jax.lax.scan(cycle, (data, st), blocks(cmd))
     return tuple(o.reshape((n_cyc * k_ipo,) + o.shape[2:])[:n] for o in out)
 
 
