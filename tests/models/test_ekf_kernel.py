@@ -116,7 +116,7 @@ def test_poly_sincos_against_numpy(dtype, tol):
 
     with jax.enable_x64(dtype == "float64"):
         a = jnp.asarray(np.linspace(-60.0, 60.0, 200_001), dtype)
-        s, c = jax.jit(lambda v: _poly_sincos(v, v.dtype))(a)
+        s, c = jax.jit(_poly_sincos)(a)
         exact = np.asarray(a, np.float64)
         assert s.dtype == c.dtype == jnp.dtype(dtype)
         np.testing.assert_allclose(np.asarray(s, np.float64), np.sin(exact), rtol=0, atol=tol)

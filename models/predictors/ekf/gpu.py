@@ -59,7 +59,7 @@ _PI_MID = 3.141592653589793 - _PI_HI               # exact in float64
 _PI_LO = 1.2246467991473532e-16                    # pi - float64(pi)
 
 
-def _poly_sincos(a, dtype):
+def _poly_sincos(a):
     """(sin a, cos a) by reduction to r = a - q pi in [-pi/2, pi/2] (q = round(a / pi), pi split
     in three parts so that q times the first is exact) and Taylor polynomials in r, signs (-1)^q: straight-line
     arithmetic, no branch and no Payne-Hanek slow path (libdevice's ``sinf`` inlines one per call).
@@ -68,7 +68,7 @@ def _poly_sincos(a, dtype):
     float64 sin/cos on [-60, 60] rad (tests/models/test_ekf_kernel.py): 1.9e-7 in float32 (jnp.sin:
     3e-8), 3.3e-16 in float64.  The states' angles are wrapped to [-pi, pi) and advanced by at most
     a few cycles, so q stays small and the reduction exact to a few ulp."""
-    wide = jnp.dtype(dtype) == jnp.float64
+    wide = a.dtype == jnp.float64
     q = jnp.floor(a * (1.0 / jnp.pi) + 0.5)
     r = (a - q * _PI_HI) - q * _PI_MID           # pi = _PI_HI (8 bits: q * _PI_HI exact) + _PI_MID + _PI_LO
     if wide:
@@ -107,7 +107,7 @@ class _Unrolled:
 
     def sincos(self, a):
         if self.trig == "poly":
-            return _poly_sincos(a, a.dtype)
+            return _poly_sincos(a)
         return jnp.sin(a), jnp.cos(a)
 
     def sin(self, a):
