@@ -14,13 +14,17 @@ traces per program and warps (``block``, ``num_warps``; one trace per thread thr
 harmonics m (the size of the unrolled step grows as m^2), and ptxas' optimisation
 (``xla_gpu_disable_gpuasm_optimizations``: -O0).  The ``xla_*`` rows compile each Fig. 9A
 predictor's XLA program with XLA's autotuning as it is and off (``xla_gpu_autotune_level = 0``).  Where ``--ptx`` names a variant, its PTX is
-dumped (``--xla_dump_to``) and ptxas is run on it alone (-O3, timed) for registers and spills.
+dumped (``--xla_dump_to``) and ptxas is run on it alone (timed) for registers and spills.
 ``--ir`` lowers each kernel variant for CUDA without compiling it (any machine, the CPU too) and
 records the size of the Triton program's time loop: its ops, extern (libdevice) calls and
 loop-carried tensors (``ir_stats``); with ``--ir`` nothing is compiled or run.
 
 Writes ``<out>/fused_compile_<platform>.csv`` after every variant (a variant past ``--timeout``
-is recorded as such), so an interrupted run keeps what it measured.  Needs a CUDA GPU.
+is recorded as such), so an interrupted run keeps what it measured, and each variant's stderr to
+``<out>/fused_compile_<variant>.log`` (with ``--timers``, XLA's compile-phase timers).  For a
+``--ptx`` variant the row also says when the compile reached the end of the HLO passes and the
+PTX (``dump_stages``, also after a timeout), and ptxas is timed alone on that PTX at -O3 and -O0.
+Needs a CUDA GPU.
 """
 from __future__ import annotations
 
@@ -153,29 +157,58 @@ def _ptxas() -> str | None:
     return None
 
 
-def ptx_stats(dump: Path, arch: str, timeout: float) -> dict:
-    """ptxas -O3 -v on the dumped PTX holding the kernel: seconds, registers, spill bytes."""
+def _gpu_arch() -> str:
+    """The first GPU's compute capability as ptxas names it ("90"), from nvidia-smi; "" if none."""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=compute_cap", "--format=csv,noheader"],
+                             capture_output=True, text=True, timeout=30).stdout.split()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return out[0].replace(".", "") if out else ""
+
+
+def dump_stages(dump: Path, start: float) -> dict:
+    """When the compile reached each stage, from the XLA dump's file times (seconds after the
+    child started): the last optimised HLO (end of the HLO passes) and the PTX holding the kernel
+    (end of Triton and LLVM; ptxas runs after it).  Read also when the child ran past its timeout."""
+    row = {}
+    hlo = [f for f in dump.rglob("*after_optimizations*") if f.suffix == ".txt"] if dump.exists() else []
+    ptx = [f for f in dump.rglob("*.ptx") if "_rmse_kernel" in f.read_text(errors="ignore")] if dump.exists() else []
+    if hlo:
+        row["hlo_done_s"] = max(f.stat().st_mtime for f in hlo) - start
+    if ptx:
+        row["ptx_done_s"] = max(f.stat().st_mtime for f in ptx) - start
+    return row
+
+
+def ptx_stats(dump: Path, arch: str, timeout: float, levels=("O3", "O0")) -> dict:
+    """ptxas -v alone on the dumped PTX holding the kernel, once per optimisation level (timed,
+    each at most ``timeout`` s): seconds, and registers and spill bytes at the first level."""
     files = [f for f in sorted(dump.rglob("*.ptx")) if "_rmse_kernel" in f.read_text(errors="ignore")]
     exe = _ptxas()
-    if not files or not exe:
-        return {"ptx_note": "no PTX dumped" if not files else "no ptxas found"}
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        try:
-            res = subprocess.run([exe, f"-arch=sm_{arch}", "-O3", "-v", str(files[-1]), "-o",
-                                  str(Path(tmp) / "k.cubin")], capture_output=True, text=True, timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return {"ptxas_O3_s": float("nan"), "ptx_note": f"ptxas past {timeout:.0f} s"}
-        wall = time.perf_counter() - t0
-    text = res.stdout + res.stderr
-    row = {"ptxas_O3_s": wall, "ptx_lines": sum(1 for _ in files[-1].open())}
-    block = text[text.find("_rmse_kernel"):] if "_rmse_kernel" in text else text
-    if m := re.search(r"Used (\d+) registers", block):
-        row["registers"] = int(m.group(1))
-    if m := re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", block):
-        row["spill_store_bytes"], row["spill_load_bytes"] = int(m.group(1)), int(m.group(2))
-    if res.returncode:
-        row["ptx_note"] = f"ptxas exit {res.returncode}: {text.strip()[-200:]}"
+    if not files or not exe or not arch:
+        return {"ptx_note": "no PTX dumped" if not files else "no ptxas found" if not exe else "no GPU arch"}
+    row = {"ptx_lines": sum(1 for _ in files[-1].open())}
+    for i, level in enumerate(levels):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            try:
+                res = subprocess.run([exe, f"-arch=sm_{arch}", f"-{level}", "-v", str(files[-1]), "-o",
+                                      str(Path(tmp) / "k.cubin")], capture_output=True, text=True, timeout=timeout)
+            except subprocess.TimeoutExpired:
+                row[f"ptxas_{level}_s"] = float("nan")
+                row["ptx_note"] = f"ptxas -{level} past {timeout:.0f} s"
+                continue
+            row[f"ptxas_{level}_s"] = time.perf_counter() - t0
+        text = res.stdout + res.stderr
+        if res.returncode:
+            row["ptx_note"] = f"ptxas -{level} exit {res.returncode}: {text.strip()[-200:]}"
+        if i == 0:
+            block = text[text.find("_rmse_kernel"):] if "_rmse_kernel" in text else text
+            if m := re.search(r"Used (\d+) registers", block):
+                row["registers"] = int(m.group(1))
+            if m := re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", block):
+                row["spill_store_bytes"], row["spill_load_bytes"] = int(m.group(1)), int(m.group(2))
     return row
 
 
@@ -188,6 +221,9 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=1120)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--timeout", type=float, default=240.0, help="seconds per variant")
+    ap.add_argument("--ptxas-timeout", type=float, default=120.0, help="seconds per ptxas run of --ptx")
+    ap.add_argument("--timers", action="store_true",
+                    help="log XLA's compile-phase timers (TF_CPP_VMODULE) into each variant's log")
     ap.add_argument("--out", default="results/bench")
     ap.add_argument("--ir", action="store_true", help="only the Triton loop's size per kernel variant (no GPU needed)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
@@ -222,24 +258,31 @@ def main(argv=None) -> int:
             cmd = [sys.executable, "-m", "mocomp.experiments.bench_fused_compile", "--one", name, "--npz", npz,
                    "--batch", str(args.batch), "--steps", str(args.steps), "--repeat", str(args.repeat)]
             row = {"variant": name, **{k: spec.get(k, "") for k in ("backend", *BASE)}}
-            t0 = time.perf_counter()
-            try:
-                res = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env)
-                line = [ln for ln in res.stdout.splitlines() if ln.startswith("ROW ")]
-                if res.returncode or not line:
-                    row["note"] = f"exit {res.returncode}: {(res.stderr or res.stdout).strip()[-300:]}"
-                else:
-                    row.update(json.loads(line[-1][4:]))
-                    r = np.load(npz)["r"]
-                    if name == "xla":
-                        ref = r
-                    elif ref is not None and spec["predictor"] == "ekf":
-                        row["max_abs_diff_vs_xla_mm"] = float(np.nanmax(np.abs(r - ref)))
-            except subprocess.TimeoutExpired:
-                row["note"] = f"past --timeout {args.timeout:.0f} s"
+            if args.timers:
+                env.update(TF_CPP_MIN_LOG_LEVEL="0", TF_CPP_VMODULE="gpu_compiler=1,nvptx_compiler=1")
+            log = out / f"fused_compile_{name}.log"
+            t0, wall0 = time.perf_counter(), time.time()
+            with open(log, "w") as err:   # the child's stderr, kept also when it runs past --timeout
+                try:
+                    res = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
+                                         timeout=args.timeout, env=env)
+                    line = [ln for ln in res.stdout.splitlines() if ln.startswith("ROW ")]
+                    if res.returncode or not line:
+                        row["note"] = f"exit {res.returncode}: see {log.name}"
+                    else:
+                        row.update(json.loads(line[-1][4:]))
+                        r = np.load(npz)["r"]
+                        if name == "xla":
+                            ref = r
+                        elif ref is not None and spec["predictor"] == "ekf":
+                            row["max_abs_diff_vs_xla_mm"] = float(np.nanmax(np.abs(r - ref)))
+                except subprocess.TimeoutExpired:
+                    row["note"] = f"past --timeout {args.timeout:.0f} s"
             row["process_s"] = time.perf_counter() - t0
-            if name in args.ptx and "compute_capability" in row:
-                row.update(ptx_stats(dump, str(row["compute_capability"]).replace(".", ""), args.timeout))
+            if name in args.ptx:
+                row.update(dump_stages(dump, wall0))
+                arch = str(row.get("compute_capability", "")).replace(".", "") or _gpu_arch()
+                row.update(ptx_stats(dump, arch, args.ptxas_timeout))
             rows.append(row)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
             table = pd.DataFrame(rows)

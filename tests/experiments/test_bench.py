@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+import pytest
 
 from mocomp.experiments.bench_compare import compare
 from mocomp.experiments.cli import main
@@ -75,3 +76,24 @@ def test_fused_kernel_ir_size_counts_the_state_and_the_calls():
     assert lib["loop_carried"] == poly["loop_carried"] == n + n * (n + 1) // 2 + 1
     assert lib["extern_calls"] == poly["extern_calls"] == 3 * m
     assert poly["loop_body_ops"] > lib["loop_body_ops"] > 0
+
+
+def test_fused_dump_stages_and_ptx_stats_read_what_a_timed_out_compile_left(tmp_path, monkeypatch):
+    """``dump_stages`` times the stages from the dump's file times (files not holding the kernel
+    are ignored); ``ptx_stats`` says why it measured nothing rather than failing."""
+    import os
+
+    from mocomp.experiments import bench_fused_compile as bf
+
+    start = 1_000_000.0
+    for name, body, at in (("m.after_optimizations.txt", "HloModule", 5.0), ("m.ptx", "._rmse_kernel(", 42.0),
+                           ("other.ptx", "unrelated", 99.0)):
+        f = tmp_path / name
+        f.write_text(body)
+        os.utime(f, (start + at, start + at))
+    stages = bf.dump_stages(tmp_path, start)
+    assert stages == {"hlo_done_s": pytest.approx(5.0), "ptx_done_s": pytest.approx(42.0)}
+    assert bf.dump_stages(tmp_path / "missing", start) == {}
+    assert bf.ptx_stats(tmp_path / "missing", "90", 1.0) == {"ptx_note": "no PTX dumped"}
+    monkeypatch.setattr(bf, "_ptxas", lambda: None)
+    assert bf.ptx_stats(tmp_path, "90", 1.0) == {"ptx_note": "no ptxas found"}
