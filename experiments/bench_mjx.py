@@ -2,6 +2,7 @@
 
     python -m mocomp.experiments.bench_mjx [--systems mci servo arm arm_step] [--batch 1 16 256] [--seconds 2]
                                     [--dtype float32] [--repeat 3] [--arm-fast] [--arm-ik-every 1 3]
+                                    [--arm-substeps 1 4]
                                     [--out results/bench]
 
 Systems, each timed as the batched jitted function the library / study code builds:
@@ -22,7 +23,10 @@ Systems, each timed as the batched jitted function the library / study code buil
   ``--arm-fast``: ``make_arm(fast=True)``, the same equations without LAPACK / cuSolver calls;
   ``--arm-ik-every K [K ...]``: ``make_arm(ik_every=K)``, the differential IK once per
   interpolation cycle of K control periods, the servo every period -- a changed controller, see
-  ``models.arm.rollout``; one row per K, variant ``<default|fast>_ik<K>`` for K > 1);
+  ``models.arm.rollout``; one row per K, variant ``<default|fast>_ik<K>`` for K > 1;
+  ``--arm-substeps S [S ...]``: ``make_arm(substeps=S)``, S physics steps of 4 ms / S per control
+  period under the held torque -- a finer integration of the same arm and controller, variant
+  suffix ``_s<S>``, and ``arm_step`` on the same 4 ms / S model beside it);
 * ``arm_step`` -- the ceiling of ``arm``: the same MJX model stepped alone (``mjx.step`` and
   nothing else, no controller) from the treatment pose plus a small random joint offset, at rest,
   under the constant torque that holds gravity at the treatment pose (``--arm-fast``: the sparse
@@ -31,7 +35,7 @@ Systems, each timed as the batched jitted function the library / study code buil
 
 Metric: ``steps_per_s`` = batch x physics steps per trace / run seconds, i.e. instrument-steps
 (1 kHz ``mjx.step`` calls) for mci and servo -- the predictor's 28 Hz steps are not counted --
-and arm-steps (250 Hz ``mjx.step`` calls) for the arm.  ``compile_plus_first_s`` is lowering +
+and arm-steps (``mjx.step`` calls: 250 Hz, or 250 S Hz with ``--arm-substeps S``) for the arm.  ``compile_plus_first_s`` is lowering +
 XLA compilation + the first call; ``run_s`` is the best of ``--repeat`` further calls, each
 ended by ``block_until_ready``.  ``xla_mem_mb`` is XLA's estimate of the executable's arguments +
 outputs + temporaries (NaN where the backend gives none).  ``tracking_rmse_mm`` is a sanity
@@ -51,6 +55,7 @@ import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
+import itertools  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
@@ -265,15 +270,16 @@ def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "
 
 def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, amplitude_mm: float = 10.0,
              period_s: float = 4.0, latency_s: float = 0.043, tau_s: float = 0.223, fast: bool = False,
-             unroll: int = 1, ik_every: int = 1) -> Case:
+             unroll: int = 1, ik_every: int = 1, substeps: int = 1) -> Case:
     """The 6-DOF gantry from its treatment pose tracking a breathing-like target: the focus
     moved sinusoidally (``period_s``, amplitude up to ``amplitude_mm``, random 3-D direction and
     phase per trace, zero displacement at t = 0) at the 250 Hz control rate for ``seconds``.
     L (pipeline latency) and T (generator time constant) default to results/table1_robot_lag.json;
-    the cost does not depend on them.  ``fast``, ``ik_every``: ``arm.make_arm``'s options."""
+    the cost does not depend on them.  ``fast``, ``ik_every``, ``substeps``: ``arm.make_arm``'s
+    options (``substeps`` S: S physics steps per control period, all counted)."""
     _check_dtype(dtype)
     mj = arm.load_model(differentiable=False)
-    a = arm.make_arm(dtype, fast=fast, ik_every=ik_every)
+    a = arm.make_arm(dtype, fast=fast, ik_every=ik_every, substeps=substeps)
     dt = float(mj.opt.timestep)
     n = int(round(seconds / dt))
     q_home = arm.home_qpos(mj)
@@ -291,7 +297,7 @@ def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, ampli
     center = jnp.asarray(x0, dtype)
     fn = jax.jit(functools.partial(arm.batch_rollout, unroll=unroll))  # the library function, jitted
     args = (a, target, q0, g, center)
-    return Case("arm", fn, args, batch, n, dtype,
+    return Case("arm", fn, args, batch, n * substeps, dtype,
                 error_mm=lambda out: _rms(np.linalg.norm(np.asarray(out[0], float) - np.asarray(target, float),
                                                          axis=-1) / arm.MM),
                 info={"arm": a, "target_m": target, "q0": q0, "gains": g, "center": center})
@@ -314,14 +320,15 @@ def arm_step_rollout(model: mjx.Model, q0: jax.Array, ctrl: jax.Array, n: int, u
 
 
 def arm_step_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, fast: bool = False,
-                  unroll: int = 1, offset_rad: float = 0.02) -> Case:
+                  unroll: int = 1, offset_rad: float = 0.02, substeps: int = 1) -> Case:
     """``arm_step`` (module docstring): the arm's MJX step without its controller, from the
     treatment pose offset by N(0, ``offset_rad``) per joint, under the torque that holds gravity
-    at the treatment pose itself (so the arm sags slowly from the offset start)."""
+    at the treatment pose itself (so the arm sags slowly from the offset start).  ``substeps`` S:
+    the model of ``make_arm(substeps=S)`` (time step 4 ms / S), S times as many steps."""
     _check_dtype(dtype)
     mj = arm.load_model(differentiable=False)
-    model = arm.make_arm(dtype, fast=fast).model
-    n = int(round(seconds / float(mj.opt.timestep)))
+    model = arm.make_arm(dtype, fast=fast, substeps=substeps).model
+    n = int(round(seconds / float(mj.opt.timestep))) * substeps
     rng = np.random.default_rng(seed)
     q_home = arm.home_qpos(mj)
     q0 = jnp.asarray(q_home + rng.normal(0.0, offset_rad, (batch, mj.nv)), dtype)
@@ -422,33 +429,40 @@ def main(argv=None) -> int:
     ap.add_argument("--arm-ik-every", type=int, nargs="+", default=[1], metavar="K",
                     help="arm: models.arm.make_arm(ik_every=K), the IK once per K control periods (a lower-rate "
                          "IK, e.g. 3 = the 12 ms interpolation cycle; 1 = the default controller); one row per K")
+    ap.add_argument("--arm-substeps", type=int, nargs="+", default=[1], metavar="S",
+                    help="arm and arm_step: models.arm.make_arm(substeps=S), S physics steps (time step 4 ms / S) "
+                         "per 250 Hz control period; one row per S (variant suffix _s<S>), each beside its arm_step")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
-    if any(b < 1 for b in args.batch + args.unroll + args.arm_ik_every) or args.seconds <= 0 or args.repeat < 1:
-        ap.error("--batch, --unroll, --arm-ik-every, --seconds and --repeat must be positive")
+    if any(b < 1 for b in args.batch + args.unroll + args.arm_ik_every + args.arm_substeps) or args.seconds <= 0 \
+            or args.repeat < 1:
+        ap.error("--batch, --unroll, --arm-ik-every, --arm-substeps, --seconds and --repeat must be positive")
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     configure_compile_cache()
     print(header(), flush=True)
     rows = []
     for system in args.systems:
-        for unroll in args.unroll:
-            for ik_every in (args.arm_ik_every if system == "arm" else [1]):
-                if system == "servo":
-                    kw, variant = {"predictor": args.predictor, "fused": args.fused}, ("fused" if args.fused else "xla")
-                elif system in ("arm", "arm_step"):
-                    kw, variant = {"fast": args.arm_fast}, ("fast" if args.arm_fast else "default")
-                else:
-                    kw, variant = {}, ""
-                if system == "arm" and ik_every > 1:
-                    kw["ik_every"], variant = ik_every, f"{variant}_ik{ik_every}"
-                kw["unroll"] = unroll
-                for b in args.batch:
-                    rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll,
-                                     variant=variant))
-                    r = rows[-1]
-                    name = f"{system} {variant}" if ik_every > 1 else system
-                    print(f"  {name} batch {b} unroll {unroll}: {r['steps_per_s']:.3g} steps/s "
-                          f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
+        arm_like = system in ("arm", "arm_step")
+        for unroll, substeps, ik_every in itertools.product(
+                args.unroll, args.arm_substeps if arm_like else [1], args.arm_ik_every if system == "arm" else [1]):
+            if system == "servo":
+                kw, variant = {"predictor": args.predictor, "fused": args.fused}, ("fused" if args.fused else "xla")
+            elif arm_like:
+                kw, variant = {"fast": args.arm_fast}, ("fast" if args.arm_fast else "default")
+            else:
+                kw, variant = {}, ""
+            if system == "arm" and ik_every > 1:
+                kw["ik_every"], variant = ik_every, f"{variant}_ik{ik_every}"
+            if arm_like and substeps > 1:
+                kw["substeps"], variant = substeps, f"{variant}_s{substeps}"
+            kw["unroll"] = unroll
+            for b in args.batch:
+                rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll,
+                                 variant=variant))
+                r = rows[-1]
+                name = f"{system} {variant}" if ik_every > 1 or substeps > 1 else system
+                print(f"  {name} batch {b} unroll {unroll}: {r['steps_per_s']:.3g} steps/s "
+                      f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
     report(pd.DataFrame(rows).reindex(columns=COLUMNS), args.out, "mjx", args.dtype)
     return 0
 

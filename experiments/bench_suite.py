@@ -11,7 +11,8 @@ what is measured):
    cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B; then
    cold with ``MOCOMP_XLA_AUTOTUNE=0`` (XLA's autotuning off, ``experiments.compile_pool``).
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
-   (``mocomp bench mjx --systems arm arm_step``), default and ``--arm-fast``.
+   (``mocomp bench mjx --systems arm arm_step``), default and ``--arm-fast``, with the IK at
+   every period and at the 12 ms cycle, on the 4 ms model and with 4 physics substeps.
 3. **The fused EKF kernel**: cold compile (empty cache) and trace-steps/s beside the XLA EKF
    (``mocomp bench predictors --predictors ekf ekf_fused``).
 4. **The fused kernel's variants** (``mocomp bench fused``): compile seconds,
@@ -77,7 +78,8 @@ def main(argv=None) -> int:
                  JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_at0"), MOCOMP_XLA_AUTOTUNE="0")
         if "arm" not in args.skip:
             arm = [*mocomp, "bench", "mjx", "--systems", "arm", "arm_step", "--batch", str(args.arm_batch),
-                   "--seconds", "1", "--repeat", "2", "--arm-ik-every", "1", "3", "--out", str(out)]
+                   "--seconds", "1", "--repeat", "2", "--arm-ik-every", "1", "3", "--arm-substeps", "1", "4",
+                   "--out", str(out)]
             step("arm + arm_step (default)", arm, "suite_arm.log")
             step("arm + arm_step (--arm-fast)", [*arm, "--arm-fast"], "suite_arm_fast.log")
         if "ekf" not in args.skip:

@@ -17,8 +17,9 @@ stiff smooth spring beyond each limit (``limit_torque``) and the controller keep
 reference inside the range with a margin.  The plain model keeps the real limits and contacts for
 viewing and for the kinematic check (``check_envelope``).
 
-Controller (one update per control period, 250 Hz = the model time step; ``make_arm(ik_every=K)``
-runs step 4 once per interpolation cycle of K periods, ``rollout``), the chain a tracked target
+Controller (one update per control period, 250 Hz = the XML's time step; ``make_arm(ik_every=K)``
+runs step 4 once per interpolation cycle of K periods, ``make_arm(substeps=S)`` integrates each
+period in S physics steps, ``rollout``), the chain a tracked target
 goes through -- the robot's lag comes from these stages, not from a fitted lag model:
 
 1. pipeline latency L: the generator acts on the target position of L seconds ago (fractional,
@@ -304,19 +305,27 @@ class ArmOptions:
     ik_every:  K >= 1 control periods per update of the differential IK (``rollout``, module
       docstring step 4: the IK at an interpolation cycle of K dt, the joint servo at every period).
       1 (default) is the original controller; K > 1 changes the result (a lower-rate IK), the
-      other two options do not."""
+      other two options do not;
+    substeps:  S >= 1 physics steps (``mjx.step``) per control period (``make_arm(substeps=S)``:
+      the model's time step is the 4 ms servo period / S; ``rollout``'s "Physics substeps"): the
+      servo's torque is held over them (zero-order hold), the smooth end stops act at every one.
+      1 (default) is the original model; S > 1 integrates the same arm under the same 250 Hz
+      controller more finely (a changed result: converges as S grows)."""
 
     dls_solve: str = "linalg"
     mass_mul: str = "full_m"
     ik_every: int = 1
+    substeps: int = 1
 
     def __post_init__(self):
         if self.dls_solve not in ("linalg", "spd"):
             raise ValueError(f"dls_solve must be 'linalg' or 'spd', not {self.dls_solve!r}")
         if self.mass_mul not in ("full_m", "mul_m"):
             raise ValueError(f"mass_mul must be 'full_m' or 'mul_m', not {self.mass_mul!r}")
-        if isinstance(self.ik_every, bool) or not isinstance(self.ik_every, int) or self.ik_every < 1:
-            raise ValueError(f"ik_every must be an int >= 1, not {self.ik_every!r}")
+        for name in ("ik_every", "substeps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an int >= 1, not {v!r}")
 
 
 def initial_state(x0: jax.Array, q0: jax.Array) -> TrackState:
@@ -395,7 +404,7 @@ FAST = {"jacobian": "sparse", "dls_solve": "spd", "mass_mul": "mul_m"}
 
 
 def make_arm(dtype=jnp.float32, *, jacobian: str | None = None, dls_solve: str = "linalg",
-             mass_mul: str = "full_m", fast: bool = False, ik_every: int = 1) -> Arm:
+             mass_mul: str = "full_m", fast: bool = False, ik_every: int = 1, substeps: int = 1) -> Arm:
     """The differentiable arm for ``rollout``.  The defaults are the original computation; the
     options ``jacobian``, ``dls_solve``, ``mass_mul`` and ``fast`` change only how the same
     equations are evaluated (results equal up to rounding):
@@ -408,11 +417,24 @@ def make_arm(dtype=jnp.float32, *, jacobian: str | None = None, dls_solve: str =
                or triangular solve per step (for throughput on a GPU).
 
     ``ik_every`` = K > 1 changes the controller (not part of ``fast``): the differential IK runs
-    once per interpolation cycle of K control periods, the servo every period (``rollout``)."""
+    once per interpolation cycle of K control periods, the servo every period (``rollout``).
+    ``substeps`` = S > 1 changes the integration (not part of ``fast``): the model's time step
+    becomes the control period (the XML's 4 ms) / S, and ``rollout`` takes S ``mjx.step`` per
+    control period under the held torque."""
     if fast:
         jacobian, dls_solve, mass_mul = FAST["jacobian"], FAST["dls_solve"], FAST["mass_mul"]
-    return Arm(model=put_model(load_model(differentiable=True, jacobian=jacobian)),
-               phys=default_physics(_plain(), dtype), opts=ArmOptions(dls_solve, mass_mul, ik_every))
+    opts = ArmOptions(dls_solve, mass_mul, ik_every, substeps)
+    return Arm(model=put_model(physics_model(differentiable=True, jacobian=jacobian, substeps=substeps)),
+               phys=default_physics(_plain(), dtype), opts=opts)
+
+
+def physics_model(differentiable: bool = True, jacobian: str | None = None, substeps: int = 1) -> mujoco.MjModel:
+    """``load_model`` with the time step divided by ``substeps`` (the physics step of
+    ``make_arm(substeps=S)``; the control period stays the XML's time step)."""
+    m = load_model(differentiable=differentiable, jacobian=jacobian)
+    if substeps != 1:
+        m.opt.timestep = m.opt.timestep / substeps
+    return m
 
 
 def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: jax.Array | None = None,
@@ -452,7 +474,20 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
     K = 3 on the benchmark's 10 mm breathing motion the focus path moves by 0.013 mm and the RMS
     tracking error by +0.005 mm of 2.6 mm (``tests/test_arm_fast.py``); the rollout stays
     differentiable (``tests/test_arm.py``).  The IK's cost per physics step falls to 1 / K; the
-    generator, the servo and ``mjx.step`` cost what they did."""
+    generator, the servo and ``mjx.step`` cost what they did.
+
+    Physics substeps (``arm.opts.substeps`` = S > 1, ``make_arm(substeps=S)``).  The arm is a
+    continuous plant under a digital servo: the computed torque is a 250 Hz zero-order-hold
+    signal, but nothing makes the arm's own motion piecewise-Euler at 4 ms.  With S > 1 the model's
+    time step is 4 ms / S and each control period runs S ``mjx.step`` (an inner ``lax.scan``, one
+    step per iteration) under the period's torque; the smooth end stops (``limit_torque``) are
+    re-evaluated at every step as the spring they stand for is continuous.  The controller sees
+    the state at the start of each period, as before, and the outputs stay one per period.  The
+    result changes by the integration error of the 4 ms Euler step and converges with S, first
+    order: on the benchmark's 10 mm breathing motion S = 1 -> 2 -> 4 -> 8 moves the focus path by
+    7.3, 3.6, 1.8 um and the RMS tracking error from 2.638 to 2.633 mm (``tests/test_arm_fast.py``);
+    the controller's cost per physics step falls to 1 / S.  The default stays S = 1, with which
+    the committed results were computed."""
     k = arm.opts.ik_every
     return _rollout(arm, target, q0, g, center, unroll, None if k == 1 else k)
 
@@ -463,7 +498,7 @@ def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
     use to check the cycle machinery against the default scan)."""
     model, phys, opts = arm
     idx = ids(_plain())
-    dt = model.opt.timestep
+    dt = model.opt.timestep * opts.substeps  # the control period (the physics step is model.opt.timestep)
     center = target[0] if center is None else center
     cmd = delay_signal(target, dt, g.latency_s)
     data = mjx.make_data(model, impl="jax")
@@ -472,11 +507,16 @@ def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
     r0 = data.site_xmat[idx.focus]
     st = initial_state(data.site_xpos[idx.focus], data.qpos)
 
-    def physics(d, tau):
+    def step(d, tau):
         # the target marker (a mocap body, no contact) is drawn by the viewer only: moving it in
         # the rollout changes no output and cost a scatter per step, so it stays where it is
         d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys))
         return mjx.step(model, d)
+
+    def physics(d, tau):  # one control period: opts.substeps physics steps under the held torque
+        if opts.substeps == 1:
+            return step(d, tau)
+        return jax.lax.scan(lambda dd, _: (step(dd, tau), None), d, None, length=opts.substeps)[0]
 
     def body(carry, p_k):
         d, s = carry

@@ -186,18 +186,19 @@ def test_nlms_removes_most_of_the_lag_on_breathing_motion(n_shape, ratio):
 
 # ---- differentiability, beam-axis error ------------------------------------------------------
 
-@pytest.mark.parametrize("ik_every", [1, 3])
-def test_grad_through_rollout_matches_central_difference(plain, ik_every):
+@pytest.mark.parametrize("ik_every, substeps", [(1, 1), (3, 1), (1, 2)])
+def test_grad_through_rollout_matches_central_difference(plain, ik_every, substeps):
     """d/dT of the squared tracking error of a 25-step (0.1 s) rollout, batch 1, float64:
     reverse mode through lax.scan of control + mjx.step against a central difference of the same
     compiled function (one compilation, backend optimisation off).  ``ik_every`` = 3: the IK at
     the 12 ms interpolation cycle (``arm.rollout``; 25 periods = 8 cycles + a padded one), the
-    scan over cycles with the servo periods' inner scan differentiated the same way."""
+    scan over cycles with the servo periods' inner scan differentiated the same way.  ``substeps``
+    = 2: two physics steps of 2 ms per period (the inner scan of ``make_arm(substeps=2)``)."""
     q0 = arm.home_qpos(plain)
     x0, _ = arm.focus_pose(plain, q0)
     t = np.arange(25) * DT
     with jax.enable_x64(True):
-        a = arm.make_arm(jnp.float64, ik_every=ik_every)
+        a = arm.make_arm(jnp.float64, ik_every=ik_every, substeps=substeps)
         tg = jnp.asarray(x0 + np.stack([0.01 * t + 0.002, 0.02 * t, 0.0 * t], 1), jnp.float64)
         qj = jnp.asarray(q0, jnp.float64)
 

@@ -1,7 +1,8 @@
 """The arm's evaluation options (models/arm.py: ``make_arm(jacobian=, dls_solve=, mass_mul=, fast=)``,
 ``spd_solve``): the same equations as the default rollout, equal up to rounding; and the
-lower-rate IK ``make_arm(ik_every=K)`` (the interpolation cycle of ``arm.rollout``), which changes
-the result: it must track as the default does.  One compiled rollout per variant and dtype (~10 s
+lower-rate IK ``make_arm(ik_every=K)`` (the interpolation cycle of ``arm.rollout``) and the
+physics substeps ``make_arm(substeps=S)``, which change the result: they must track as the
+default does (the substeps converge).  One compiled rollout per variant and dtype (~10 s
 each on 2 CPU cores)."""
 import functools
 from concurrent.futures import ThreadPoolExecutor
@@ -36,7 +37,10 @@ VARIANTS = {(jnp.float64, "default"): {}, (jnp.float64, "fast"): {"fast": True},
             (jnp.float64, "cycle1"): {},
             # the lower-rate IK: K = 3 (12 ms), 250 periods = 83 cycles + 1 (the padded last cycle)
             (jnp.float64, "ik3"): {"ik_every": 3},
-            (jnp.float32, "fast_ik3"): {"fast": True, "ik_every": 3}}
+            (jnp.float32, "fast_ik3"): {"fast": True, "ik_every": 3},
+            # physics substeps: 2 and 4 steps of 2 / 1 ms per 4 ms control period
+            (jnp.float64, "s2"): {"substeps": 2}, (jnp.float64, "s4"): {"substeps": 4},
+            (jnp.float32, "fast_s4"): {"fast": True, "substeps": 4}}
 UNROLL = {"fast_unroll5": 5}  # control periods per scan iteration (250 = 50 x 5)
 
 
@@ -275,5 +279,31 @@ def test_options_are_validated_and_default_unchanged():
     for bad in (0, -2, 1.5, True, "3"):
         with pytest.raises(ValueError, match="ik_every"):
             arm.ArmOptions(ik_every=bad)
+        with pytest.raises(ValueError, match="substeps"):
+            arm.ArmOptions(substeps=bad)
     with pytest.raises(KeyError):
         arm.load_model(jacobian="banded")
+
+
+def test_physics_substeps_converge_and_track_as_the_default(runs):
+    """``make_arm(substeps=S)``: S Euler steps of 4 ms / S per control period under the held
+    torque.  The integration error of the 4 ms step is first order in the step h, so the focus
+    path's change from S = 2 to 4 is about half that from 1 to 2 (asserted <= 0.7 of it); the
+    tracking error (RMS over the 10 mm breathing motion) moves by far less than it is.  Measured
+    (float64, 1 s): S 1 -> 2 -> 4 -> 8 moves the path by 7.3, 3.6, 1.8 um, the RMS from 2.638 to
+    2.636, 2.634, 2.633 mm (the 4 ms step's own error ~15 um, extrapolated).  Float32
+    with ``fast`` (the GPU benchmark's variant) gives the float64 path to float32 rounding."""
+    x1, _, _ = runs[jnp.float64, "default"]
+    x2, _, _ = runs[jnp.float64, "s2"]
+    x4, q4, tau4 = runs[jnp.float64, "s4"]
+    tg = runs["target"][jnp.float64]
+    assert x4.shape == x1.shape == (2, N_STEPS, 3) and tau4.shape == (2, N_STEPS, 6)
+    d12, d24 = np.max(np.abs(x2 - x1)), np.max(np.abs(x4 - x2))
+    assert 0 < d24 <= 0.7 * d12
+    rms = lambda y: np.sqrt(np.mean(np.sum((y - tg) ** 2, -1)))  # noqa: E731
+    assert abs(rms(x4) - rms(x1)) < 0.05 * rms(x1)
+    xf, _, _ = runs[jnp.float32, "fast_s4"]
+    np.testing.assert_allclose(xf, x4, rtol=0, atol=1e-5)
+    a = arm.make_arm(substeps=4)
+    assert a.opts.substeps == 4 and float(a.model.opt.timestep) == pytest.approx(DT / 4)
+    assert float(arm.make_arm().model.opt.timestep) == pytest.approx(DT)

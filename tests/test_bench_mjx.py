@@ -141,6 +141,19 @@ def test_cli_arm_ik_every_rows(tmp_path):
         bench_mjx.main(["--systems", "arm", "--arm-ik-every", "0", "--out", str(tmp_path)])
 
 
+def test_cli_arm_substeps_rows(tmp_path):
+    """``--arm-substeps 1 2``: arm and arm_step once per S, the S-step model named in the variant,
+    S times the physics steps counted; 0 is refused."""
+    assert bench_mjx.main(["--systems", "arm", "arm_step", "--batch", str(B), "--seconds", "0.02",
+                           "--repeat", "1", "--arm-substeps", "1", "2", "--out", str(tmp_path)]) == 0
+    df = pd.read_csv(tmp_path / f"mjx_{jax.devices()[0].platform}_float32.csv")
+    assert df["system"].tolist() == ["arm", "arm", "arm_step", "arm_step"]
+    assert df["variant"].tolist() == ["default", "default_s2", "default", "default_s2"]
+    assert df["sim_steps_per_trace"].tolist() == [5, 10, 5, 10] and np.isfinite(df["tracking_rmse_mm"]).all()
+    with pytest.raises(SystemExit):
+        bench_mjx.main(["--systems", "arm", "--arm-substeps", "0", "--out", str(tmp_path)])
+
+
 def test_servo_rejects_too_short_span():
     with pytest.raises(ValueError, match="seconds"):
         bench_mjx.servo_config(B, 0.1)
