@@ -44,7 +44,7 @@ import pandas as pd
 
 # name -> (predictor, harmonics, trig, block, num_warps, ptxas optimisations, XLA autotuning level);
 # backend "xla" is the vmapped XLA scan (every predictor), the others the EKF's fused kernel
-BASE = {"predictor": "ekf", "harmonics": 8, "trig": "libdevice", "block": 128, "num_warps": 4,
+BASE = {"predictor": "ekf", "harmonics": 8, "trig": "libdevice", "io": "block", "block": 128, "num_warps": 4,
         "ptxas_opt": True, "autotune": ""}
 XLA = {**BASE, "backend": "xla"}
 VARIANTS = {
@@ -59,6 +59,10 @@ VARIANTS = {
     "libdevice": dict(BASE),
     "libdevice_O0": {**BASE, "ptxas_opt": False},
     "libdevice_m4": {**BASE, "harmonics": 4},
+    "rows": {**BASE, "io": "rows"},                 # the state read and written row by row (as shipped before)
+    "rows_m4": {**BASE, "io": "rows", "harmonics": 4},
+    "block_b64_w2": {**BASE, "block": 64, "num_warps": 2},
+    "block_b256_w8": {**BASE, "block": 256, "num_warps": 8},
     "poly_m4": {**BASE, "harmonics": 4, "trig": "poly"},
 }
 DEFAULT_ORDER = ["xla", "xla_at0", "poly", "libdevice", "poly_O0", "poly_b64_w2", "poly_b32_w1",
@@ -89,7 +93,8 @@ def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
         fn = jax.jit(lambda zz, yy: batch_rmse_checked(ekf, params, zz, yy, n_init, 1, backend="xla"))
     else:
         fn = jax.jit(lambda zz, yy: gpu.rmse_checked_batch(ekf, params, zz, yy, n_init, 1, block=spec["block"],
-                                                           num_warps=spec["num_warps"], trig=spec["trig"]))
+                                                           num_warps=spec["num_warps"], trig=spec["trig"],
+                                                           io=spec["io"]))
     t0 = time.perf_counter()
     lowered = fn.lower(z, y)
     t1 = time.perf_counter()
@@ -114,7 +119,8 @@ def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
 
 def ir_stats(spec: dict, batch: int = 256, steps: int = 1120) -> dict:
     """Size of the fused kernel's Triton time loop for ``spec`` (lowered for CUDA, not compiled):
-    ops in the ``scf.for`` body, ``tt.extern_elementwise`` calls among them, loop-carried tensors."""
+    ops in the ``scf.for`` body, ``tt.extern_elementwise`` calls among them, loop-carried tensors,
+    and the kernel's loads and stores (``tt.load`` / ``tt.store``, inside the loop and out)."""
     import contextlib
     import io
 
@@ -131,7 +137,7 @@ def ir_stats(spec: dict, batch: int = 256, steps: int = 1120) -> dict:
     try:  # the jitted function's body, traced afresh (its cached trace would lower and print nothing)
         fn = jax.jit(lambda zz, yy: gpu.rmse_checked_batch.__wrapped__(
             ekf, params, zz, yy, ekf.min_history(), 1, block=spec["block"], num_warps=spec["num_warps"],
-            trig=spec["trig"]))
+            trig=spec["trig"], io=spec["io"]))
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             fn.trace(z, z).lower(lowering_platforms=("cuda",))
@@ -142,6 +148,7 @@ def ir_stats(spec: dict, batch: int = 256, steps: int = 1120) -> dict:
     carried = re.search(r"scf\.for.*?-> \((.*?)\)", text, re.S)
     return {"loop_body_ops": len(re.findall(r"= (?:arith|math|tt)\.", body)),
             "extern_calls": body.count("tt.extern_elementwise"),
+            "memory_ops": len(re.findall(r"\btt\.(?:load|store)\b", text[text.index("module @"):])),
             "loop_carried": carried.group(1).count("tensor") if carried else -1}
 
 
@@ -237,7 +244,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.ir:
-        keys, rows = ("harmonics", "trig", "block", "num_warps"), []
+        keys, rows = ("harmonics", "trig", "io", "block", "num_warps"), []
         for n in args.variants:  # one row per distinct kernel (ptxas and autotune options lower alike)
             shape = {k: VARIANTS[n][k] for k in keys}
             if VARIANTS[n].get("backend") != "xla" and all({k: r[k] for k in keys} != shape for r in rows):

@@ -9,7 +9,8 @@ what is measured):
    included) with an empty persistent compilation cache, predictor programs compiled side by side
    (``experiments.compile_pool``); then the same **warm** (the cache the cold run filled); then
    cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B; then
-   cold with ``MOCOMP_XLA_AUTOTUNE=0`` (XLA's autotuning off, ``experiments.compile_pool``).
+   cold with ``MOCOMP_XLA_AUTOTUNE=xla`` (XLA's own autotuning, which ``experiments.compile_pool``
+   switches off by default on a GPU).
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
    (``mocomp bench mjx --systems arm arm_step``), default and ``--arm-fast``, with the IK at
    every period and at the 12 ms cycle, on the 4 ms model and with 4 physics substeps.
@@ -74,8 +75,8 @@ def main(argv=None) -> int:
             step("fig9a warm (persistent cache)", run_f9, "suite_fig9a_warm.log", JAX_COMPILATION_CACHE_DIR=cache)
             step("fig9a cold (serial compile)", run_f9, "suite_fig9a_cold_serial.log",
                  JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_serial"), MOCOMP_PARALLEL_COMPILE="0")
-            step("fig9a cold (XLA autotuning off)", run_f9, "suite_fig9a_cold_at0.log",
-                 JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_at0"), MOCOMP_XLA_AUTOTUNE="0")
+            step("fig9a cold (XLA's default autotuning)", run_f9, "suite_fig9a_cold_xla_autotune.log",
+                 JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_xla_autotune"), MOCOMP_XLA_AUTOTUNE="xla")
         if "arm" not in args.skip:
             arm = [*mocomp, "bench", "mjx", "--systems", "arm", "arm_step", "--batch", str(args.arm_batch),
                    "--seconds", "1", "--repeat", "2", "--arm-ik-every", "1", "3", "--arm-substeps", "1", "4",

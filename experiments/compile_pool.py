@@ -8,11 +8,15 @@ and dtypes), so later conditions and pieces of the same shape compile nothing.  
 those of the plain ``jit`` call: the same program goes through the same XLA pipeline.
 
 ``MOCOMP_PARALLEL_COMPILE=0`` compiles one after the other (for measurements).
-``MOCOMP_XLA_AUTOTUNE=<level>`` compiles with XLA's ``xla_gpu_autotune_level`` set to it (0: no
-autotuning; unset: XLA's default).  On one H200 the Fig. 9A EKF program compiled in 3.1 s with 0
-against 6.3 s by default, at the same speed (3.61e8 vs 3.63e8 trace-steps/s) and per-trace RMSEs
-within 6e-6 mm (float32; ``mocomp bench fused``, results/bench/h200/lease2).  Opt-in: the other
-predictors' programs and the whole run were not measured with it.
+XLA's GPU autotuning is off by default (``xla_gpu_autotune_level = 0`` on a GPU backend): it
+tries kernel configurations of the small matrix products at compile time and costs most of a cold
+run without making these programs faster.  On one H200 (``mocomp bench suite``,
+results/bench/h200/lease3): the whole cold ``mocomp run`` of Fig. 9A at 10^4 trials took 9.9 s
+with it off against 24.6 s with XLA's default (first condition 3.8 s against 16.3 s), with the
+same results table and the same 0.11 s per later condition; the EKF program alone compiled in
+3.1 s against 6.3 s at the same speed (3.61e8 vs 3.63e8 trace-steps/s, per-trace RMSEs within
+6e-6 mm; results/bench/h200/lease2).  ``MOCOMP_XLA_AUTOTUNE=<level>`` sets another level (1-4;
+``xla`` = XLA's own default).  Off a GPU nothing is passed.
 """
 from __future__ import annotations
 
@@ -32,13 +36,19 @@ def _key(fn, args) -> tuple:
     return (fn, tree, tuple((getattr(x, "shape", ()), str(getattr(x, "dtype", type(x)))) for x in leaves))
 
 
-def compiler_options() -> dict | None:
-    """XLA options every program here is compiled with (``MOCOMP_XLA_AUTOTUNE``), or None."""
-    level = os.environ.get("MOCOMP_XLA_AUTOTUNE", "").strip()
-    if not level:
+DEFAULT_GPU_AUTOTUNE = "0"
+
+
+def compiler_options(backend: str | None = None) -> dict | None:
+    """XLA options every program here is compiled with, or None: on a GPU backend (``backend``,
+    default JAX's) ``xla_gpu_autotune_level`` from ``MOCOMP_XLA_AUTOTUNE`` (unset: 0, off; "xla":
+    XLA's default, nothing passed); elsewhere None.  A bad value is refused on every backend."""
+    level = os.environ.get("MOCOMP_XLA_AUTOTUNE", "").strip() or DEFAULT_GPU_AUTOTUNE
+    if level not in {"0", "1", "2", "3", "4", "xla"}:
+        raise ValueError(f"MOCOMP_XLA_AUTOTUNE = {level!r}: allowed 0-4 (XLA's autotune levels), "
+                         f"'xla' (XLA's default) or unset (0)")
+    if (backend or jax.default_backend()) != "gpu" or level == "xla":
         return None
-    if level not in {"0", "1", "2", "3", "4"}:
-        raise ValueError(f"MOCOMP_XLA_AUTOTUNE = {level!r}: allowed 0-4 (XLA's autotune levels) or unset")
     return {"xla_gpu_autotune_level": int(level)}
 
 

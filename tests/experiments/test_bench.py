@@ -67,7 +67,8 @@ def test_fused_kernel_ir_size_counts_the_state_and_the_calls():
     """``mocomp bench fused --ir``'s ``ir_stats`` (lowered for CUDA on any machine): the Triton time
     loop carries the state (n = 2m + 2), the covariance's upper triangle and the error sum, n +
     n(n+1)/2 + 1 tensors; its extern calls are 3 per harmonic (libdevice: sin, cos and the wrap's
-    floor; poly: two floors in the reduction and the wrap's); the polynomial adds ops."""
+    floor; poly: two floors in the reduction and the wrap's); the polynomial adds ops; reading the
+    state by block keeps the kernel's loads and stores at a handful."""
     from mocomp.experiments.bench_fused_compile import BASE, ir_stats
 
     m, n = 2, 6
@@ -76,6 +77,12 @@ def test_fused_kernel_ir_size_counts_the_state_and_the_calls():
     assert lib["loop_carried"] == poly["loop_carried"] == n + n * (n + 1) // 2 + 1
     assert lib["extern_calls"] == poly["extern_calls"] == 3 * m
     assert poly["loop_body_ops"] > lib["loop_body_ops"] > 0
+    # the state is read and written in one load / store per array (io="block"): the memory ops are
+    # those plus par, z and y and the error sum; row by row ("rows") at least two per state entry
+    rows = ir_stats({**BASE, "harmonics": m, "io": "rows"}, batch=128, steps=300)
+    assert lib["memory_ops"] <= 16
+    assert rows["memory_ops"] >= 2 * (n + n * (n + 1) // 2) + lib["memory_ops"] - 4
+    assert rows["loop_body_ops"] == lib["loop_body_ops"]
 
 
 def test_fused_dump_stages_and_ptx_stats_read_what_a_timed_out_compile_left(tmp_path, monkeypatch):

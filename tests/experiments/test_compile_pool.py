@@ -1,5 +1,6 @@
 """``compile_pool``: programs compiled side by side equal the plain jit call; the XLA options
-taken from ``MOCOMP_XLA_AUTOTUNE`` are applied (CPU: accepted, same numbers) or refused by name."""
+taken from ``MOCOMP_XLA_AUTOTUNE`` (on a GPU: autotuning off unless set) are applied or refused
+by name."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,11 +19,19 @@ def test_compiled_all_equals_jit(monkeypatch, level):
     pf, pg = compile_pool.compiled_all([(f, (x,)), (g, (x,))])
     np.testing.assert_array_equal(np.asarray(pf(x)), np.asarray(f(x)))
     np.testing.assert_array_equal(np.asarray(pg(x)), np.asarray(g(x)))
-    assert compile_pool.compiler_options() == ({"xla_gpu_autotune_level": 0} if level else None)
+    assert compile_pool.compiler_options("cpu") is None  # nothing passed off a GPU
     compile_pool.clear()
+
+
+@pytest.mark.parametrize("level, expected", [("", 0), ("0", 0), ("3", 3), ("xla", None)])
+def test_gpu_autotune_is_off_unless_set(monkeypatch, level, expected):
+    monkeypatch.setenv("MOCOMP_XLA_AUTOTUNE", level)
+    want = None if expected is None else {"xla_gpu_autotune_level": expected}
+    assert compile_pool.compiler_options("gpu") == want
 
 
 def test_bad_autotune_level_is_refused(monkeypatch):
     monkeypatch.setenv("MOCOMP_XLA_AUTOTUNE", "fast")
-    with pytest.raises(ValueError, match=r"MOCOMP_XLA_AUTOTUNE = 'fast': allowed 0-4"):
-        compile_pool.compiler_options()
+    for backend in ("cpu", "gpu"):
+        with pytest.raises(ValueError, match=r"MOCOMP_XLA_AUTOTUNE = 'fast': allowed 0-4"):
+            compile_pool.compiler_options(backend)

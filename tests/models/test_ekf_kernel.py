@@ -128,3 +128,25 @@ def test_unknown_trig_is_refused():
 
     with pytest.raises(ValueError, match="trig must be one of"):
         _Unrolled(4, 1 / RATE, jnp.zeros(8), trig="fast")
+
+
+def test_state_read_and_written_by_block_equals_by_rows():
+    """``io="block"`` (the default: one load and one store per state array, the rows taken from and
+    put into registers) and ``io="rows"`` (one memory op per row) are the same kernel arithmetic:
+    masked sums of one nonzero term and selects, so the RMSEs, the final state and the prediction
+    table are bitwise equal (float64, Pallas interpreter); an unknown ``io`` is refused."""
+    from mocomp.models.predictors.ekf.gpu import prediction_table_batch
+
+    with jax.enable_x64(True):
+        ekf = make_predictor("ekf", RATE, harmonics=3, n_init=252)
+        params = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), ekf.default_params())
+        y, z = _batch(jnp.float64, n=3, steps=300)
+        got = {io: rmse_checked_batch(ekf, params, z, y, 280, 2, block=4, interpret=True, io=io)
+               for io in ("block", "rows")}
+        np.testing.assert_array_equal(np.asarray(got["block"][0]), np.asarray(got["rows"][0]))
+        assert bool(np.all(np.asarray(got["block"][1])))
+        tab = {io: prediction_table_batch(ekf, params, z, 260, 4, block=4, interpret=True, io=io)
+               for io in ("block", "rows")}
+        np.testing.assert_array_equal(np.asarray(tab["block"]), np.asarray(tab["rows"]))
+        with pytest.raises(ValueError, match="io must be one of"):
+            rmse_checked_batch(ekf, params, z, y, 280, 2, block=4, interpret=True, io="scatter")

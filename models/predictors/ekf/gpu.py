@@ -163,19 +163,52 @@ class _Unrolled:
         return xn, pn, h
 
 
-def _load_state(f: _Unrolled, x_ref, p_ref):
-    return tuple(x_ref[a, :] for a in range(f.n)), tuple(p_ref[k, :] for k in range(len(f.pairs)))
+STATE_IO = ("block", "rows")   # how the kernels read and write the state (_load_state / _store_state)
+DEFAULT_STATE_IO = "block"
 
 
-def _store_state(f: _Unrolled, x, p, xo_ref, po_ref):
-    for a in range(f.n):
-        xo_ref[a, :] = x[a]
-    for k in range(len(f.pairs)):
-        po_ref[k, :] = p[k]
+def _unstack(block, n: int):
+    """The first ``n`` rows of a loaded (R, B) block as (B,) values: masked sums over the rows
+    (elementwise and one reduction each; Triton has no row extraction of a register tensor)."""
+    row = jax.lax.broadcasted_iota(jnp.int32, block.shape, 0)
+    return tuple(jnp.sum(jnp.where(row == a, block, 0.0), axis=0) for a in range(n))
+
+
+def _stack(values, rows: int):
+    """(B,) values as the first rows of an (rows, B) block (zeros below): selects, no memory op."""
+    shape = (rows, values[0].shape[0])
+    row = jax.lax.broadcasted_iota(jnp.int32, shape, 0)
+    out = jnp.zeros(shape, values[0].dtype)
+    for a, v in enumerate(values):
+        out = jnp.where(row == a, v[None, :], out)
+    return out
+
+
+def _load_state(f: _Unrolled, x_ref, p_ref, io: str = DEFAULT_STATE_IO):
+    """The state's n entries and the covariance's upper triangle, one (B,) value each.  ``io``
+    "block": one load per array and the rows taken from the registers (``_unstack``); "rows": one
+    load per row.  Both give the same values; "block" keeps the kernel's memory operations at a
+    handful, which Triton's coalescing pass needs: its cost grows with the number of loads and
+    stores times the program's size (one row load or store per state entry: 380 memory ops at
+    m = 8, and 98.6 % of a 10.6 s Triton compile at m = 4 went to that pass)."""
+    if io == "rows":
+        return tuple(x_ref[a, :] for a in range(f.n)), tuple(p_ref[k, :] for k in range(len(f.pairs)))
+    return _unstack(x_ref[...], f.n), _unstack(p_ref[...], len(f.pairs))
+
+
+def _store_state(f: _Unrolled, x, p, xo_ref, po_ref, io: str = DEFAULT_STATE_IO):
+    if io == "rows":
+        for a in range(f.n):
+            xo_ref[a, :] = x[a]
+        for k in range(len(f.pairs)):
+            po_ref[k, :] = p[k]
+        return
+    xo_ref[...] = _stack(x, xo_ref.shape[0])
+    po_ref[...] = _stack(p, po_ref.shape[0])
 
 
 def _rmse_kernel(par_ref, x_ref, p_ref, z_ref, y_ref, acc_ref, xo_ref, po_ref, *, m: int, n_steps: int,
-                 horizon: int, dt: float, trig: str):
+                 horizon: int, dt: float, trig: str, io: str):
     """Squared prediction errors at ``horizon`` summed over the rollout (``base.rollout``)."""
     f = _Unrolled(m, dt, par_ref, trig)
 
@@ -186,14 +219,14 @@ def _rmse_kernel(par_ref, x_ref, p_ref, z_ref, y_ref, acc_ref, xo_ref, po_ref, *
         err = (h if horizon == 1 else pred) - y_ref[t, :]
         return tuple(xn), tuple(pn), acc + err * err
 
-    x0, p0 = _load_state(f, x_ref, p_ref)
+    x0, p0 = _load_state(f, x_ref, p_ref, io)
     x, p, acc = jax.lax.fori_loop(0, n_steps, body, (x0, p0, jnp.zeros_like(x0[0])))
     acc_ref[...] = acc
-    _store_state(f, x, p, xo_ref, po_ref)
+    _store_state(f, x, p, xo_ref, po_ref, io)
 
 
 def _table_kernel(par_ref, x_ref, p_ref, z_ref, o_ref, xo_ref, po_ref, *, m: int, n_pre: int, n_rows: int,
-                  k_max: int, dt: float, trig: str):
+                  k_max: int, dt: float, trig: str, io: str):
     """``base.prediction_table``: absorb z[:n_pre] silently, then row 0 = predictions 1..k_max of
     that state and row u = those after absorbing z[n_pre + u - 1].  One loop (the step is
     unrolled once, which halves Triton's compile): step t writes row max(t - n_pre + 1, 0), so
@@ -210,11 +243,11 @@ def _table_kernel(par_ref, x_ref, p_ref, z_ref, o_ref, xo_ref, po_ref, *, m: int
         write(jnp.maximum(t - n_pre + 1, 0), xn)
         return tuple(xn), tuple(pn)
 
-    x, p = _load_state(f, x_ref, p_ref)
+    x, p = _load_state(f, x_ref, p_ref, io)
     if n_pre == 0:
         write(0, x)
     x, p = jax.lax.fori_loop(0, n_pre + n_rows - 1, body, (x, p))
-    _store_state(f, x, p, xo_ref, po_ref)
+    _store_state(f, x, p, xo_ref, po_ref, io)
 
 
 def _lay(a, rows: int, bpad: int, dtype):
@@ -261,45 +294,48 @@ def _fused_call(ekf: FourierEKF, params: EKFParams, state: EKFState, kernel, inp
     return [r[..., :bsz] for r in res], EKFState(x=x, cov=cov_from_upper(po[:len(pairs), :bsz].T, n))
 
 
-def _check(ekf: FourierEKF, k: int, what: str):
+def _check(ekf: FourierEKF, k: int, what: str, io: str = DEFAULT_STATE_IO):
     if ekf.harmonics < 1 or k < 1:
         raise ValueError(f"harmonics and {what} must be >= 1")
+    if io not in STATE_IO:
+        raise ValueError(f"io must be one of {STATE_IO}, not {io!r}")
 
 
-@functools.partial(jax.jit, static_argnames=("ekf", "n_init", "horizon", "block", "interpret", "num_warps", "trig"))
+@functools.partial(jax.jit, static_argnames=("ekf", "n_init", "horizon", "block", "interpret", "num_warps", "trig",
+                                             "io"))
 def rmse_checked_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, y: jax.Array, n_init: int,
                        horizon: int, block: int = 128, interpret: bool = False, num_warps: int = 4,
-                       trig: str = DEFAULT_TRIG):
+                       trig: str = DEFAULT_TRIG, io: str = DEFAULT_STATE_IO):
     """(RMSE, sound) per trace of ``z``, ``y`` (B, T): the batched equal of
     ``jax.vmap(models.predictors.rmse_checked)`` for the EKF, through the fused kernel."""
-    _check(ekf, horizon, "horizon")
+    _check(ekf, horizon, "horizon", io)
     bsz, steps = z.shape
     start = n_init - horizon + 1
     n_out = steps - n_init
     state = jax.vmap(lambda zz: ekf.init(params, zz[:start]))(z)
     kernel = functools.partial(_rmse_kernel, m=ekf.harmonics, n_steps=n_out, horizon=horizon,
-                               dt=1.0 / ekf.rate_hz, trig=trig)
+                               dt=1.0 / ekf.rate_hz, trig=trig, io=io)
     (acc,), final = _fused_call(ekf, params, state, kernel, [z[:, start:start + n_out], y[:, n_init:]],
                                 [()], bsz, block, interpret, num_warps)
     r = jnp.sqrt(acc / n_out)
     return r, jnp.isfinite(r) & jax.vmap(state_is_sound)(final)
 
 
-@functools.partial(jax.jit, static_argnames=("ekf", "n0", "k_max", "block", "interpret", "num_warps", "trig"))
+@functools.partial(jax.jit, static_argnames=("ekf", "n0", "k_max", "block", "interpret", "num_warps", "trig", "io"))
 def prediction_table_batch(ekf: FourierEKF, params: EKFParams, z: jax.Array, n0: int, k_max: int,
                            block: int = 128, interpret: bool = False, num_warps: int = 4,
-                           trig: str = DEFAULT_TRIG) -> jax.Array:
+                           trig: str = DEFAULT_TRIG, io: str = DEFAULT_STATE_IO) -> jax.Array:
     """``models.predictors.prediction_table`` for every trace of ``z`` (B, T), through the fused
     kernel: (B, T - n0 + 1, k_max).  The filter starts from the FFT + least-squares
     initialisation on z[:n_init] (XLA); every later step runs in the kernel."""
-    _check(ekf, k_max, "k_max")
+    _check(ekf, k_max, "k_max", io)
     if n0 < ekf.n_init:
         raise ValueError(f"n0 = {n0}: the EKF needs n_init = {ekf.n_init} samples to start")
     bsz, steps = z.shape
     n_rows = steps - n0 + 1
     state = jax.vmap(lambda zz: ekf.init_from_samples(params, zz[:ekf.n_init]))(z)
     kernel = functools.partial(_table_kernel, m=ekf.harmonics, n_pre=n0 - ekf.n_init, n_rows=n_rows,
-                               k_max=k_max, dt=1.0 / ekf.rate_hz, trig=trig)
+                               k_max=k_max, dt=1.0 / ekf.rate_hz, trig=trig, io=io)
     (tab,), _ = _fused_call(ekf, params, state, kernel, [z[:, ekf.n_init:]],
                             [(_pow2(k_max), _pow2(n_rows))], bsz, block, interpret, num_warps)
     return jnp.transpose(tab[:k_max, :n_rows], (2, 1, 0))
