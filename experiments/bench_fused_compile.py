@@ -17,7 +17,10 @@ predictor's XLA program with XLA's autotuning as it is and off (``xla_gpu_autotu
 dumped (``--xla_dump_to``) and ptxas is run on it alone (timed) for registers and spills.
 ``--ir`` lowers each kernel variant for CUDA without compiling it (any machine, the CPU too) and
 records the size of the Triton program's time loop: its ops, extern (libdevice) calls and
-loop-carried tensors (``ir_stats``); with ``--ir`` nothing is compiled or run.
+loop-carried tensors (``ir_stats``); with ``--ir`` nothing is compiled or run.  ``--ir --triton-cpu``
+also compiles each kernel variant for sm_90 with the ``triton`` package on the CPU (``pip install
+triton``; ``triton_cpu_stats``), timing Triton's MLIR passes, and writes ``fused_triton_cpu.csv``:
+how the kernel's Triton compile was found to go to the coalescing pass, without a GPU.
 
 Writes ``<out>/fused_compile_<platform>.csv`` after every variant (a variant past ``--timeout``
 is recorded as such), so an interrupted run keeps what it measured, and each variant's stderr to
@@ -117,10 +120,9 @@ def _child(spec: dict, batch: int, steps: int, repeat: int, npz: str) -> dict:
             "compute_capability": getattr(jax.devices()[0], "compute_capability", "")}
 
 
-def ir_stats(spec: dict, batch: int = 256, steps: int = 1120) -> dict:
-    """Size of the fused kernel's Triton time loop for ``spec`` (lowered for CUDA, not compiled):
-    ops in the ``scf.for`` body, ``tt.extern_elementwise`` calls among them, loop-carried tensors,
-    and the kernel's loads and stores (``tt.load`` / ``tt.store``, inside the loop and out)."""
+def triton_ir(spec: dict, batch: int = 256, steps: int = 1120) -> str:
+    """The fused kernel's Triton IR for ``spec`` as Pallas prints it (lowered for CUDA, nothing
+    compiled; any machine)."""
     import contextlib
     import io
 
@@ -143,13 +145,74 @@ def ir_stats(spec: dict, batch: int = 256, steps: int = 1120) -> dict:
             fn.trace(z, z).lower(lowering_platforms=("cuda",))
     finally:
         gpu.pl.pallas_call = orig
-    text = buf.getvalue()
+    return buf.getvalue()
+
+
+def ir_stats(spec: dict, batch: int = 256, steps: int = 1120) -> dict:
+    """Size of the fused kernel's Triton time loop for ``spec`` (``triton_ir``): ops in the
+    ``scf.for`` body, ``tt.extern_elementwise`` calls among them, loop-carried tensors, and the
+    kernel's loads and stores (``tt.load`` / ``tt.store``, inside the loop and out)."""
+    text = triton_ir(spec, batch, steps)
     body = text[text.index("scf.for"):text.index("scf.yield")]
     carried = re.search(r"scf\.for.*?-> \((.*?)\)", text, re.S)
     return {"loop_body_ops": len(re.findall(r"= (?:arith|math|tt)\.", body)),
             "extern_calls": body.count("tt.extern_elementwise"),
             "memory_ops": len(re.findall(r"\btt\.(?:load|store)\b", text[text.index("module @"):])),
             "loop_carried": carried.group(1).count("tensor") if carried else -1}
+
+
+def ttir_module(text: str) -> str:
+    """The ``module @_rmse_kernel { ... }`` of ``triton_ir``'s text, without Pallas' debug
+    locations (``[unknown]``, ``"name"(#loc)``), parseable by the ``triton`` package."""
+    start = text.index("module @_rmse_kernel")
+    end = text.index("\n}", start) + 2
+    mod = text[start:end]
+    mod = re.sub(r' "[^"\n]*"\((?:#loc\d*|\[unknown\])\)', "", mod)
+    return re.sub(r" \[unknown\]", "", mod)
+
+
+_TRITON_CHILD = """
+import sys, time, triton
+from triton.backends.compiler import GPUTarget
+t0 = time.perf_counter()
+k = triton.compile(sys.argv[1], target=GPUTarget("cuda", int(sys.argv[2]), 32),
+                   options={"num_warps": int(sys.argv[3]), "num_stages": 1})
+print("TRITON", time.perf_counter() - t0, len(k.asm["ptx"]), triton.__version__)
+"""
+
+
+def triton_cpu_stats(spec: dict, timeout: float, arch: int = 90) -> dict:
+    """Compile ``spec``'s kernel with the ``triton`` package on this machine's CPU, for a CUDA
+    target (sm_``arch``; no GPU needed: Triton's passes, LLVM and ptxas run on the CPU): seconds,
+    PTX size, and the MLIR pass that took longest with its share (``MLIR_ENABLE_TIMING``).
+    Triton's version is the installed package's, not the one inside the GPU's XLA, so the
+    seconds are a proxy for where XLA's Triton compile goes, not its time."""
+    try:
+        import triton  # noqa: F401
+    except ImportError:
+        return {"triton_note": "the triton package is not installed (pip install triton)"}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "kernel.ttir"
+        path.write_text(ttir_module(triton_ir(spec)))
+        env = {**os.environ, "MLIR_ENABLE_TIMING": "1", "TRITON_DEFAULT_FP_FUSION": "1"}
+        try:
+            res = subprocess.run([sys.executable, "-c", _TRITON_CHILD, str(path), str(arch), str(spec["num_warps"])],
+                                 capture_output=True, text=True, timeout=timeout, env=env)
+        except subprocess.TimeoutExpired:
+            return {"triton_cpu_s": float("nan"), "triton_note": f"past {timeout:.0f} s"}
+    line = [ln for ln in res.stdout.splitlines() if ln.startswith("TRITON ")]
+    if res.returncode or not line:
+        return {"triton_note": f"exit {res.returncode}: {res.stderr.strip()[-200:]}"}
+    _, secs, ptx, version = line[-1].split()
+    passes = [(float(m.group(1)), m.group(2).strip()) for m in
+              re.finditer(r"^\s+([0-9.]+) \(\s*[0-9.]+%\)\s+(\S.*)$", res.stderr, re.M)
+              if m.group(2).strip() not in ("Total", "Rest")]
+    pipeline = sum(float(m.group(1)) for m in re.finditer(r"^\s+([0-9.]+) \(100\.0%\)\s+Total$", res.stderr, re.M))
+    row = {"triton_cpu_s": float(secs), "ptx_chars": int(ptx), "triton_version": version, "mlir_passes_s": pipeline}
+    if passes:
+        top = max(passes)
+        row.update(top_pass=top[1], top_pass_s=top[0])
+    return row
 
 
 def _ptxas() -> str | None:
@@ -233,6 +296,9 @@ def main(argv=None) -> int:
                     help="log XLA's compile-phase timers (TF_CPP_VMODULE) into each variant's log")
     ap.add_argument("--out", default="results/bench")
     ap.add_argument("--ir", action="store_true", help="only the Triton loop's size per kernel variant (no GPU needed)")
+    ap.add_argument("--triton-cpu", action="store_true",
+                    help="with --ir: also compile each kernel variant with the triton package on the CPU (no GPU "
+                         "needed; pip install triton), timing Triton's passes")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     ap.add_argument("--npz", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -249,8 +315,11 @@ def main(argv=None) -> int:
             shape = {k: VARIANTS[n][k] for k in keys}
             if VARIANTS[n].get("backend") != "xla" and all({k: r[k] for k in keys} != shape for r in rows):
                 rows.append({"variant": n, **shape, **ir_stats(VARIANTS[n])})
+                if args.triton_cpu:
+                    rows[-1].update(triton_cpu_stats(VARIANTS[n], args.timeout))
+                print(json.dumps(rows[-1]), flush=True)
         table = pd.DataFrame(rows)
-        table.to_csv(out / "fused_ir_size.csv", index=False)
+        table.to_csv(out / ("fused_triton_cpu.csv" if args.triton_cpu else "fused_ir_size.csv"), index=False)
         print(table.to_string(index=False))
         return 0
     rows, ref = [], None
@@ -281,7 +350,7 @@ def main(argv=None) -> int:
                         r = np.load(npz)["r"]
                         if name == "xla":
                             ref = r
-                        elif ref is not None and spec["predictor"] == "ekf":
+                        elif ref is not None and spec["predictor"] == "ekf" and spec["harmonics"] == XLA["harmonics"]:
                             row["max_abs_diff_vs_xla_mm"] = float(np.nanmax(np.abs(r - ref)))
                 except subprocess.TimeoutExpired:
                     row["note"] = f"past --timeout {args.timeout:.0f} s"

@@ -18,14 +18,23 @@ for a <= b only, so P stays exactly symmetric.
 
 Measured on one H100 (``mocomp bench predictors --predictors ekf ekf_fused --batch 100000``,
 10^5 traces x 1120 steps, float32, m = 8; BENCHMARKS.md): 5.0e9 trace-steps/s against 3.1e8 for
-the XLA scan, per-trace RMSEs equal to 6.3e-6 mm; but Triton takes ~120 s
-to compile the unrolled kernel, so it is opt-in (``fused = true`` in ``[predictors.ekf]``) and
-pays off from about 10^9 trace-steps per compile (the JAX compilation cache keeps it on disk).
+the XLA scan, per-trace RMSEs equal to 6.3e-6 mm.  It is opt-in (``fused = true`` in
+``[predictors.ekf]``): cold, its compile (17-22 s on one H200) pays from about 6e9 trace-steps;
+the JAX compilation cache keeps it on disk.
 
-Where the compile goes is open.  Taking sin/cos by the branch-free polynomial (``trig="poly"``)
-instead of libdevice's ``sinf``/``cosf`` did not bring it down: on one H200 the ``poly`` kernel was
-still compiling after 150 s (``mocomp bench fused``, results/bench/h200/lease2), so the default
-stays ``libdevice``.  The unrolled step is ~3200 Triton ops with 190 loop-carried (128,) tensors.
+Where the compile went.  The kernel used to read and write its state row by row: 576 loads and
+stores in its Triton IR at m = 8 (``mocomp bench fused --ir``).  Triton's coalescing pass (``TritonGPUCoalesce``) costs
+about the number of memory operations times the size of the program: 98.6 % of a 10.6 s Triton
+compile at m = 4 (Triton 3.9 on a CPU, ``mocomp bench fused --ir --triton-cpu``), and on one H200
+the m = 8 kernel spent 132 of its 136 s in XLA's Triton stage before LLVM's 2.9 s and ptxas' 0.7 s
+(``mocomp bench fused --timers``, results/bench/h200/lease3).  Now each state array is one load
+and one store (``io="block"``: the rows are taken from the loaded block by masked sums and put
+back by selects, ``_unstack`` / ``_stack``; bitwise the same arithmetic as ``io="rows"``, which is
+kept for the measurement): the compile fell to 21.6 s at 5.70e9 trace-steps/s (was 140.7 s at
+5.86e9 on the same card; results/bench/h200/lease4).  Taking sin/cos by the branch-free
+polynomial (``trig="poly"``) changed nothing there, so the default stays ``libdevice``.  The
+unrolled step is ~3200 Triton ops with 190 loop-carried (128,) tensors; at 255 registers per
+thread ptxas spills ~0.6-1 kB.
 
 Layout: traces on the minor axis (``z``, ``y``: (T, B); state (n, B)), blocks of ``block``
 traces per program.  ``interpret=True`` runs the same kernel through JAX on any backend (how the
@@ -189,8 +198,8 @@ def _load_state(f: _Unrolled, x_ref, p_ref, io: str = DEFAULT_STATE_IO):
     "block": one load per array and the rows taken from the registers (``_unstack``); "rows": one
     load per row.  Both give the same values; "block" keeps the kernel's memory operations at a
     handful, which Triton's coalescing pass needs: its cost grows with the number of loads and
-    stores times the program's size (one row load or store per state entry: 380 memory ops at
-    m = 8, and 98.6 % of a 10.6 s Triton compile at m = 4 went to that pass)."""
+    stores times the program's size (by rows: 576 memory ops in the Triton IR at m = 8, 15 by block;
+    98.6 % of a 10.6 s Triton compile at m = 4 went to that pass)."""
     if io == "rows":
         return tuple(x_ref[a, :] for a in range(f.n)), tuple(p_ref[k, :] for k in range(len(f.pairs)))
     return _unstack(x_ref[...], f.n), _unstack(p_ref[...], len(f.pairs))
