@@ -104,3 +104,23 @@ def test_fused_dump_stages_and_ptx_stats_read_what_a_timed_out_compile_left(tmp_
     assert bf.ptx_stats(tmp_path / "missing", "90", 1.0) == {"ptx_note": "no PTX dumped"}
     monkeypatch.setattr(bf, "_ptxas", lambda: None)
     assert bf.ptx_stats(tmp_path, "90", 1.0) == {"ptx_note": "no ptxas found"}
+
+
+def test_triton_cpu_compile_of_the_kernel_or_a_reason(monkeypatch):
+    """``mocomp bench fused --ir --triton-cpu``: ``ttir_module`` strips Pallas' debug locations so
+    that the ``triton`` package parses the kernel; with triton installed (an optional package, not
+    a dependency) a small kernel compiles for sm_90 on the CPU and its slowest pass is named;
+    without it the row says why."""
+    import sys
+
+    from mocomp.experiments.bench_fused_compile import BASE, triton_cpu_stats, triton_ir, ttir_module
+
+    spec = {**BASE, "harmonics": 1}
+    mod = ttir_module(triton_ir(spec, batch=128, steps=300))
+    assert mod.startswith("module @_rmse_kernel") and mod.rstrip().endswith("}")
+    assert "[unknown]" not in mod and "#loc" not in mod and "scf.for" in mod
+    if importlib.util.find_spec("triton") is not None:
+        row = triton_cpu_stats(spec, timeout=240)
+        assert row["triton_cpu_s"] > 0 and row["ptx_chars"] > 0 and row["top_pass_s"] > 0, row
+    monkeypatch.setitem(sys.modules, "triton", None)  # import fails as if not installed
+    assert "not installed" in triton_cpu_stats(spec, timeout=1)["triton_note"]
