@@ -194,7 +194,8 @@ def triton_cpu_stats(spec: dict, timeout: float, arch: int = 90) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "kernel.ttir"
         path.write_text(ttir_module(triton_ir(spec)))
-        env = {**os.environ, "MLIR_ENABLE_TIMING": "1", "TRITON_DEFAULT_FP_FUSION": "1"}
+        env = {**os.environ, "MLIR_ENABLE_TIMING": "1", "TRITON_DEFAULT_FP_FUSION": "1",
+               "TRITON_CACHE_DIR": str(Path(tmp) / "cache")}  # cold: Triton's own cache would skip every pass
         try:
             res = subprocess.run([sys.executable, "-c", _TRITON_CHILD, str(path), str(arch), str(spec["num_warps"])],
                                  capture_output=True, text=True, timeout=timeout, env=env)

@@ -1,6 +1,6 @@
 """Benchmark: throughput of the MJX rollouts, batched over traces, compile separately.
 
-    python -m mocomp.experiments.bench_mjx [--systems mci servo arm arm_step] [--batch 1 16 256] [--seconds 2]
+    python -m mocomp.experiments.bench_mjx [--systems mci servo arm arm_step arm_replay] [--batch 1 16 256] [--seconds 2]
                                     [--dtype float32] [--repeat 3] [--arm-fast] [--arm-ik-every 1 3]
                                     [--arm-substeps 1 4]
                                     [--out results/bench]
@@ -31,7 +31,12 @@ Systems, each timed as the batched jitted function the library / study code buil
   nothing else, no controller) from the treatment pose plus a small random joint offset, at rest,
   under the constant torque that holds gravity at the treatment pose (``--arm-fast``: the sparse
   mass matrix of ``make_arm(fast=True)``).  Its ``tracking_rmse_mm`` is the RMS drift of the focus
-  from where it started.
+  from where it started.  Its torque is a loop constant, which XLA may hoist out of the step;
+* ``arm_replay`` -- the other ceiling of ``arm``: the closed loop run once, then its recorded joint
+  torques replayed through ``mjx.step`` alone on the same model (``--arm-fast``,
+  ``--arm-substeps`` as for ``arm``): the same physics work with inputs that change every step,
+  no controller.  Its ``tracking_rmse_mm`` is the replayed path's RMS distance from the closed
+  loop's (rounding while no end stop engages).
 
 Metric: ``steps_per_s`` = batch x physics steps per trace / run seconds, i.e. instrument-steps
 (1 kHz ``mjx.step`` calls) for mci and servo -- the predictor's 28 Hz steps are not counted --
@@ -77,7 +82,7 @@ from .studies import servo as servo_study  # noqa: E402  (config + chain of the 
 from .bench_io import device_name, header, machine_name, report, xla_memory_mb  # noqa: E402
 from .config import PredictorConfig  # noqa: E402
 
-SYSTEMS = ("mci", "servo", "arm", "arm_step")
+SYSTEMS = ("mci", "servo", "arm", "arm_step", "arm_replay")
 SERVO_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "servo_3dus.toml"
 COLUMNS = ["system", "batch", "unroll", "variant", "sim_steps_per_trace", "dtype", "compile_plus_first_s", "run_s",
            "steps_per_s", "xla_mem_mb", "tracking_rmse_mm", "predictor_s", "predictor_frac",
@@ -343,7 +348,46 @@ def arm_step_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, 
                 info={"model": model, "q0": q0, "ctrl": ctrl})
 
 
-CASES = {"mci": mci_case, "servo": servo_case, "arm": arm_case, "arm_step": arm_step_case}
+def arm_replay_rollout(model: mjx.Model, q0: jax.Array, tau: jax.Array, substeps: int = 1,
+                       unroll: int = 1) -> jax.Array:
+    """``mjx.step`` alone under a recorded torque sequence ``tau`` (B, T, 6), one torque per control
+    period held for ``substeps`` steps, from ``q0`` (6,) at rest; returns the focus positions (B,
+    T substeps, 3) before each step."""
+    focus = arm.ids(arm.load_model(differentiable=False)).focus
+
+    def one(tt):
+        d = mjx.forward(model, mjx.make_data(model, impl="jax").replace(qpos=q0))
+
+        def body(dd, u):
+            return mjx.step(model, dd.replace(ctrl=u)), dd.site_xpos[focus]
+
+        return jax.lax.scan(body, d, jnp.repeat(tt, substeps, axis=0), unroll=unroll)[1]
+
+    return jax.vmap(one)(tau)
+
+
+def arm_replay_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, fast: bool = False,
+                    unroll: int = 1, substeps: int = 1) -> Case:
+    """``arm_replay`` (module docstring): the closed loop of ``arm_case`` run once, then its joint
+    torques replayed through ``mjx.step`` alone on the same model -- the same physics work, state
+    and inputs changing every step, no controller.  Its ``tracking_rmse_mm`` is the RMS distance
+    of the replayed focus path from the closed loop's (zero up to rounding while no end stop
+    engages: the end-stop torque is the closed loop's only other input)."""
+    loop = arm_case(batch, seconds, dtype, seed=seed, fast=fast, unroll=unroll, substeps=substeps)
+    x_loop, _, tau = jax.block_until_ready(loop.fn(*loop.args))
+    model = loop.info["arm"].model
+    fn = jax.jit(functools.partial(arm_replay_rollout, substeps=substeps, unroll=unroll))
+
+    def gap_mm(out):
+        x = np.asarray(out, float)[:, ::substeps]
+        return _rms(np.linalg.norm(x - np.asarray(x_loop, float), axis=-1) / arm.MM)
+
+    return Case("arm_replay", fn, (model, loop.info["q0"], tau), batch, loop.steps_per_trace, dtype,
+                error_mm=gap_mm, info={"model": model, "tau": tau, "x_loop": x_loop})
+
+
+CASES = {"mci": mci_case, "servo": servo_case, "arm": arm_case, "arm_step": arm_step_case,
+         "arm_replay": arm_replay_case}
 
 
 # ---- timing --------------------------------------------------------------------------------------
@@ -407,7 +451,13 @@ def bench_arm_step(batch: int, seconds: float = 2.0, dtype=jnp.float32, repeat: 
     return _bench("arm_step", batch, seconds, dtype, repeat, **kw)
 
 
-BENCHES = {"mci": bench_mci, "servo": bench_servo, "arm": bench_arm, "arm_step": bench_arm_step}
+def bench_arm_replay(batch: int, seconds: float = 2.0, dtype=jnp.float32, repeat: int = 3, **kw) -> dict:
+    """Arm-steps/s of ``mjx.step`` alone under the closed loop's recorded torques (``arm_replay_case``)."""
+    return _bench("arm_replay", batch, seconds, dtype, repeat, **kw)
+
+
+BENCHES = {"mci": bench_mci, "servo": bench_servo, "arm": bench_arm, "arm_step": bench_arm_step,
+           "arm_replay": bench_arm_replay}
 
 
 def main(argv=None) -> int:
@@ -442,7 +492,7 @@ def main(argv=None) -> int:
     print(header(), flush=True)
     rows = []
     for system in args.systems:
-        arm_like = system in ("arm", "arm_step")
+        arm_like = system in ("arm", "arm_step", "arm_replay")
         for unroll, substeps, ik_every in itertools.product(
                 args.unroll, args.arm_substeps if arm_like else [1], args.arm_ik_every if system == "arm" else [1]):
             if system == "servo":

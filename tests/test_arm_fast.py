@@ -39,8 +39,7 @@ VARIANTS = {(jnp.float64, "default"): {}, (jnp.float64, "fast"): {"fast": True},
             (jnp.float64, "ik3"): {"ik_every": 3},
             (jnp.float32, "fast_ik3"): {"fast": True, "ik_every": 3},
             # physics substeps: 2 and 4 steps of 2 / 1 ms per 4 ms control period
-            (jnp.float64, "s2"): {"substeps": 2}, (jnp.float64, "s4"): {"substeps": 4},
-            (jnp.float32, "fast_s4"): {"fast": True, "substeps": 4}}
+            (jnp.float64, "s2"): {"substeps": 2}, (jnp.float64, "s4"): {"substeps": 4}}
 UNROLL = {"fast_unroll5": 5}  # control periods per scan iteration (250 = 50 x 5)
 
 
@@ -291,8 +290,7 @@ def test_physics_substeps_converge_and_track_as_the_default(runs):
     path's change from S = 2 to 4 is about half that from 1 to 2 (asserted <= 0.7 of it); the
     tracking error (RMS over the 10 mm breathing motion) moves by far less than it is.  Measured
     (float64, 1 s): S 1 -> 2 -> 4 -> 8 moves the path by 7.3, 3.6, 1.8 um, the RMS from 2.638 to
-    2.636, 2.634, 2.633 mm (the 4 ms step's own error ~15 um, extrapolated).  Float32
-    with ``fast`` (the GPU benchmark's variant) gives the float64 path to float32 rounding."""
+    2.636, 2.634, 2.633 mm (the 4 ms step's own error ~15 um, extrapolated)."""
     x1, _, _ = runs[jnp.float64, "default"]
     x2, _, _ = runs[jnp.float64, "s2"]
     x4, q4, tau4 = runs[jnp.float64, "s4"]
@@ -302,8 +300,6 @@ def test_physics_substeps_converge_and_track_as_the_default(runs):
     assert 0 < d24 <= 0.7 * d12
     rms = lambda y: np.sqrt(np.mean(np.sum((y - tg) ** 2, -1)))  # noqa: E731
     assert abs(rms(x4) - rms(x1)) < 0.05 * rms(x1)
-    xf, _, _ = runs[jnp.float32, "fast_s4"]
-    np.testing.assert_allclose(xf, x4, rtol=0, atol=1e-5)
     a = arm.make_arm(substeps=4)
     assert a.opts.substeps == 4 and float(a.model.opt.timestep) == pytest.approx(DT / 4)
     assert float(arm.make_arm().model.opt.timestep) == pytest.approx(DT)

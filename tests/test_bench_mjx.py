@@ -142,16 +142,31 @@ def test_cli_arm_ik_every_rows(tmp_path):
 
 
 def test_cli_arm_substeps_rows(tmp_path):
-    """``--arm-substeps 1 2``: arm and arm_step once per S, the S-step model named in the variant,
-    S times the physics steps counted; 0 is refused."""
-    assert bench_mjx.main(["--systems", "arm", "arm_step", "--batch", str(B), "--seconds", "0.02",
+    """``--arm-substeps 1 2``: a row per S (here arm_step's; arm's and arm_replay's go through the
+    same loop, their step counts are checked in the replay test), the S-step model named in the
+    variant, S times the physics steps counted; 0 is refused."""
+    assert bench_mjx.main(["--systems", "arm_step", "--batch", str(B), "--seconds", "0.02",
                            "--repeat", "1", "--arm-substeps", "1", "2", "--out", str(tmp_path)]) == 0
     df = pd.read_csv(tmp_path / f"mjx_{jax.devices()[0].platform}_float32.csv")
-    assert df["system"].tolist() == ["arm", "arm", "arm_step", "arm_step"]
-    assert df["variant"].tolist() == ["default", "default_s2", "default", "default_s2"]
-    assert df["sim_steps_per_trace"].tolist() == [5, 10, 5, 10] and np.isfinite(df["tracking_rmse_mm"]).all()
+    assert df["system"].tolist() == ["arm_step", "arm_step"]
+    assert df["variant"].tolist() == ["default", "default_s2"]
+    assert df["sim_steps_per_trace"].tolist() == [5, 10] and np.isfinite(df["tracking_rmse_mm"]).all()
     with pytest.raises(SystemExit):
         bench_mjx.main(["--systems", "arm", "--arm-substeps", "0", "--out", str(tmp_path)])
+
+
+def test_arm_replay_is_the_closed_loop_without_its_controller():
+    """``arm_replay``: the closed loop's recorded torques through ``mjx.step`` alone give back its
+    focus path (no end stop engages on the benchmark's motion: the end-stop torque, the loop's
+    only other input, is zero), to float32 rounding, here with 2 substeps; the row counts the
+    same physics steps as the loop's."""
+    for s in (2,):  # (S = 1 is the same code with a repeat of one)
+        case = bench_mjx.arm_replay_case(B, 0.3, substeps=s)
+        out = jax.block_until_ready(case.fn(*case.args))
+        assert out.shape == (B, 75 * s, 3) and case.steps_per_trace == 75 * s
+        assert case.error_mm(out) < 1e-3  # mm; float32 rounding of positions near 1.7 m is 1e-4 mm
+        x = np.asarray(case.info["x_loop"])
+        assert np.max(np.abs(x - x[:, :1])) > 1e-4  # m: the loop's focus moved by far more
 
 
 def test_servo_rejects_too_short_span():
