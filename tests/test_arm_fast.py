@@ -19,6 +19,10 @@ from mocomp.models import arm
 DT = 0.004
 N_STEPS = 250  # 1 s at 250 Hz
 
+# one xdist worker for the whole module: the ``runs`` fixture (every variant compiled, ~1 min on
+# 2 cores) is module-scoped and would otherwise be computed once per worker the tests land on
+pytestmark = pytest.mark.xdist_group("arm_fast_runs")
+
 
 def _breathing_case(dtype, batch=2):
     """experiments/bench_mjx.py::arm_case's inputs (target, q0, gains, center): the focus moved
