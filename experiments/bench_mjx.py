@@ -40,9 +40,9 @@ Systems, each timed as the batched jitted function the library / study code buil
 
 Metric: ``steps_per_s`` = batch x physics steps per trace / run seconds, i.e. instrument-steps
 (1 kHz ``mjx.step`` calls) for mci and servo -- the predictor's 28 Hz steps are not counted --
-and arm-steps (``mjx.step`` calls: 250 Hz, or 250 S Hz with ``--arm-substeps S``) for the arm.  ``compile_plus_first_s`` is lowering +
-XLA compilation + the first call; ``run_s`` is the best of ``--repeat`` further calls, each
-ended by ``block_until_ready``.  ``xla_mem_mb`` is XLA's estimate of the executable's arguments +
+and arm-steps (``mjx.step`` calls: 250 Hz, or 250 S Hz with ``--arm-substeps S``) for the arm.
+``compile_plus_first_s`` is lowering + XLA compilation + the first call; ``run_s`` is the best
+of ``--repeat`` further calls, each ended by ``block_until_ready``.  ``xla_mem_mb`` is XLA's estimate of the executable's arguments +
 outputs + temporaries (NaN where the backend gives none).  ``tracking_rmse_mm`` is a sanity
 check of the simulated motion (RMS of instrument / focus minus true target over the trace; for
 the servo over the evaluated span, the study's ``mci_rmse_mm``).

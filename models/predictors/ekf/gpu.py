@@ -23,8 +23,9 @@ the XLA scan, per-trace RMSEs equal to 6.3e-6 mm.  It is opt-in (``fused = true`
 the JAX compilation cache keeps it on disk.
 
 Where the compile went.  The kernel used to read and write its state row by row: 576 loads and
-stores in its Triton IR at m = 8 (``mocomp bench fused --ir``).  Triton's coalescing pass (``TritonGPUCoalesce``) costs
-about the number of memory operations times the size of the program: 98.6 % of a 10.6 s Triton
+stores in its Triton IR at m = 8 (``mocomp bench fused --ir``).  Triton's coalescing pass
+(``TritonGPUCoalesce``) costs about the number of memory operations times the size of the
+program: 98.6 % of a 10.6 s Triton
 compile at m = 4 (Triton 3.9 on a CPU, ``mocomp bench fused --ir --triton-cpu``), and on one H200
 the m = 8 kernel spent 132 of its 136 s in XLA's Triton stage before LLVM's 2.9 s and ptxas' 0.7 s
 (``mocomp bench fused --timers``, results/bench/h200/lease3).  Now each state array is one load
