@@ -25,7 +25,6 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
-import numpy as np
 
 _CACHE: dict = {}
 _LOCK = threading.Lock()
@@ -52,31 +51,34 @@ def compiler_options(backend: str | None = None) -> dict | None:
     return {"xla_gpu_autotune_level": int(level)}
 
 
-def _compile(fn, args, x64: bool = False):
-    # jax.enable_x64 is a thread-local context: a worker thread must enter the caller's
-    with jax.enable_x64(x64):
-        lowered = fn.lower(*args)
-        opts = compiler_options()
-        return lowered.compile(opts) if opts else lowered.compile()
+def _lower(fn, args):
+    return fn.lower(*args)
 
 
-def _x64() -> bool:
-    return jax.dtypes.canonicalize_dtype(np.float64) == np.float64
+def _compile(lowered, opts):
+    return lowered.compile(opts) if opts else lowered.compile()
 
 
 def compiled_all(jobs: list[tuple]) -> list:
-    """Executables of ``[(jitted_fn, args), ...]`` in order, compiling the missing ones in parallel."""
+    """Executables of ``[(jitted_fn, args), ...]`` in order, compiling the missing ones in parallel.
+
+    Tracing and lowering run here, in the calling thread, one program after the other (they hold
+    the GIL anyway); only XLA's compilation runs in the pool.  Tracing in worker threads ran the
+    programs' Python side by side, and lazy imports inside it could race: numpy 2 loads
+    ``numpy.fft`` on first use, and two threads doing so at once recursed until Python gave up
+    (seen once in a CI run of the sharded sweep)."""
     keys = [_key(fn, args) for fn, args in jobs]
     with _LOCK:
         missing = {k: job for k, job in zip(keys, jobs) if k not in _CACHE}
     if missing:
+        lowered = {k: _lower(*job) for k, job in missing.items()}
+        opts = compiler_options()
         parallel = os.environ.get("MOCOMP_PARALLEL_COMPILE", "1") != "0" and len(missing) > 1
-        x64 = _x64()
         if parallel:
             with ThreadPoolExecutor(max_workers=min(len(missing), os.cpu_count() or 1)) as pool:
-                done = dict(zip(missing, pool.map(lambda job: _compile(*job, x64), missing.values())))
+                done = dict(zip(lowered, pool.map(lambda lo: _compile(lo, opts), lowered.values())))
         else:
-            done = {k: _compile(*job, x64) for k, job in missing.items()}
+            done = {k: _compile(lo, opts) for k, lo in lowered.items()}
         with _LOCK:
             _CACHE.update(done)
     with _LOCK:

@@ -35,3 +35,22 @@ def test_bad_autotune_level_is_refused(monkeypatch):
     for backend in ("cpu", "gpu"):
         with pytest.raises(ValueError, match=r"MOCOMP_XLA_AUTOTUNE = 'fast': allowed 0-4"):
             compile_pool.compiler_options(backend)
+
+
+def test_programs_are_traced_in_the_calling_thread(monkeypatch):
+    """Only XLA's compilation runs in the pool: tracing runs the programs' Python, whose lazy
+    imports (numpy 2's ``numpy.fft``) are not safe to run in two threads at once."""
+    import threading
+
+    seen = []
+
+    def traced(x):
+        seen.append(threading.current_thread())
+        return jnp.fft.rfft(x).real
+
+    compile_pool.clear()
+    x = jnp.arange(8.0)
+    fns = [jax.jit(traced), jax.jit(lambda v: traced(v) * 2.0), jax.jit(lambda v: traced(v) + 1.0)]
+    compile_pool.compiled_all([(f, (x,)) for f in fns])
+    assert len(seen) == 3 and all(t is threading.current_thread() for t in seen)
+    compile_pool.clear()
