@@ -32,7 +32,7 @@ the m = 8 kernel spent 132 of its 136 s in XLA's Triton stage before LLVM's 2.9 
 and one store (``io="block"``: the rows are taken from the loaded block by masked sums and put
 back by selects, ``_unstack`` / ``_stack``; bitwise the same arithmetic as ``io="rows"``, which is
 kept for the measurement): the compile fell to 21.6 s at 5.70e9 trace-steps/s (was 140.7 s at
-5.86e9 on the same card; results/bench/h200/lease4).  Taking sin/cos by the branch-free
+5.86e9 on another H200; results/bench/h200/lease3, lease4).  Taking sin/cos by the branch-free
 polynomial (``trig="poly"``) changed nothing there, so the default stays ``libdevice``.  The
 unrolled step is ~3200 Triton ops with 190 loop-carried (128,) tensors; at 255 registers per
 thread ptxas spills ~0.6-1 kB.
