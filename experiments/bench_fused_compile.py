@@ -130,8 +130,9 @@ def triton_ir(spec: dict, batch: int = 256, steps: int = 1120) -> str:
     import jax.numpy as jnp
     from ..models.predictors import make_predictor
     from ..models.predictors.ekf import gpu
+    from .bench import RATE
 
-    ekf = make_predictor("ekf", 28.0, harmonics=spec["harmonics"])
+    ekf = make_predictor("ekf", RATE, harmonics=spec["harmonics"])
     params = ekf.default_params()
     z = jnp.zeros((batch, steps), jnp.float32)
     orig = gpu.pl.pallas_call

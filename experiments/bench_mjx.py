@@ -31,7 +31,8 @@ Systems, each timed as the batched jitted function the library / study code buil
   nothing else, no controller) from the treatment pose plus a small random joint offset, at rest,
   under the constant torque that holds gravity at the treatment pose (``--arm-fast``: the sparse
   mass matrix of ``make_arm(fast=True)``).  Its ``tracking_rmse_mm`` is the RMS drift of the focus
-  from where it started.  Its torque is a loop constant, which XLA may hoist out of the step;
+  from where it started.  (Its torque is a loop constant; on an H100 it ran slightly slower than
+  ``arm_replay``, so a hoisted torque does not make it the easier baseline);
 * ``arm_replay`` -- the other ceiling of ``arm``: the closed loop run once, then its recorded joint
   torques replayed through ``mjx.step`` alone on the same model (``--arm-fast``,
   ``--arm-substeps`` as for ``arm``): the same physics work with inputs that change every step,
@@ -42,8 +43,8 @@ Metric: ``steps_per_s`` = batch x physics steps per trace / run seconds, i.e. in
 (1 kHz ``mjx.step`` calls) for mci and servo -- the predictor's 28 Hz steps are not counted --
 and arm-steps (``mjx.step`` calls: 250 Hz, or 250 S Hz with ``--arm-substeps S``) for the arm.
 ``compile_plus_first_s`` is lowering + XLA compilation + the first call; ``run_s`` is the best
-of ``--repeat`` further calls, each ended by ``block_until_ready``.  ``xla_mem_mb`` is XLA's estimate of the executable's arguments +
-outputs + temporaries (NaN where the backend gives none).  ``tracking_rmse_mm`` is a sanity
+of ``--repeat`` further calls, each ended by ``block_until_ready``.  ``xla_mem_mb`` is XLA's
+estimate of the executable's arguments + outputs + temporaries (NaN where the backend gives none).  ``tracking_rmse_mm`` is a sanity
 check of the simulated motion (RMS of instrument / focus minus true target over the trace; for
 the servo over the evaluated span, the study's ``mci_rmse_mm``).
 
@@ -308,20 +309,25 @@ def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, ampli
                 info={"arm": a, "target_m": target, "q0": q0, "gains": g, "center": center})
 
 
+def _focus_path(model: mjx.Model, q: jax.Array, ctrl: jax.Array, us: jax.Array | None, n: int | None,
+                unroll: int) -> jax.Array:
+    """``mjx.step`` alone from ``q`` at rest: under ``ctrl`` fixed (``us`` None, ``n`` steps) or
+    with ``us[k]`` as the control of step k; the focus positions before each step."""
+    focus = arm.ids(arm.load_model(differentiable=False)).focus
+    d = mjx.forward(model, mjx.make_data(model, impl="jax").replace(qpos=q, ctrl=ctrl))
+    if us is None:
+        def body(dd, _):
+            return mjx.step(model, dd), dd.site_xpos[focus]
+    else:
+        def body(dd, u):
+            return mjx.step(model, dd.replace(ctrl=u)), dd.site_xpos[focus]
+    return jax.lax.scan(body, d, us, length=n, unroll=unroll)[1]
+
+
 def arm_step_rollout(model: mjx.Model, q0: jax.Array, ctrl: jax.Array, n: int, unroll: int = 1) -> jax.Array:
     """``mjx.step`` alone, ``n`` steps from each row of ``q0`` (B, 6) at rest, ``ctrl`` (6,)
     fixed; returns the focus positions (B, n, 3) before each step."""
-    focus = arm.ids(arm.load_model(differentiable=False)).focus
-
-    def one(q):
-        d = mjx.forward(model, mjx.make_data(model, impl="jax").replace(qpos=q, ctrl=ctrl))
-
-        def body(dd, _):
-            return mjx.step(model, dd), dd.site_xpos[focus]
-
-        return jax.lax.scan(body, d, None, length=n, unroll=unroll)[1]
-
-    return jax.vmap(one)(q0)
+    return jax.vmap(lambda q: _focus_path(model, q, ctrl, None, n, unroll))(q0)
 
 
 def arm_step_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, fast: bool = False,
@@ -353,17 +359,7 @@ def arm_replay_rollout(model: mjx.Model, q0: jax.Array, tau: jax.Array, substeps
     """``mjx.step`` alone under a recorded torque sequence ``tau`` (B, T, 6), one torque per control
     period held for ``substeps`` steps, from ``q0`` (6,) at rest; returns the focus positions (B,
     T substeps, 3) before each step."""
-    focus = arm.ids(arm.load_model(differentiable=False)).focus
-
-    def one(tt):
-        d = mjx.forward(model, mjx.make_data(model, impl="jax").replace(qpos=q0))
-
-        def body(dd, u):
-            return mjx.step(model, dd.replace(ctrl=u)), dd.site_xpos[focus]
-
-        return jax.lax.scan(body, d, jnp.repeat(tt, substeps, axis=0), unroll=unroll)[1]
-
-    return jax.vmap(one)(tau)
+    return jax.vmap(lambda tt: _focus_path(model, q0, tt[0], jnp.repeat(tt, substeps, axis=0), None, unroll))(tau)
 
 
 def arm_replay_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, fast: bool = False,

@@ -51,10 +51,6 @@ def compiler_options(backend: str | None = None) -> dict | None:
     return {"xla_gpu_autotune_level": int(level)}
 
 
-def _lower(fn, args):
-    return fn.lower(*args)
-
-
 def _compile(lowered, opts):
     return lowered.compile(opts) if opts else lowered.compile()
 
@@ -71,7 +67,7 @@ def compiled_all(jobs: list[tuple]) -> list:
     with _LOCK:
         missing = {k: job for k, job in zip(keys, jobs) if k not in _CACHE}
     if missing:
-        lowered = {k: _lower(*job) for k, job in missing.items()}
+        lowered = {k: fn.lower(*args) for k, (fn, args) in missing.items()}
         opts = compiler_options()
         parallel = os.environ.get("MOCOMP_PARALLEL_COMPILE", "1") != "0" and len(missing) > 1
         if parallel:

@@ -98,7 +98,7 @@ JACOBIANS = {"dense": mujoco.mjtJacobian.mjJAC_DENSE, "sparse": mujoco.mjtJacobi
 
 
 def load_model(differentiable: bool = True, xml_path: str | Path = XML_PATH,
-               jacobian: str | None = None) -> mujoco.MjModel:
+               jacobian: str | None = None, substeps: int = 1) -> mujoco.MjModel:
     """The arm's MjModel.  ``differentiable`` removes every constraint row (module docstring).
 
     ``jacobian`` ("dense", "sparse", "auto"; None keeps the XML's, auto) sets ``opt.jacobian``,
@@ -106,10 +106,15 @@ def load_model(differentiable: bool = True, xml_path: str | Path = XML_PATH,
     ``factor_m`` / ``solve_m``, also in the Euler integrator's implicit damping) by its pure-JAX
     tree LDL^T (gathers and scatter-adds, no linear-algebra custom call) instead of a dense
     Cholesky (``jax.scipy.linalg.cho_factor`` / ``cho_solve``).  Same equations, other rounding
-    (auto is dense at nv = 6 except on a TPU)."""
+    (auto is dense at nv = 6 except on a TPU).
+
+    ``substeps`` divides the time step (the physics step of ``make_arm(substeps=S)``; the control
+    period stays the XML's time step)."""
     m = mjx_util.load_model(xml_path, differentiable)
     if jacobian is not None:
         m.opt.jacobian = JACOBIANS[jacobian]
+    if substeps != 1:
+        m.opt.timestep = m.opt.timestep / substeps
     return m
 
 
@@ -424,17 +429,8 @@ def make_arm(dtype=jnp.float32, *, jacobian: str | None = None, dls_solve: str =
     if fast:
         jacobian, dls_solve, mass_mul = FAST["jacobian"], FAST["dls_solve"], FAST["mass_mul"]
     opts = ArmOptions(dls_solve, mass_mul, ik_every, substeps)
-    return Arm(model=put_model(physics_model(differentiable=True, jacobian=jacobian, substeps=substeps)),
+    return Arm(model=put_model(load_model(differentiable=True, jacobian=jacobian, substeps=substeps)),
                phys=default_physics(_plain(), dtype), opts=opts)
-
-
-def physics_model(differentiable: bool = True, jacobian: str | None = None, substeps: int = 1) -> mujoco.MjModel:
-    """``load_model`` with the time step divided by ``substeps`` (the physics step of
-    ``make_arm(substeps=S)``; the control period stays the XML's time step)."""
-    m = load_model(differentiable=differentiable, jacobian=jacobian)
-    if substeps != 1:
-        m.opt.timestep = m.opt.timestep / substeps
-    return m
 
 
 def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: jax.Array | None = None,
