@@ -13,9 +13,9 @@ outputs + temporaries), ``device_peak_mb`` the GPU allocator's peak so far in th
 from __future__ import annotations
 
 
-from mocomp.experiments.xla_flags import configure_cpu_flags  # noqa: E402
+from mocomp.experiments.xla_flags import configure  # noqa: E402
 
-configure_cpu_flags()
+configure()
 
 import argparse  # noqa: E402
 import time  # noqa: E402

@@ -18,9 +18,9 @@ in the batch).  Writes ``<out>/ekf_compare_<platform>_<dtype>.csv``.
 """
 from __future__ import annotations
 
-from mocomp.experiments.xla_flags import configure_cpu_flags  # noqa: E402
+from mocomp.experiments.xla_flags import configure  # noqa: E402
 
-configure_cpu_flags()
+configure()
 
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402

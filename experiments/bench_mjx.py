@@ -53,9 +53,9 @@ Prints a table naming the device and machine, and writes ``<out>/mjx_<platform>_
 from __future__ import annotations
 
 
-from mocomp.experiments.xla_flags import configure_compile_cache, configure_cpu_flags  # noqa: E402
+from mocomp.experiments.xla_flags import configure, configure_compile_cache  # noqa: E402
 
-configure_cpu_flags()
+configure()
 
 import argparse  # noqa: E402
 import contextlib  # noqa: E402

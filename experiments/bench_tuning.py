@@ -20,9 +20,9 @@ not run.  ``forward`` is the loss alone, for reference.  Prints a table and writ
 from __future__ import annotations
 
 
-from mocomp.experiments.xla_flags import configure_cpu_flags  # noqa: E402
+from mocomp.experiments.xla_flags import configure  # noqa: E402
 
-configure_cpu_flags()
+configure()
 
 import argparse  # noqa: E402
 import json  # noqa: E402

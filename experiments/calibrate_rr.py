@@ -38,9 +38,9 @@ The printed ``Population(...)`` literal is what ``mocap/rr_synth.py`` holds as i
 from __future__ import annotations
 
 
-from mocomp.experiments.xla_flags import configure_cpu_flags  # noqa: E402
+from mocomp.experiments.xla_flags import configure  # noqa: E402
 
-configure_cpu_flags()
+configure()
 
 import json  # noqa: E402
 import math  # noqa: E402

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 
 # Must be set before JAX initialises (measured: large CPU speed-ups for scans, see README).
-from mocomp.experiments.xla_flags import configure_cpu_flags  # noqa: E402
+from mocomp.experiments.xla_flags import configure  # noqa: E402
 
-configure_cpu_flags()
+configure()
 
 import argparse  # noqa: E402
 import sys  # noqa: E402

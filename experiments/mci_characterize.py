@@ -34,9 +34,9 @@ Writes ``<out>/mci_characteristics.csv`` (quantity, value, unit, paper, method),
 from __future__ import annotations
 
 
-from mocomp.experiments.xla_flags import configure_cpu_flags  # noqa: E402
+from mocomp.experiments.xla_flags import configure  # noqa: E402
 
-configure_cpu_flags()
+configure()
 
 import json  # noqa: E402
 import math  # noqa: E402

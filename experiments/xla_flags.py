@@ -1,4 +1,4 @@
-"""XLA flags set before JAX starts (import this, and call it, before importing jax).
+"""XLA flags set before JAX starts (import this, and call ``configure``, before importing jax).
 
 ``--xla_cpu_use_fusion_emitters=false`` was measured here to speed up scanned filters and MJX
 rollouts on the CPU by one to two orders of magnitude with jaxlib 0.10 (a 6-DOF MJX arm: 2.8e3 ->
@@ -17,6 +17,17 @@ sweep's checked RMSE of the fading AR (300 traces in chunks of 100, a second JAX
 stalled in 5 of 6 45-s runs with the default pool and in none of 10 with 8 threads, at the same
 speed; the results do not depend on the pool size.  ``--xla_cpu_multi_thread_eigen=false`` does
 not help (4 of 4 stalled).
+
+On a GPU, JAX's default reserves 75 % of the card's memory when the backend starts
+(``XLA_PYTHON_CLIENT_PREALLOCATE``), and that reservation costs most of a short run's start-up:
+measured on one H200 (141 GB; BENCHMARKS.md, "Start-up of a warm run"), the first device
+operation of a process took 1.65-2.28 s with it and 0.14-0.15 s with
+``XLA_PYTHON_CLIENT_PREALLOCATE=false`` (0.25-0.30 s with ``XLA_PYTHON_CLIENT_MEM_FRACTION=.05``),
+and a warm ``mocomp run`` of Fig. 9A at 10^4 trials took 8.3 s against 5.5-6.0 s, at the same
+0.11-0.12 s per condition.  So ``configure`` turns preallocation off unless the user chose how
+JAX allocates (any of ``XLA_PYTHON_CLIENT_PREALLOCATE``, ``_MEM_FRACTION``, ``_ALLOCATOR`` set);
+memory is then taken as the programs need it, from the same BFC allocator.  Off a GPU the
+variable is not read.
 """
 from __future__ import annotations
 
@@ -48,6 +59,23 @@ def configure_cpu_flags() -> None:
         os.environ["XLA_FLAGS"] = cpu_flags()
     if not ({"PJRT_NPROC", "NPROC"} & set(os.environ)) and _cpus() < MIN_CPU_THREADS:
         os.environ["PJRT_NPROC"] = str(MIN_CPU_THREADS)
+
+
+GPU_ALLOCATOR_VARS = ("XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_MEM_FRACTION",
+                      "XLA_PYTHON_CLIENT_ALLOCATOR")
+
+
+def configure_gpu_memory() -> None:
+    """No up-front reservation of GPU memory unless the user set how JAX allocates (see above)."""
+    if not any(v in os.environ for v in GPU_ALLOCATOR_VARS):
+        os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+
+
+def configure() -> None:
+    """Everything set before JAX starts its backends: ``configure_cpu_flags`` and
+    ``configure_gpu_memory``.  A value the user set is never changed."""
+    configure_cpu_flags()
+    configure_gpu_memory()
 
 
 def configure_compile_cache(path: str | None = None) -> None:

@@ -7,9 +7,9 @@ Real data lives in ../shared/data beside the checkout; tests that need it use th
 """
 import os
 
-from mocomp.experiments.xla_flags import configure_compile_cache, configure_cpu_flags  # noqa: E402
+from mocomp.experiments.xla_flags import configure, configure_compile_cache  # noqa: E402
 
-configure_cpu_flags()
+configure()
 # the persistent compilation cache the CLI uses: the CLI runs of the kill-and-resume tests and the
 # in-process runs of the same tiny configs then compile each large program once per machine
 configure_compile_cache()

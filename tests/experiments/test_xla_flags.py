@@ -51,3 +51,20 @@ def test_cache_keeps_every_program_on_a_gpu_only(monkeypatch):
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
     finally:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+
+
+def test_gpu_memory_is_not_reserved_up_front_unless_the_user_chose(monkeypatch):
+    """``configure_gpu_memory``: preallocation off by default; any allocator variable of the
+    user's (preallocate, memory fraction, allocator) is left as it is and nothing is added."""
+    for var in xla_flags.GPU_ALLOCATOR_VARS:
+        monkeypatch.delenv(var, raising=False)
+    xla_flags.configure_gpu_memory()
+    assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+    for var, value in (("XLA_PYTHON_CLIENT_PREALLOCATE", "true"), ("XLA_PYTHON_CLIENT_MEM_FRACTION", ".5"),
+                       ("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")):
+        for v in xla_flags.GPU_ALLOCATOR_VARS:
+            monkeypatch.delenv(v, raising=False)
+        monkeypatch.setenv(var, value)
+        xla_flags.configure()
+        assert os.environ[var] == value
+        assert [v for v in xla_flags.GPU_ALLOCATOR_VARS if v in os.environ] == [var]
