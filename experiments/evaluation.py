@@ -39,16 +39,19 @@ def batch_rmse_fn(pred, n_init: int, horizon: int):
 
 
 @functools.lru_cache(maxsize=None)
-def batch_checked_fn(pred, n_init: int, horizon: int, mesh=None, backend: str = "xla"):
+def batch_checked_fn(pred, n_init: int, horizon: int, mesh=None, backend: str = "xla",
+                     per_trace: bool = False):
     """Jitted per-trace (RMSE, sound) over a batch (z, y: (n, T)): see
-    ``models.predictors.batch_rmse_checked``.  With a ``mesh`` of several devices each device
-    runs its share of the trials (``shard_map``: trials are independent, nothing is exchanged);
-    ``n`` must then be a multiple of the device count (``shard_trials`` pads)."""
+    ``models.predictors.batch_rmse_checked`` (``per_trace``: one parameter set per trace).  With
+    a ``mesh`` of several devices each device runs its share of the trials (``shard_map``: trials
+    are independent, nothing is exchanged); ``n`` must then be a multiple of the device count
+    (``shard_trials`` pads)."""
     def f(params, z, y):
-        return batch_rmse_checked(pred, params, z, y, n_init, horizon, backend=backend)
+        return batch_rmse_checked(pred, params, z, y, n_init, horizon, backend=backend,
+                                  per_trace=per_trace)
 
     if mesh is not None and mesh.devices.size > 1:
-        f = shard_over_trials(f, mesh)
+        f = shard_over_trials(f, mesh, split_params=per_trace)
     return jax.jit(f)
 
 

@@ -81,14 +81,16 @@ def shard_trials(x, mesh: jax.sharding.Mesh):
     return jax.device_put(x, NamedSharding(mesh, PartitionSpec(AXIS))), n
 
 
-def shard_over_trials(f, mesh: jax.sharding.Mesh):
+def shard_over_trials(f, mesh: jax.sharding.Mesh, split_params: bool = False):
     """``f(params, *batched)`` run per device on its block of trials (``jax.shard_map``):
-    params replicated, every other argument and every output split on its leading axis.  Used
-    around predictor rollouts, which may be custom kernels XLA cannot partition by itself."""
+    params replicated (``split_params``: split like the rest, one set per trial), every other
+    argument and every output split on its leading axis.  Used around predictor rollouts, which
+    may be custom kernels XLA cannot partition by itself."""
     spec = PartitionSpec(AXIS)
+    pspec = spec if split_params else PartitionSpec()
 
     def wrapped(params, *batched):
-        return jax.shard_map(f, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(batched),
+        return jax.shard_map(f, mesh=mesh, in_specs=(pspec,) + (spec,) * len(batched),
                              out_specs=spec, check_vma=False)(params, *batched)
 
     return wrapped

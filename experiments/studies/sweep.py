@@ -69,9 +69,45 @@ def summarise(cfg, cond, value, name: str, r: np.ndarray) -> dict:
     }
 
 
+#: Pack conditions that share their predictor programs into one call per predictor (see
+#: ``run``): None = where the devices are not CPUs; True / False force it (tests).
+PACK_CONDITIONS: bool | None = None
+
+
+def condition_packs(signatures: list, per_piece: int, chunk: int, pack: bool) -> list[list[int]]:
+    """Indices of the conditions computed together, in order of their first condition: conditions
+    of equal ``signatures`` (the same predictor programs), ``chunk // per_piece`` of them at a time
+    (a piece then holds at most ``chunk`` traces); one each where ``pack`` is False."""
+    k = max(1, chunk // per_piece) if pack else 1
+    groups: dict = {}
+    for ci, sig in enumerate(signatures):
+        groups.setdefault(sig, []).append(ci)
+    return sorted(g[i:i + k] for g in groups.values() for i in range(0, len(g), k))
+
+
+def _pack_label(cfg, cis: list[int], n_conds: int) -> str:
+    vals = [cfg.sweep.values[ci] for ci in cis]
+    if len(cis) == 1:
+        return f"condition {cis[0] + 1}/{n_conds} {cfg.sweep.param}={vals[0]:g}"
+    which = (f"{cis[0] + 1}-{cis[-1] + 1}" if cis == list(range(cis[0], cis[-1] + 1))
+             else ",".join(str(ci + 1) for ci in cis))
+    return f"conditions {which}/{n_conds} {cfg.sweep.param}={','.join(f'{v:g}' for v in vals)}"
+
+
 def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
-    """Every condition x predictor of ``cfg``; per-trial RMSEs kept in ``_trials``."""
+    """Every condition x predictor of ``cfg``; per-trial RMSEs kept in ``_trials``.
+
+    On GPUs a call of 10^4 traces leaves most of the card idle and its cost is mostly the fixed
+    cost of the scan's steps, so conditions that share their programs (the same trace length,
+    initialisation, horizon, predictors and backends: all of Fig. 9A's noise levels) are packed,
+    up to ``eval.chunk`` traces per piece, into one call per predictor with one parameter set per
+    trace (``batch_rmse_checked(per_trace=True)``; the fused EKF kernel, which takes one set,
+    still runs once per condition).  Per trace the arithmetic is that of the unpacked call; the
+    numbers agree to float32 rounding (tested on the CPU, where packing is off by default:
+    there, calls of ``CPU_BLOCK`` trials keep results bit-identical across chunk sizes).
+    """
     import jax
+    import jax.numpy as jnp
 
     from mocomp.mocap.sensor import sample_times
     from mocomp.models.predictors import backend_for
@@ -86,38 +122,66 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     ev = cfg.eval
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), ev.trials)
     n_chunks = math.ceil(ev.trials / ev.chunk)
-    ctx.expect(len(conds) * n_chunks)
-    rows, trials = [], {}
-    for ci, (value, cond) in enumerate(zip(cfg.sweep.values, conds)):
-        fs = cond.sensor.rate_hz
-        t = sample_times(cond.eval.init_s + cond.eval.eval_s, fs, ctx.dtype)
-        n_init = int(math.floor(cond.eval.init_s * fs + 1e-9))
-        setups = [predictor_setup(p, cond, ctx.dtype) for p in cond.predictors]
-        backends = [backend_for(p.name, p.static) for p in cond.predictors]  # fused = true: "kernel"
+    times = [sample_times(c.eval.init_s + c.eval.eval_s, c.sensor.rate_hz, ctx.dtype) for c in conds]
+    n_inits = [int(math.floor(c.eval.init_s * c.sensor.rate_hz + 1e-9)) for c in conds]
+    setups = [[predictor_setup(p, c, ctx.dtype) for p in c.predictors] for c in conds]
+    backends = [[backend_for(p.name, p.static) for p in c.predictors] for c in conds]  # fused: "kernel"
+    sigs = [(int(t.shape[0]), n, c.total_horizon, tuple(pred for pred, _ in s), tuple(b))
+            for t, n, c, s, b in zip(times, n_inits, conds, setups, backends)]
+    pack = PACK_CONDITIONS if PACK_CONDITIONS is not None else mesh.devices.flat[0].platform != "cpu"
+    packs = condition_packs(sigs, min(ev.chunk, ev.trials), ev.chunk, pack and jax.process_count() == 1)
+    ctx.expect(len(packs) * n_chunks)
 
-        def compute(lo, hi):
-            parts = {pc.name: [] for pc in cfg.predictors}
-            for blo, bhi in trial_blocks(hi - lo, mesh):
-                block_keys, n = shard_trials(keys[lo + blo:lo + bhi], mesh)
-                y, z = source(block_keys, cond, t)
-                programs = compiled_all([(batch_checked_fn(pred, n_init, cond.total_horizon, mesh, backend),
-                                          (params, z, y)) for (pred, params), backend in zip(setups, backends)])
-                for (pred, params), program, pc in zip(setups, programs, cfg.predictors):
-                    r, sound = program(params, z, y)
+    def compute(cis, lo, hi):
+        c0 = cis[0]
+        parts = {(ci, pc.name): [] for ci in cis for pc in cfg.predictors}
+        for blo, bhi in trial_blocks(hi - lo, mesh):
+            block_keys, n = shard_trials(keys[lo + blo:lo + bhi], mesh)
+            npad = block_keys.shape[0]
+            traces = [source(block_keys, conds[ci], times[ci]) for ci in cis]  # (y, z) per condition
+            jobs, calls = [], []
+            for j, pc in enumerate(cfg.predictors):
+                pred, backend = setups[c0][j][0], backends[c0][j]
+                if len(cis) > 1 and backend == "xla":  # the pack in one call, a parameter set per trace
+                    params = jax.tree.map(
+                        lambda *xs: jnp.concatenate([jnp.broadcast_to(x, (npad,) + jnp.shape(x)) for x in xs]),
+                        *[setups[ci][j][1] for ci in cis])
+                    y = jnp.concatenate([tr[0] for tr in traces])
+                    z = jnp.concatenate([tr[1] for tr in traces])
+                    fn = batch_checked_fn(pred, n_inits[c0], conds[c0].total_horizon, mesh, backend, per_trace=True)
+                    jobs.append((fn, (params, z, y)))
+                    calls.append((pc.name, cis))
+                else:
+                    fn = batch_checked_fn(pred, n_inits[c0], conds[c0].total_horizon, mesh, backend)
+                    for ci, (y, z) in zip(cis, traces):
+                        jobs.append((fn, (setups[ci][j][1], z, y)))
+                        calls.append((pc.name, [ci]))
+            programs = compiled_all(jobs)
+            for (name, cs), program, (_, args) in zip(calls, programs, jobs):
+                r, sound = program(*args)
+                r, sound = gather_trials(r, npad * len(cs)), gather_trials(sound, npad * len(cs))
+                for i, ci in enumerate(cs):
+                    rows_i = slice(i * npad, i * npad + n)
                     # a diverged trace is stored as NaN: counted, never averaged in
-                    parts[pc.name].append(np.where(gather_trials(sound, n), gather_trials(r, n), np.nan))
-            return {name: np.concatenate(v) for name, v in parts.items()}
+                    parts[(ci, name)].append(np.where(sound[rows_i], r[rows_i], np.nan))
+        if len(cis) == 1:
+            return {name: np.concatenate(v) for (_, name), v in parts.items()}
+        return {f"{name}/{ci}": np.concatenate(v) for (ci, name), v in parts.items()}
 
-        per_pred = {p.name: [] for p in cfg.predictors}
+    per_cond = {(ci, pc.name): [] for ci in range(len(conds)) for pc in cfg.predictors}
+    for cis in packs:
+        key = "c" + "-".join(f"{ci:04d}" for ci in cis)
         for k in range(n_chunks):
             lo, hi = k * ev.chunk, min(ev.trials, (k + 1) * ev.chunk)
-            chunk = ctx.piece(f"c{ci:04d}_t{lo:09d}", lambda: compute(lo, hi),
-                              f"condition {ci + 1}/{len(conds)} {cfg.sweep.param}={value:g} "
-                              f"trials {lo}-{hi - 1}")
-            for name in per_pred:
-                per_pred[name].append(chunk[name])
+            chunk = ctx.piece(f"{key}_t{lo:09d}", lambda: compute(cis, lo, hi),
+                              f"{_pack_label(cfg, cis, len(conds))} trials {lo}-{hi - 1}")
+            for ci in cis:
+                for pc in cfg.predictors:
+                    per_cond[(ci, pc.name)].append(chunk[pc.name if len(cis) == 1 else f"{pc.name}/{ci}"])
+    rows, trials = [], {}
+    for ci, (value, cond) in enumerate(zip(cfg.sweep.values, conds)):
         for pc in cfg.predictors:
-            r = np.concatenate(per_pred[pc.name])
+            r = np.concatenate(per_cond[(ci, pc.name)])
             trials[f"{pc.name}/{ci}"] = r
             rows.append(summarise(cfg, cond, value, pc.name, r))
     table = pd.DataFrame(rows, columns=RESULT_COLUMNS)

@@ -154,15 +154,22 @@ def rmse_checked(predictor: Predictor, params, z: jax.Array, y: jax.Array, n_ini
 
 
 def batch_rmse_checked(predictor: Predictor, params, z: jax.Array, y: jax.Array, n_init: int,
-                       horizon: int, *, backend: str = "xla"):
+                       horizon: int, *, backend: str = "xla", per_trace: bool = False):
     """``rmse_checked`` for every trace of ``z``, ``y`` (B, T).
 
     ``backend="xla"``: ``jax.vmap`` of ``rmse_checked``.  ``backend="kernel"`` (predictors that
     list it in ``backends``, the EKF): the same numbers through its fused kernel (the Triton
     kernel on a GPU, the C++ kernel on a CPU where it compiled), else XLA (the CPU kernel warns
     once).  A predictor without a kernel refuses ``"kernel"`` (``check_backend``).
+
+    ``per_trace=True``: every leaf of ``params`` has a leading axis of B, one parameter set per
+    trace (several conditions of a sweep in one call); XLA only.
     """
     check_backend(predictor, backend)
+    if per_trace:
+        if backend != "xla":
+            raise ValueError(f"{predictor.name}: per-trace parameters need backend='xla', got {backend!r}")
+        return jax.vmap(lambda p, zz, yy: rmse_checked(predictor, p, zz, yy, n_init, horizon))(params, z, y)
     if backend == "kernel":
         out = predictor.kernel_rmse_checked(params, z, y, n_init, horizon)
         if out is not None:

@@ -1,0 +1,83 @@
+"""Packed sweep conditions (``sweep.PACK_CONDITIONS``, on by default off CPUs): conditions that
+share their predictor programs run in one call per predictor with a parameter set per trace.
+Reference: the same sweep unpacked (one call per condition, the CPU default); per-trial RMSEs
+agree to 1e-5 relative (float32 rounding of the same arithmetic in other vector lanes)."""
+import numpy as np
+import pytest
+
+from mocomp.experiments import runner
+from mocomp.experiments.studies import sweep
+
+CONFIG = """
+kind = "sweep"
+name = "packs"
+[eval]
+init_s = 12.0
+eval_s = 2.0
+trials = 3
+chunk = {chunk}
+[sweep]
+param = "sensor.sigma_mm"
+values = [0.3, 1.0, 2.5]
+[predictors.ar]
+order = 10
+[predictors.fading_ar]
+order = 10
+[predictors.ekf]
+[predictors.wflc]
+[predictors.last_cycle]
+"""
+
+
+def test_condition_packs_group_equal_signatures_up_to_the_chunk():
+    sigs = ["a", "a", "b", "a", "b"]
+    assert sweep.condition_packs(sigs, 10, 30, True) == [[0, 1, 3], [2, 4]]
+    assert sweep.condition_packs(sigs, 10, 20, True) == [[0, 1], [2, 4], [3]]
+    assert sweep.condition_packs(sigs, 10, 19, True) == [[0], [1], [2], [3], [4]]
+    assert sweep.condition_packs(sigs, 10, 30, False) == [[0], [1], [2], [3], [4]]
+
+
+def _run(tmp_path, name, chunk, pack, monkeypatch, lines):
+    monkeypatch.setattr(sweep, "PACK_CONDITIONS", pack)
+    cfg = tmp_path / f"{name}.toml"
+    cfg.write_text(CONFIG.format(chunk=chunk))
+    _, res = runner.run_study(cfg, tmp_path / name, log=lines.append)
+    return res
+
+
+def test_packed_sweep_equals_the_unpacked_one(tmp_path, monkeypatch):
+    from mocomp.experiments import evaluation
+
+    plain_lines, packed_lines = [], []
+    plain = _run(tmp_path, "plain", 3, False, monkeypatch, plain_lines)
+    evaluation.batch_checked_fn.cache_clear()
+    packed = _run(tmp_path, "packed", 9, True, monkeypatch, packed_lines)
+    assert any("conditions 1-3/3" in line for line in packed_lines), packed_lines
+    assert not any("conditions" in line for line in plain_lines)
+    # one per-trace program per predictor for the pack, nothing per condition
+    assert evaluation.batch_checked_fn.cache_info().currsize == 5
+    a, b = plain.arrays["_trials"], packed.arrays["_trials"]
+    assert sorted(a) == sorted(b) and len(a) == 15
+    for k in a:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=0, err_msg=k)
+    ta, tb = plain.tables[""], packed.tables[""]
+    assert list(ta["predictor"]) == list(tb["predictor"]) and list(ta["value"]) == list(tb["value"])
+    np.testing.assert_allclose(tb["rmse_mean_mm"], ta["rmse_mean_mm"], rtol=1e-5)
+
+
+def test_an_interrupted_packed_sweep_resumes_to_the_uninterrupted_csv(tmp_path, monkeypatch, stop_and_resume):
+    """chunk 6 of 3 trials: packs of two conditions ([1, 2], [3]); stopped after the first."""
+    monkeypatch.setattr(sweep, "PACK_CONDITIONS", True)
+    cfg = tmp_path / "r.toml"
+    cfg.write_text(CONFIG.format(chunk=6))
+    seen = stop_and_resume(cfg, "packs", ["packs.csv"], n_first=1)
+    assert [k for k, _ in seen] == ["c0000-0001_t000000000", "c0002_t000000000"]
+
+
+def test_per_trace_parameters_need_the_xla_backend():
+    from mocomp.models.predictors import batch_rmse_checked, make_predictor
+
+    pred = make_predictor("ekf", 28.0)
+    with pytest.raises(ValueError, match="per-trace parameters need backend='xla'"):
+        batch_rmse_checked(pred, pred.default_params(), np.zeros((2, 400)), np.zeros((2, 400)), 300, 1,
+                           backend="kernel", per_trace=True)
