@@ -7,12 +7,15 @@ what is measured):
 
 1. **Fig. 9A at ``--trials`` trials per point, cold**: the whole ``mocomp run`` (Python start-up
    included) with an empty persistent compilation cache, predictor programs compiled side by side
-   (``experiments.compile_pool``); then the same **warm** (the cache the cold run filled); then
-   cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B; then
+   (``experiments.compile_pool``), the ten noise levels packed into one call per predictor
+   (``eval.chunk`` = 10 x trials; ``studies.sweep.run``); then the same **warm** (the cache the
+   cold run filled), warm with JAX's up-front GPU memory reservation
+   (``XLA_PYTHON_CLIENT_PREALLOCATE=true``; ``xla_flags.configure_gpu_memory``) and warm with one
+   condition per call (``eval.chunk`` = trials), for the A/Bs; then cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B; then
    cold with ``MOCOMP_XLA_AUTOTUNE=xla`` (XLA's own autotuning, which ``experiments.compile_pool``
    switches off by default on a GPU).
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
-   (``mocomp bench mjx --systems arm arm_step``), default and ``--arm-fast``, with the IK at
+   (``mocomp bench mjx --systems arm arm_step arm_replay``), default and ``--arm-fast``, with the IK at
    every period and at the 12 ms cycle, on the 4 ms model and with 4 physics substeps.
 3. **The fused EKF kernel**: cold compile (empty cache) and trace-steps/s beside the XLA EKF
    (``mocomp bench predictors --predictors ekf ekf_fused``).
@@ -67,18 +70,27 @@ def main(argv=None) -> int:
 
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(__file__).resolve().parents[1] / "configs" / "fig9a_noise.toml"  # from any folder
+        import tomllib
+
+        n_values = len(tomllib.loads(config.read_text())["sweep"]["values"])
+        # a piece of every noise level's trials: the conditions are packed into one call per predictor
         run_f9 = [*mocomp, "run", str(config), "--set", f"eval.trials={args.trials}",
-                  "--set", f"eval.chunk={args.trials}", "--out", str(Path(tmp) / "f9")]
+                  "--set", f"eval.chunk={args.trials * n_values}", "--out", str(Path(tmp) / "f9")]
+        unpacked = [*run_f9[:-4], "--set", f"eval.chunk={args.trials}", *run_f9[-2:]]
         if "fig9a" not in args.skip:
             cache = str(Path(tmp) / "cache_parallel")
             step("fig9a cold (parallel compile)", run_f9, "suite_fig9a_cold.log", JAX_COMPILATION_CACHE_DIR=cache)
             step("fig9a warm (persistent cache)", run_f9, "suite_fig9a_warm.log", JAX_COMPILATION_CACHE_DIR=cache)
+            step("fig9a warm, GPU memory preallocated (JAX's default)", run_f9, "suite_fig9a_warm_prealloc.log",
+                 JAX_COMPILATION_CACHE_DIR=cache, XLA_PYTHON_CLIENT_PREALLOCATE="true")
+            step("fig9a warm, one condition per call (chunk = trials)", unpacked, "suite_fig9a_warm_unpacked.log",
+                 JAX_COMPILATION_CACHE_DIR=cache)
             step("fig9a cold (serial compile)", run_f9, "suite_fig9a_cold_serial.log",
                  JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_serial"), MOCOMP_PARALLEL_COMPILE="0")
             step("fig9a cold (XLA's default autotuning)", run_f9, "suite_fig9a_cold_xla_autotune.log",
                  JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_xla_autotune"), MOCOMP_XLA_AUTOTUNE="xla")
         if "arm" not in args.skip:
-            arm = [*mocomp, "bench", "mjx", "--systems", "arm", "arm_step", "--batch", str(args.arm_batch),
+            arm = [*mocomp, "bench", "mjx", "--systems", "arm", "arm_step", "arm_replay", "--batch", str(args.arm_batch),
                    "--seconds", "1", "--repeat", "2", "--arm-ik-every", "1", "3", "--arm-substeps", "1", "4",
                    "--out", str(out)]
             step("arm + arm_step (default)", arm, "suite_arm.log")
