@@ -5,6 +5,8 @@
 Runs, one after the other on the same card, each in its own process (a cold process is part of
 what is measured):
 
+0. **Process start-up** (``mocomp bench startup``): importing JAX, the devices and the first
+   device operation, in fresh processes, for each way JAX can take GPU memory.
 1. **Fig. 9A at ``--trials`` trials per point, cold**: the whole ``mocomp run`` (Python start-up
    included) with an empty persistent compilation cache, predictor programs compiled side by side
    (``experiments.compile_pool``), the ten noise levels packed into one call per predictor
@@ -54,7 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=10000)
     ap.add_argument("--arm-batch", type=int, default=32768)
     ap.add_argument("--ekf-batch", type=int, default=100000)
-    ap.add_argument("--skip", nargs="*", default=[], choices=["fig9a", "arm", "ekf", "fused"])
+    ap.add_argument("--skip", nargs="*", default=[], choices=["startup", "fig9a", "arm", "ekf", "fused"])
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -77,6 +79,9 @@ def main(argv=None) -> int:
         run_f9 = [*mocomp, "run", str(config), "--set", f"eval.trials={args.trials}",
                   "--set", f"eval.chunk={args.trials * n_values}", "--out", str(Path(tmp) / "f9")]
         unpacked = [*run_f9[:-4], "--set", f"eval.chunk={args.trials}", *run_f9[-2:]]
+        if "startup" not in args.skip:
+            step("process start-up per GPU allocator", [*mocomp, "bench", "startup", "--out", str(out)],
+                 "suite_startup.log")
         if "fig9a" not in args.skip:
             cache = str(Path(tmp) / "cache_parallel")
             step("fig9a cold (parallel compile)", run_f9, "suite_fig9a_cold.log", JAX_COMPILATION_CACHE_DIR=cache)

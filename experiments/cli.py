@@ -82,7 +82,7 @@ def _cmd_mci(args) -> int:
 
 
 BENCH_SUITES = {"predictors": "bench", "compare": "bench_compare", "mjx": "bench_mjx", "suite": "bench_suite",
-                "fused": "bench_fused_compile"}
+                "fused": "bench_fused_compile", "startup": "bench_startup"}
 
 
 def _cmd_bench(args) -> int:
@@ -261,7 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_cmd_mci)
     b = sub.add_parser("bench", help="benchmarks (BENCHMARKS.md): predictors (trace-steps/s), compare "
                                      "(EKF vs NumPy loop vs dynamax), mjx (MCI, servo, arm steps/s), "
-                                     "fused (the fused EKF kernel's compile per variant), suite (all GPU rows)")
+                                     "fused (the fused EKF kernel's compile per variant), startup (JAX's start-up "
+                                     "per GPU allocator), suite (all GPU rows)")
     b.add_argument("suite", choices=sorted(BENCH_SUITES))
     b.add_argument("args", nargs=argparse.REMAINDER, help="options of the suite (--help for them)")
     b.set_defaults(func=_cmd_bench)

@@ -57,10 +57,12 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     monkeypatch.setattr(bench_suite, "_run", lambda cmd, log, env=None: (seen.append(cmd), (0.0, 0))[1])
     monkeypatch.chdir(tmp_path)
     assert bench_suite.main(["--out", str(tmp_path / "b"), "--trials", "10"]) == 0
+    assert seen[0][-4:-2] == ["bench", "startup"]
+    seen = seen[1:]
     config = seen[0][seen[0].index("run") + 1]
     assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
     table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
-    assert len(table) == len(seen) == 10 and (table.rc == 0).all()
+    assert len(table) == len(seen) + 1 == 11 and (table.rc == 0).all()
     assert all("eval.chunk=100" in c for c in seen[:3])  # a piece of 10 noise levels x 10 trials
     assert "eval.chunk=10" in seen[3] and "eval.chunk=100" not in seen[3]  # the unpacked A/B
 
@@ -126,3 +128,14 @@ def test_triton_cpu_compile_of_the_kernel_or_a_reason(monkeypatch):
         assert row["triton_cpu_s"] > 0 and row["ptx_chars"] > 0 and row["top_pass_s"] > 0, row
     monkeypatch.setitem(sys.modules, "triton", None)  # import fails as if not installed
     assert "not installed" in triton_cpu_stats(spec, timeout=1)["triton_note"]
+
+
+def test_bench_startup_writes_one_row_per_process(tmp_path):
+    """``mocomp bench startup``: a fresh process per variant and repeat, its phase times positive."""
+    from mocomp.experiments import bench_startup
+
+    assert bench_startup.main(["--out", str(tmp_path), "--repeat", "1", "--variants", "no_preallocation"]) == 0
+    table = pd.read_csv(tmp_path / "startup_cpu.csv")
+    assert list(table["variant"]) == ["no_preallocation"]
+    assert (table[["import_jax_s", "devices_s", "first_op_s"]] > 0).all().all()
+    assert bench_startup.main(["--out", str(tmp_path), "--repeat", "0"]) == 2
