@@ -54,3 +54,70 @@ def test_programs_are_traced_in_the_calling_thread(monkeypatch):
     compile_pool.compiled_all([(f, (x,)) for f in fns])
     assert len(seen) == 3 and all(t is threading.current_thread() for t in seen)
     compile_pool.clear()
+
+
+@pytest.fixture
+def exec_cache(tmp_path, monkeypatch):
+    """The cross-process executable cache on (it is on by default on GPUs only), in ``tmp_path``."""
+    monkeypatch.setattr(compile_pool, "EXEC_CACHE", True)
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    compile_pool.clear()
+    yield tmp_path / "mocomp-exec"
+    compile_pool.clear()
+    jax.config.update("jax_compilation_cache_dir", old)
+
+
+def test_a_named_program_is_loaded_without_tracing_or_compiling(exec_cache, monkeypatch):
+    """Second 'process' (in-memory cache cleared): the executable comes from disk -- nothing is
+    lowered or compiled -- and gives the fresh program's numbers bit for bit.  An unnamed program
+    is not kept."""
+    from mocomp.experiments.evaluation import batch_checked_fn
+    from mocomp.models.predictors import make_predictor
+
+    pred = make_predictor("ar", 28.0, order=10)
+    fn = batch_checked_fn(pred, 300, 1)
+    assert "ARPredictor(order=10" in fn.stable_id
+    params = pred.default_params()
+    z = jnp.sin(jnp.arange(2 * 400, dtype=jnp.float32).reshape(2, 400) * 0.2)
+    unnamed = jax.jit(lambda x: x * 3.0)
+    fresh, _ = compile_pool.compiled_all([(fn, (params, z, z)), (unnamed, (z,))])
+    assert len(list(exec_cache.glob("*.pkl"))) == 1
+    want = fresh(params, z, z)
+    compile_pool.clear()
+
+    def refuse(*a, **k):
+        raise AssertionError("compiled again")
+
+    monkeypatch.setattr(compile_pool, "_compile", refuse)
+    (loaded,) = compile_pool.compiled_all([(fn, (params, z, z))])
+    for a, b in zip(loaded(params, z, z), want):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_key_changes_with_the_source_the_shapes_and_the_environment(exec_cache, monkeypatch):
+    fn = compile_pool.name_program(jax.jit(lambda x: x + 1.0), "plus_one")
+    x = jnp.zeros(3)
+    base = compile_pool._exec_path(fn, (x,))
+    assert base is not None and compile_pool._exec_path(fn, (x,)) == base
+    assert compile_pool._exec_path(fn, (jnp.zeros(4),)) != base
+    assert compile_pool._exec_path(fn, (jnp.zeros(3, jnp.int32),)) != base
+    monkeypatch.setenv("MOCOMP_EXAMPLE", "1")
+    assert compile_pool._exec_path(fn, (x,)) != base
+    monkeypatch.delenv("MOCOMP_EXAMPLE")
+    monkeypatch.setattr(compile_pool, "_source_digest", lambda: "edited")
+    assert compile_pool._exec_path(fn, (x,)) != base
+    monkeypatch.setattr(compile_pool, "EXEC_CACHE", False)
+    assert compile_pool._exec_path(fn, (x,)) is None
+
+
+def test_a_broken_file_is_ignored_and_an_address_is_never_a_name(exec_cache):
+    fn = compile_pool.name_program(jax.jit(lambda x: x * 2.0), "times_two")
+    x = jnp.arange(3.0)
+    path = compile_pool._exec_path(fn, (x,))
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not a pickle")
+    (p,) = compile_pool.compiled_all([(fn, (x,))])
+    np.testing.assert_array_equal(np.asarray(p(x)), [0.0, 2.0, 4.0])
+    unnamed = compile_pool.name_program(jax.jit(lambda x: x), object())
+    assert not hasattr(unnamed, "stable_id")
