@@ -109,6 +109,13 @@ def test_the_key_changes_with_the_source_the_shapes_and_the_environment(exec_cac
     assert compile_pool._exec_path(fn, (x,)) != base
     monkeypatch.setattr(compile_pool, "EXEC_CACHE", False)
     assert compile_pool._exec_path(fn, (x,)) is None
+    monkeypatch.setattr(compile_pool, "EXEC_CACHE", None)  # then MOCOMP_EXEC_CACHE, else GPUs only
+    monkeypatch.setenv("MOCOMP_EXEC_CACHE", "1")
+    assert compile_pool._exec_path(fn, (x,)) is not None
+    monkeypatch.setenv("MOCOMP_EXEC_CACHE", "0")
+    assert compile_pool._exec_path(fn, (x,)) is None
+    monkeypatch.delenv("MOCOMP_EXEC_CACHE")
+    assert (compile_pool._exec_path(fn, (x,)) is None) == (jax.default_backend() != "gpu")
 
 
 def test_a_broken_file_is_ignored_and_an_address_is_never_a_name(exec_cache):
