@@ -10,8 +10,10 @@ those of the plain ``jit`` call: the same program goes through the same XLA pipe
 ``MOCOMP_PARALLEL_COMPILE=0`` compiles one after the other (for measurements).
 
 **Executables kept across processes.**  JAX's persistent cache is keyed by the lowered program, so
-a warm run still traces and lowers every program before it finds the executable: about 1 s of a
-warm Fig. 9A on a GPU.  A program that names itself (``stable_id``, set by ``name_program``: the
+a warm run still traces and lowers every program before it finds the executable.  Measured on one
+H200 (results/bench/h200/lease5, warm Fig. 9A at 10^4 trials): its one piece took 2.58 s with the
+executables kept and 3.15 s without, the whole process 6.61 s against 6.68 s (the rest of the
+process varied by as much).  A program that names itself (``stable_id``, set by ``name_program``: the
 predictor's full dataclass repr and the static arguments) is also kept here, serialized
 (``jax.experimental.serialize_executable``), under ``<jax_compilation_cache_dir>/mocomp-exec``,
 keyed by its name, its arguments' shapes, dtypes and shardings, and a fingerprint of everything

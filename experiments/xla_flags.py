@@ -19,15 +19,16 @@ speed; the results do not depend on the pool size.  ``--xla_cpu_multi_thread_eig
 not help (4 of 4 stalled).
 
 On a GPU, JAX's default reserves 75 % of the card's memory when the backend starts
-(``XLA_PYTHON_CLIENT_PREALLOCATE``), and that reservation costs most of a short run's start-up:
-measured on one H200 (141 GB; BENCHMARKS.md, "Start-up of a warm run"), the first device
-operation of a process took 1.65-2.28 s with it and 0.14-0.15 s with
-``XLA_PYTHON_CLIENT_PREALLOCATE=false`` (0.25-0.30 s with ``XLA_PYTHON_CLIENT_MEM_FRACTION=.05``),
-and a warm ``mocomp run`` of Fig. 9A at 10^4 trials took 8.3 s against 5.5-6.0 s, at the same
-0.11-0.12 s per condition.  So ``configure`` turns preallocation off unless the user chose how
-JAX allocates (any of ``XLA_PYTHON_CLIENT_PREALLOCATE``, ``_MEM_FRACTION``, ``_ALLOCATOR`` set);
-memory is then taken as the programs need it, from the same BFC allocator.  Off a GPU the
-variable is not read.
+(``XLA_PYTHON_CLIENT_PREALLOCATE``), and that reservation is a large part of a short run's
+start-up.  Measured on one H200 (141 GB; ``mocomp bench startup``, results/bench/h200/lease5):
+the first device operation of a process took 1.91-2.03 s with it and 0.17 s with
+``XLA_PYTHON_CLIENT_PREALLOCATE=false`` (0.31-0.32 s with ``XLA_PYTHON_CLIENT_MEM_FRACTION=.05``);
+a warm ``mocomp run`` of Fig. 9A at 10^4 trials took 7.10 s with it and 6.61 s without (the
+first large call then pays about 0.9 s growing the pool, so the net gain is 0.5 s), and the EKF
+and arm benchmarks ran at the same rates (3.64e8 and 5.65e9 trace-steps/s, 5.2e7 arm-steps/s).
+So ``configure`` turns preallocation off unless the user chose how JAX allocates (any of
+``XLA_PYTHON_CLIENT_PREALLOCATE``, ``_MEM_FRACTION``, ``_ALLOCATOR`` set); memory is then taken
+as the programs need it, from the same BFC allocator.  Off a GPU the variable is not read.
 """
 from __future__ import annotations
 

@@ -102,7 +102,10 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     initialisation, horizon, predictors and backends: all of Fig. 9A's noise levels) are packed,
     up to ``eval.chunk`` traces per piece, into one call per predictor with one parameter set per
     trace (``batch_rmse_checked(per_trace=True)``; the fused EKF kernel, which takes one set,
-    still runs once per condition).  Per trace the arithmetic is that of the unpacked call; the
+    still runs once per condition).  Measured on one H200 (results/bench/h200/lease5), a warm
+    Fig. 9A at 10^4 trials: 6.61 s packed (``eval.chunk`` = 10^5, one piece of 2.58 s) against
+    7.36 s unpacked (``eval.chunk`` = 10^4: first condition 2.84 s, then 0.11-0.12 s each).
+    Per trace the arithmetic is that of the unpacked call; the
     numbers agree to float32 rounding (tested on the CPU, where packing is off by default:
     there, calls of ``CPU_BLOCK`` trials keep results bit-identical across chunk sizes).
     """
