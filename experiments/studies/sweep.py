@@ -85,6 +85,15 @@ def condition_packs(signatures: list, per_piece: int, chunk: int, pack: bool) ->
     return sorted(g[i:i + k] for g in groups.values() for i in range(0, len(g), k))
 
 
+def _same_params(plist: list) -> bool:
+    """Whether every condition of a pack gives the predictor the same parameters."""
+    import jax
+
+    first = [np.asarray(x) for x in jax.tree.leaves(plist[0])]
+    return all(len(first) == len(leaves) and all(np.array_equal(a, np.asarray(b)) for a, b in zip(first, leaves))
+               for leaves in (jax.tree.leaves(p) for p in plist[1:]))
+
+
 def _pack_label(cfg, cis: list[int], n_conds: int) -> str:
     vals = [cfg.sweep.values[ci] for ci in cis]
     if len(cis) == 1:
@@ -100,8 +109,10 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     On GPUs a call of 10^4 traces leaves most of the card idle and its cost is mostly the fixed
     cost of the scan's steps, so conditions that share their programs (the same trace length,
     initialisation, horizon, predictors and backends: all of Fig. 9A's noise levels) are packed,
-    up to ``eval.chunk`` traces per piece, into one call per predictor with one parameter set per
-    trace (``batch_rmse_checked(per_trace=True)``; the fused EKF kernel, which takes one set,
+    up to ``eval.chunk`` traces per piece, into one call per predictor: the unpacked program where
+    every condition gives the predictor the same parameters (in Fig. 9A all but the EKF, whose
+    sigma_R follows the sensor), else one parameter set per trace
+    (``batch_rmse_checked(per_trace=True)``; the fused EKF kernel, which takes one set, then
     still runs once per condition).  Measured on one H200 (results/bench/h200/lease5), a warm
     Fig. 9A at 10^4 trials: 6.61 s packed (``eval.chunk`` = 10^5, one piece of 2.58 s) against
     7.36 s unpacked (``eval.chunk`` = 10^4: first condition 2.84 s, then 0.11-0.12 s each).
@@ -143,16 +154,23 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
             npad = block_keys.shape[0]
             traces = [source(block_keys, conds[ci], times[ci]) for ci in cis]  # (y, z) per condition
             jobs, calls = [], []
+            if len(cis) > 1:
+                y_all = jnp.concatenate([tr[0] for tr in traces])
+                z_all = jnp.concatenate([tr[1] for tr in traces])
             for j, pc in enumerate(cfg.predictors):
                 pred, backend = setups[c0][j][0], backends[c0][j]
-                if len(cis) > 1 and backend == "xla":  # the pack in one call, a parameter set per trace
+                plist = [setups[ci][j][1] for ci in cis]
+                shared = len(cis) > 1 and _same_params(plist)
+                if shared:  # the pack in one call of the unpacked program
+                    fn = batch_checked_fn(pred, n_inits[c0], conds[c0].total_horizon, mesh, backend)
+                    jobs.append((fn, (plist[0], z_all, y_all)))
+                    calls.append((pc.name, cis))
+                elif len(cis) > 1 and backend == "xla":  # the pack in one call, a parameter set per trace
                     params = jax.tree.map(
                         lambda *xs: jnp.concatenate([jnp.broadcast_to(x, (npad,) + jnp.shape(x)) for x in xs]),
-                        *[setups[ci][j][1] for ci in cis])
-                    y = jnp.concatenate([tr[0] for tr in traces])
-                    z = jnp.concatenate([tr[1] for tr in traces])
+                        *plist)
                     fn = batch_checked_fn(pred, n_inits[c0], conds[c0].total_horizon, mesh, backend, per_trace=True)
-                    jobs.append((fn, (params, z, y)))
+                    jobs.append((fn, (params, z_all, y_all)))
                     calls.append((pc.name, cis))
                 else:
                     fn = batch_checked_fn(pred, n_inits[c0], conds[c0].total_horizon, mesh, backend)

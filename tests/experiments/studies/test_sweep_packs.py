@@ -51,11 +51,20 @@ def test_packed_sweep_equals_the_unpacked_one(tmp_path, monkeypatch):
     plain_lines, packed_lines = [], []
     plain = _run(tmp_path, "plain", 3, False, monkeypatch, plain_lines)
     evaluation.batch_checked_fn.cache_clear()
+    real, built = evaluation.batch_checked_fn, set()
+
+    def recording(pred, *a, per_trace=False, **k):
+        built.add((pred.name, per_trace))
+        return real(pred, *a, per_trace=per_trace, **k)
+
+    monkeypatch.setattr(evaluation, "batch_checked_fn", recording)
     packed = _run(tmp_path, "packed", 9, True, monkeypatch, packed_lines)
     assert any("conditions 1-3/3" in line for line in packed_lines), packed_lines
     assert not any("conditions" in line for line in plain_lines)
-    # one per-trace program per predictor for the pack, nothing per condition
-    assert evaluation.batch_checked_fn.cache_info().currsize == 5
+    # one program per predictor for the pack, nothing per condition: the unpacked program where
+    # the conditions share the parameters, the per-trace one for the EKF (sigma_R = the noise)
+    assert real.cache_info().currsize == 5
+    assert built == {("ar", False), ("fading_ar", False), ("wflc", False), ("last_cycle", False), ("ekf", True)}
     a, b = plain.arrays["_trials"], packed.arrays["_trials"]
     assert sorted(a) == sorted(b) and len(a) == 15
     for k in a:
