@@ -115,7 +115,8 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     (``batch_rmse_checked(per_trace=True)``; the fused EKF kernel, which takes one set, then
     still runs once per condition).  Measured on one H200 (results/bench/h200/lease5), a warm
     Fig. 9A at 10^4 trials: 6.61 s packed (``eval.chunk`` = 10^5, one piece of 2.58 s) against
-    7.36 s unpacked (``eval.chunk`` = 10^4: first condition 2.84 s, then 0.11-0.12 s each).
+    7.36 s unpacked (``eval.chunk`` = 10^4: first condition 2.84 s, then 0.11-0.12 s each); that
+    run gave every predictor per-trace parameters (the shared-parameter case came after it).
     Per trace the arithmetic is that of the unpacked call; the
     numbers agree to float32 rounding (tested on the CPU, where packing is off by default:
     there, calls of ``CPU_BLOCK`` trials keep results bit-identical across chunk sizes).
