@@ -20,7 +20,9 @@ keyed by its name, its arguments' shapes, dtypes and shardings, and a fingerprin
 else that shapes the program: the source of mocomp's packages (every file of models/, mocap/,
 experiments/), the JAX and jaxlib versions, the devices, ``XLA_FLAGS``, every ``MOCOMP_*``
 variable, the compile options and JAX's x64 and matmul-precision settings.  A later process
-loads it without tracing.  On by default where the devices are GPUs (``EXEC_CACHE``;
+loads it without tracing.  Only single-device XLA programs are named (``evaluation.batch_checked_fn``):
+a kernel backend may register its custom call while it is traced (the CPU EKF kernel does), and a
+program over several devices is bound to them.  On by default where the devices are GPUs (``EXEC_CACHE``;
 ``MOCOMP_EXEC_CACHE=0`` turns it off, ``=1`` on elsewhere too), as the
 every-program persistent cache is (``xla_flags.cache_every_program``); a file that does not load
 is ignored and the program compiled as usual.

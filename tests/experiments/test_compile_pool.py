@@ -78,6 +78,8 @@ def test_a_named_program_is_loaded_without_tracing_or_compiling(exec_cache, monk
     pred = make_predictor("ar", 28.0, order=10)
     fn = batch_checked_fn(pred, 300, 1)
     assert "ARPredictor(order=10" in fn.stable_id
+    ekf = make_predictor("ekf", 28.0)
+    assert not hasattr(batch_checked_fn(ekf, 300, 1, None, "kernel"), "stable_id")  # kernels: never
     params = pred.default_params()
     z = jnp.sin(jnp.arange(2 * 400, dtype=jnp.float32).reshape(2, 400) * 0.2)
     unnamed = jax.jit(lambda x: x * 3.0)
