@@ -13,9 +13,8 @@ what is measured):
    (``eval.chunk`` = 10 x trials; ``studies.sweep.run``); then the same **warm** (the cache the
    cold run filled), warm with JAX's up-front GPU memory reservation
    (``XLA_PYTHON_CLIENT_PREALLOCATE=true``; ``xla_flags.configure_gpu_memory``) and warm with one
-   condition per call (``eval.chunk`` = trials) and warm with the executables not kept across
-   processes (``MOCOMP_EXEC_CACHE=0``: traced and lowered again; ``experiments.compile_pool``), for
-   the A/Bs; then cold with one condition per call; then cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B; then
+   condition per call (``eval.chunk`` = trials), for the A/Bs; then cold with one condition per
+   call; then cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B; then
    cold with ``MOCOMP_XLA_AUTOTUNE=xla`` (XLA's own autotuning, which ``experiments.compile_pool``
    switches off by default on a GPU).
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
@@ -92,8 +91,6 @@ def main(argv=None) -> int:
                  JAX_COMPILATION_CACHE_DIR=cache, XLA_PYTHON_CLIENT_PREALLOCATE="true")
             step("fig9a warm, one condition per call (chunk = trials)", unpacked, "suite_fig9a_warm_unpacked.log",
                  JAX_COMPILATION_CACHE_DIR=cache)
-            step("fig9a warm, executables not kept (traced and lowered again)", run_f9,
-                 "suite_fig9a_warm_no_exec_cache.log", JAX_COMPILATION_CACHE_DIR=cache, MOCOMP_EXEC_CACHE="0")
             step("fig9a cold, one condition per call (chunk = trials)", unpacked, "suite_fig9a_cold_unpacked.log",
                  JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_unpacked"))
             step("fig9a cold (serial compile)", run_f9, "suite_fig9a_cold_serial.log",

@@ -20,10 +20,7 @@ keyed by its name, its arguments' shapes, dtypes and shardings, and a fingerprin
 else that shapes the program: the source of mocomp's packages (every file of models/, mocap/,
 experiments/), the JAX and jaxlib versions, the devices, ``XLA_FLAGS``, every ``MOCOMP_*``
 variable, the compile options and JAX's x64 and matmul-precision settings.  A later process
-loads it without tracing.  Only single-device XLA programs are named (``evaluation.batch_checked_fn``):
-a kernel backend may register its custom call while it is traced (the CPU EKF kernel does), and a
-program over several devices is bound to them.  On by default where the devices are GPUs (``EXEC_CACHE``;
-``MOCOMP_EXEC_CACHE=0`` turns it off, ``=1`` on elsewhere too), as the
+loads it without tracing.  On by default where the devices are GPUs (``EXEC_CACHE``), as the
 every-program persistent cache is (``xla_flags.cache_every_program``); a file that does not load
 is ignored and the program compiled as usual.
 XLA's GPU autotuning is off by default (``xla_gpu_autotune_level = 0`` on a GPU backend): it
@@ -106,8 +103,7 @@ def _exec_path(fn, args) -> Path | None:
     """Where ``fn``'s executable for ``args`` is kept, or None (unnamed program, cache off)."""
     sid = getattr(fn, "stable_id", None)
     folder = jax.config.jax_compilation_cache_dir
-    env = os.environ.get("MOCOMP_EXEC_CACHE", "").strip()
-    on = EXEC_CACHE if EXEC_CACHE is not None else (env == "1" if env in {"0", "1"} else jax.default_backend() == "gpu")
+    on = EXEC_CACHE if EXEC_CACHE is not None else jax.default_backend() == "gpu"
     if sid is None or not folder or not on or not jax.config.jax_enable_compilation_cache:
         return None
     import jaxlib

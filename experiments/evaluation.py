@@ -53,8 +53,6 @@ def batch_checked_fn(pred, n_init: int, horizon: int, mesh=None, backend: str = 
 
     if mesh is not None and mesh.devices.size > 1:
         return jax.jit(shard_over_trials(f, mesh, split_params=per_trace))
-    if backend != "xla":  # a kernel may register its custom call while tracing: never skip that
-        return jax.jit(f)
     return name_program(jax.jit(f), "batch_checked_fn", pred, n_init, horizon, backend, per_trace)
 
 

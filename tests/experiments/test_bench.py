@@ -62,7 +62,7 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     config = seen[0][seen[0].index("run") + 1]
     assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
     table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
-    assert len(table) == len(seen) + 1 == 13 and (table.rc == 0).all()
+    assert len(table) == len(seen) + 1 == 12 and (table.rc == 0).all()
     assert all("eval.chunk=100" in c for c in seen[:3])  # a piece of 10 noise levels x 10 trials
     assert "eval.chunk=10" in seen[3] and "eval.chunk=100" not in seen[3]  # the unpacked A/B
 

@@ -78,8 +78,6 @@ def test_a_named_program_is_loaded_without_tracing_or_compiling(exec_cache, monk
     pred = make_predictor("ar", 28.0, order=10)
     fn = batch_checked_fn(pred, 300, 1)
     assert "ARPredictor(order=10" in fn.stable_id
-    ekf = make_predictor("ekf", 28.0)
-    assert not hasattr(batch_checked_fn(ekf, 300, 1, None, "kernel"), "stable_id")  # kernels: never
     params = pred.default_params()
     z = jnp.sin(jnp.arange(2 * 400, dtype=jnp.float32).reshape(2, 400) * 0.2)
     unnamed = jax.jit(lambda x: x * 3.0)
@@ -111,13 +109,6 @@ def test_the_key_changes_with_the_source_the_shapes_and_the_environment(exec_cac
     assert compile_pool._exec_path(fn, (x,)) != base
     monkeypatch.setattr(compile_pool, "EXEC_CACHE", False)
     assert compile_pool._exec_path(fn, (x,)) is None
-    monkeypatch.setattr(compile_pool, "EXEC_CACHE", None)  # then MOCOMP_EXEC_CACHE, else GPUs only
-    monkeypatch.setenv("MOCOMP_EXEC_CACHE", "1")
-    assert compile_pool._exec_path(fn, (x,)) is not None
-    monkeypatch.setenv("MOCOMP_EXEC_CACHE", "0")
-    assert compile_pool._exec_path(fn, (x,)) is None
-    monkeypatch.delenv("MOCOMP_EXEC_CACHE")
-    assert (compile_pool._exec_path(fn, (x,)) is None) == (jax.default_backend() != "gpu")
 
 
 def test_a_broken_file_is_ignored_and_an_address_is_never_a_name(exec_cache):
