@@ -9,20 +9,12 @@ those of the plain ``jit`` call: the same program goes through the same XLA pipe
 
 ``MOCOMP_PARALLEL_COMPILE=0`` compiles one after the other (for measurements).
 
-**Executables kept across processes.**  JAX's persistent cache is keyed by the lowered program, so
-a warm run still traces and lowers every program before it finds the executable.  Measured on one
-H200 (results/bench/h200/lease5, warm Fig. 9A at 10^4 trials): its one piece took 2.58 s with the
-executables kept and 3.15 s without, the whole process 6.61 s against 6.68 s (the rest of the
-process varied by as much).  A program that names itself (``stable_id``, set by ``name_program``: the
-predictor's full dataclass repr and the static arguments) is also kept here, serialized
-(``jax.experimental.serialize_executable``), under ``<jax_compilation_cache_dir>/mocomp-exec``,
-keyed by its name, its arguments' shapes, dtypes and shardings, and a fingerprint of everything
-else that shapes the program: the source of mocomp's packages (every file of models/, mocap/,
-experiments/), the JAX and jaxlib versions, the devices, ``XLA_FLAGS``, every ``MOCOMP_*``
-variable, the compile options and JAX's x64 and matmul-precision settings.  A later process
-loads it without tracing.  On by default where the devices are GPUs (``EXEC_CACHE``), as the
-every-program persistent cache is (``xla_flags.cache_every_program``); a file that does not load
-is ignored and the program compiled as usual.
+A warm run still traces and lowers every program before JAX's persistent cache finds its
+executable (the cache is keyed by the lowered program).  Keeping serialized executables under
+mocomp's own keys, to skip that, was tried and removed: on one H200 it saved 0.57 s of a warm
+Fig. 9A's 2.6 s piece, 0.07 s of the 6.6 s process (results/bench/h200/lease5), and on a CPU a
+loaded executable crashed the process (segmentation fault) because jaxlib registers its LAPACK
+custom calls only when a program using them is lowered.
 XLA's GPU autotuning is off by default (``xla_gpu_autotune_level = 0`` on a GPU backend): it
 tries kernel configurations of the small matrix products at compile time and costs most of a cold
 run without making these programs faster.  On one H200 (``mocomp bench suite``,
@@ -35,13 +27,9 @@ same results table and the same 0.11 s per later condition; the EKF program alon
 """
 from __future__ import annotations
 
-import functools
-import hashlib
 import os
-import pickle
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import jax
 
@@ -74,76 +62,6 @@ def _compile(lowered, opts):
     return lowered.compile(opts) if opts else lowered.compile()
 
 
-#: Keep named programs' executables across processes: None = where the default backend is a GPU.
-EXEC_CACHE: bool | None = None
-
-
-def name_program(fn, *parts):
-    """Give the jitted ``fn`` a name that identifies its program across processes (``parts``:
-    reprs of everything static it closes over).  Nothing is named where a repr shows an object
-    address (it would differ between processes, or could hide a difference)."""
-    sid = repr(parts)
-    if " object at 0x" not in sid:
-        fn.stable_id = sid
-    return fn
-
-
-@functools.lru_cache(maxsize=1)
-def _source_digest() -> str:
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for pkg in ("models", "mocap", "experiments"):
-        for f in sorted((root / pkg).rglob("*")):
-            if f.is_file() and "__pycache__" not in f.parts and f.suffix != ".pyc":
-                h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()
-
-
-def _exec_path(fn, args) -> Path | None:
-    """Where ``fn``'s executable for ``args`` is kept, or None (unnamed program, cache off)."""
-    sid = getattr(fn, "stable_id", None)
-    folder = jax.config.jax_compilation_cache_dir
-    on = EXEC_CACHE if EXEC_CACHE is not None else jax.default_backend() == "gpu"
-    if sid is None or not folder or not on or not jax.config.jax_enable_compilation_cache:
-        return None
-    import jaxlib
-
-    leaves, tree = jax.tree.flatten(args)
-    parts = [sid, str(tree), _source_digest(), jax.__version__, jaxlib.__version__,
-             repr([(d.platform, d.device_kind, d.id) for d in jax.devices()]), str(jax.process_count()),
-             os.environ.get("XLA_FLAGS", ""), repr(sorted((k, v) for k, v in os.environ.items() if k.startswith("MOCOMP_"))),
-             repr(compiler_options()), str(jax.config.jax_enable_x64), str(jax.config.jax_default_matmul_precision)]
-    parts += [f"{getattr(x, 'shape', ())}/{getattr(x, 'dtype', type(x))}/{getattr(x, 'sharding', '')}" for x in leaves]
-    return Path(folder) / "mocomp-exec" / (hashlib.sha256("\n".join(parts).encode()).hexdigest() + ".pkl")
-
-
-def _load_exec(path: Path | None):
-    if path is None or not path.exists():
-        return None
-    from jax.experimental import serialize_executable
-
-    try:
-        blob, in_tree, out_tree = pickle.loads(path.read_bytes())
-        return serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
-    except Exception:  # written by another version, truncated, ...: compile as usual
-        return None
-
-
-def _store_exec(path: Path | None, compiled) -> None:
-    if path is None:
-        return
-    from jax.experimental import serialize_executable
-
-    try:
-        data = pickle.dumps(serialize_executable.serialize(compiled))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)
-    except Exception:  # not serializable (closed-over constants, ...) or a read-only folder
-        pass
-
-
 def compiled_all(jobs: list[tuple]) -> list:
     """Executables of ``[(jitted_fn, args), ...]`` in order, compiling the missing ones in parallel.
 
@@ -155,13 +73,6 @@ def compiled_all(jobs: list[tuple]) -> list:
     keys = [_key(fn, args) for fn, args in jobs]
     with _LOCK:
         missing = {k: job for k, job in zip(keys, jobs) if k not in _CACHE}
-    paths = {k: _exec_path(fn, args) for k, (fn, args) in missing.items()}
-    for k in list(missing):
-        loaded = _load_exec(paths[k])
-        if loaded is not None:
-            with _LOCK:
-                _CACHE[k] = loaded
-            del missing[k]
     if missing:
         lowered = {k: fn.lower(*args) for k, (fn, args) in missing.items()}
         opts = compiler_options()
@@ -171,8 +82,6 @@ def compiled_all(jobs: list[tuple]) -> list:
                 done = dict(zip(lowered, pool.map(lambda lo: _compile(lo, opts), lowered.values())))
         else:
             done = {k: _compile(lo, opts) for k, lo in lowered.items()}
-        for k, compiled in done.items():
-            _store_exec(paths[k], compiled)
         with _LOCK:
             _CACHE.update(done)
     with _LOCK:

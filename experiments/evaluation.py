@@ -15,7 +15,6 @@ from mocomp.mocap.template import fit_cycle, named_template
 from mocomp.mocap.traces import cardiac_batch, make_condition, recorded_batch
 from mocomp.models.predictors import batch_rmse_checked, make_predictor, rmse
 
-from .compile_pool import name_program
 from .config import ConfigError, conditions
 from .sharding import shard_over_trials
 
@@ -52,8 +51,8 @@ def batch_checked_fn(pred, n_init: int, horizon: int, mesh=None, backend: str = 
                                   per_trace=per_trace)
 
     if mesh is not None and mesh.devices.size > 1:
-        return jax.jit(shard_over_trials(f, mesh, split_params=per_trace))
-    return name_program(jax.jit(f), "batch_checked_fn", pred, n_init, horizon, backend, per_trace)
+        f = shard_over_trials(f, mesh, split_params=per_trace)
+    return jax.jit(f)
 
 
 @functools.lru_cache(maxsize=None)
