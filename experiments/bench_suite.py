@@ -10,7 +10,7 @@ what is measured):
 1. **Fig. 9A at ``--trials`` trials per point, cold**: the whole ``mocomp run`` (Python start-up
    included) with an empty persistent compilation cache, predictor programs compiled side by side
    (``experiments.compile_pool``), the ten noise levels packed into one call per predictor
-   (``eval.chunk`` = 10 x trials; ``studies.sweep.run``); then the same **warm** (the cache the
+   (``sweep.pack = true``, ``eval.chunk`` = 10 x trials; ``studies.sweep.run``); then the same **warm** (the cache the
    cold run filled), warm with JAX's up-front GPU memory reservation
    (``XLA_PYTHON_CLIENT_PREALLOCATE=true``; ``xla_flags.configure_gpu_memory``) and warm with one
    condition per call (``eval.chunk`` = trials), for the A/Bs; then cold with one condition per
@@ -77,9 +77,9 @@ def main(argv=None) -> int:
 
         n_values = len(tomllib.loads(config.read_text())["sweep"]["values"])
         # a piece of every noise level's trials: the conditions are packed into one call per predictor
-        run_f9 = [*mocomp, "run", str(config), "--set", f"eval.trials={args.trials}",
+        run_f9 = [*mocomp, "run", str(config), "--set", f"eval.trials={args.trials}", "--set", "sweep.pack=true",
                   "--set", f"eval.chunk={args.trials * n_values}", "--out", str(Path(tmp) / "f9")]
-        unpacked = [*run_f9[:-4], "--set", f"eval.chunk={args.trials}", *run_f9[-2:]]
+        unpacked = [*run_f9[:-6], "--set", f"eval.chunk={args.trials}", *run_f9[-2:]]
         if "startup" not in args.skip:
             step("process start-up per GPU allocator", [*mocomp, "bench", "startup", "--out", str(out)],
                  "suite_startup.log")

@@ -56,6 +56,9 @@ class EvalConfig:
 class SweepConfig:
     param: str = field(default="sensor.sigma_mm", metadata={"doc": "dotted key path to vary"})
     values: tuple[float, ...] = field(default=(1.3,), metadata={"doc": "values of the swept key"})
+    pack: bool = field(default=False, metadata={
+        "doc": "compute conditions that share their predictor programs in one call per predictor, up to "
+               "eval.chunk traces (fewer, larger calls for GPUs; results equal to float rounding)"})
 
 
 @dataclass(frozen=True)

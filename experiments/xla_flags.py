@@ -23,7 +23,7 @@ On a GPU, JAX's default reserves 75 % of the card's memory when the backend star
 start-up.  Measured on one H200 (141 GB; ``mocomp bench startup``, results/bench/h200/lease5):
 the first device operation of a process took 1.91-2.03 s with it and 0.17 s with
 ``XLA_PYTHON_CLIENT_PREALLOCATE=false`` (0.31-0.32 s with ``XLA_PYTHON_CLIENT_MEM_FRACTION=.05``);
-a warm ``mocomp run`` of Fig. 9A at 10^4 trials took 7.10 s with it and 6.61 s without (the
+a warm packed ``mocomp run`` of Fig. 9A at 10^4 trials took 7.10 s with it and 6.61 s without (the
 first large call then pays about 0.9 s growing the pool, so the net gain is 0.5 s), and the EKF
 and arm benchmarks ran at the same rates (3.64e8 and 5.65e9 trace-steps/s, 5.2e7 arm-steps/s).
 So ``configure`` turns preallocation off unless the user chose how JAX allocates (any of

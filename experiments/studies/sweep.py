@@ -69,11 +69,6 @@ def summarise(cfg, cond, value, name: str, r: np.ndarray) -> dict:
     }
 
 
-#: Pack conditions that share their predictor programs into one call per predictor (see
-#: ``run``): None = where the devices are not CPUs; True / False force it (tests).
-PACK_CONDITIONS: bool | None = None
-
-
 def condition_packs(signatures: list, per_piece: int, chunk: int, pack: bool) -> list[list[int]]:
     """Indices of the conditions computed together, in order of their first condition: conditions
     of equal ``signatures`` (the same predictor programs), ``chunk // per_piece`` of them at a time
@@ -106,20 +101,18 @@ def _pack_label(cfg, cis: list[int], n_conds: int) -> str:
 def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     """Every condition x predictor of ``cfg``; per-trial RMSEs kept in ``_trials``.
 
-    On GPUs a call of 10^4 traces leaves most of the card idle and its cost is mostly the fixed
-    cost of the scan's steps, so conditions that share their programs (the same trace length,
-    initialisation, horizon, predictors and backends: all of Fig. 9A's noise levels) are packed,
-    up to ``eval.chunk`` traces per piece, into one call per predictor: the unpacked program where
-    every condition gives the predictor the same parameters (in Fig. 9A all but the EKF, whose
-    sigma_R follows the sensor), else one parameter set per trace
-    (``batch_rmse_checked(per_trace=True)``; the fused EKF kernel, which takes one set, then
-    still runs once per condition).  Measured on one H200 (results/bench/h200/lease5), a warm
-    Fig. 9A at 10^4 trials: 6.61 s packed (``eval.chunk`` = 10^5, one piece of 2.58 s) against
-    7.36 s unpacked (``eval.chunk`` = 10^4: first condition 2.84 s, then 0.11-0.12 s each); that
-    run gave every predictor per-trace parameters (the shared-parameter case came after it).
-    Per trace the arithmetic is that of the unpacked call; the
-    numbers agree to float32 rounding (tested on the CPU, where packing is off by default:
-    there, calls of ``CPU_BLOCK`` trials keep results bit-identical across chunk sizes).
+    ``sweep.pack = true`` (off by default): on GPUs a call of 10^4 traces leaves most of the card
+    idle and its cost is mostly the fixed cost of the scan's steps, so conditions that share their
+    programs (the same trace length, initialisation, horizon, predictors and backends: all of
+    Fig. 9A's noise levels) are then packed, up to ``eval.chunk`` traces per piece, into one call
+    per predictor: the unpacked program where every condition gives the predictor the same
+    parameters (in Fig. 9A all but the EKF, whose sigma_R follows the sensor), else one parameter
+    set per trace (``batch_rmse_checked(per_trace=True)``; the fused EKF kernel, which takes one
+    set, then still runs once per condition).  Per trace the arithmetic is that of the unpacked
+    call; the numbers agree to float32 rounding (tested on the CPU).  Off by default because its
+    gain is not established: on one H200 (results/bench/h200/lease5, every predictor with
+    per-trace parameters) a warm packed Fig. 9A at 10^4 trials took 6.68 s and the cold one
+    13.97 s, with no like-for-like unpacked run beside them (BENCHMARKS.md, fifth H200 lease).
     """
     import jax
     import jax.numpy as jnp
@@ -143,8 +136,7 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     backends = [[backend_for(p.name, p.static) for p in c.predictors] for c in conds]  # fused: "kernel"
     sigs = [(int(t.shape[0]), n, c.total_horizon, tuple(pred for pred, _ in s), tuple(b))
             for t, n, c, s, b in zip(times, n_inits, conds, setups, backends)]
-    pack = PACK_CONDITIONS if PACK_CONDITIONS is not None else mesh.devices.flat[0].platform != "cpu"
-    packs = condition_packs(sigs, min(ev.chunk, ev.trials), ev.chunk, pack and jax.process_count() == 1)
+    packs = condition_packs(sigs, min(ev.chunk, ev.trials), ev.chunk, cfg.sweep.pack and jax.process_count() == 1)
     ctx.expect(len(packs) * n_chunks)
 
     def compute(cis, lo, hi):

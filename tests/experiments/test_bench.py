@@ -63,8 +63,9 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
     table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
     assert len(table) == len(seen) + 1 == 12 and (table.rc == 0).all()
-    assert all("eval.chunk=100" in c for c in seen[:3])  # a piece of 10 noise levels x 10 trials
+    assert all("eval.chunk=100" in c and "sweep.pack=true" in c for c in seen[:3])  # 10 noise levels x 10 trials
     assert "eval.chunk=10" in seen[3] and "eval.chunk=100" not in seen[3]  # the unpacked A/B
+    assert "sweep.pack=true" not in seen[3]
 
 
 def test_fused_kernel_ir_size_counts_the_state_and_the_calls():

@@ -38,9 +38,9 @@ for dt in ("float32", "float64"):
                                                         "eval.init_s=12"])[1]
   for name, nd in (("d4", None), ("d1", 1)):
     run_study(cfg, out / f"{name}_{dt}", log=lambda msg: None, n_devices=nd)
-from mocomp.experiments.studies import sweep
-sweep.PACK_CONDITIONS = True  # both conditions in one call per predictor, over the 4 devices
-cfg = load_config(sys.argv[2], ["eval.trials=10", "eval.chunk=20", "eval.eval_s=3", "eval.init_s=12"])[1]
+# both conditions in one call per predictor, over the 4 devices
+cfg = load_config(sys.argv[2], ["eval.trials=10", "eval.chunk=20", "eval.eval_s=3", "eval.init_s=12",
+                                "sweep.pack=true"])[1]
 run_study(cfg, out / "d4p_float32", log=lambda msg: None)
 x, n = shard_trials(jax.random.split(jax.random.PRNGKey(0), 7), trial_mesh())
 info = {"devices": jax.device_count(), "shards": len(x.sharding.device_set), "padded": x.shape[0], "n": n}
@@ -69,7 +69,7 @@ def test_sharded_sweep_equals_unsharded(tmp_path):
         for k in a.files:
             assert a[k].shape == (10,) and np.all(np.isfinite(a[k]))
             np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=0, err_msg=f"{dt} {k}")
-    # packed conditions (the GPU default) with a parameter set per trace, over 4 devices: the same
+    # packed conditions (sweep.pack) with a parameter set per trace, over 4 devices: the same
     # arithmetic per trace in other vector lanes, so equal to float32 rounding (1e-5 relative)
     a = np.load(tmp_path / "d4p_float32" / "fig9a_noise_trials.npz")
     b = np.load(tmp_path / "d1_float32" / "fig9a_noise_trials.npz")

@@ -1,4 +1,4 @@
-"""Packed sweep conditions (``sweep.PACK_CONDITIONS``, on by default off CPUs): conditions that
+"""Packed sweep conditions (``sweep.pack = true``, off by default): conditions that
 share their predictor programs run in one call per predictor with a parameter set per trace.
 Reference: the same sweep unpacked (one call per condition, the CPU default); per-trial RMSEs
 agree to 1e-5 relative (float32 rounding of the same arithmetic in other vector lanes)."""
@@ -19,6 +19,7 @@ chunk = {chunk}
 [sweep]
 param = "sensor.sigma_mm"
 values = [0.3, 1.0, 2.5]
+pack = {pack}
 [predictors.ar]
 order = 10
 [predictors.fading_ar]
@@ -38,9 +39,8 @@ def test_condition_packs_group_equal_signatures_up_to_the_chunk():
 
 
 def _run(tmp_path, name, chunk, pack, monkeypatch, lines):
-    monkeypatch.setattr(sweep, "PACK_CONDITIONS", pack)
     cfg = tmp_path / f"{name}.toml"
-    cfg.write_text(CONFIG.format(chunk=chunk))
+    cfg.write_text(CONFIG.format(chunk=chunk, pack=str(pack).lower()))
     _, res = runner.run_study(cfg, tmp_path / name, log=lines.append)
     return res
 
@@ -49,7 +49,7 @@ def test_packed_sweep_equals_the_unpacked_one(tmp_path, monkeypatch):
     from mocomp.experiments import evaluation
 
     plain_lines, packed_lines = [], []
-    plain = _run(tmp_path, "plain", 3, False, monkeypatch, plain_lines)
+    plain = _run(tmp_path, "plain", 9, False, monkeypatch, plain_lines)  # chunk 9, not packed: the default
     evaluation.batch_checked_fn.cache_clear()
     real, built = evaluation.batch_checked_fn, set()
 
@@ -76,9 +76,8 @@ def test_packed_sweep_equals_the_unpacked_one(tmp_path, monkeypatch):
 
 def test_an_interrupted_packed_sweep_resumes_to_the_uninterrupted_csv(tmp_path, monkeypatch, stop_and_resume):
     """chunk 6 of 3 trials: packs of two conditions ([1, 2], [3]); stopped after the first."""
-    monkeypatch.setattr(sweep, "PACK_CONDITIONS", True)
     cfg = tmp_path / "r.toml"
-    cfg.write_text(CONFIG.format(chunk=6))
+    cfg.write_text(CONFIG.format(chunk=6, pack="true"))
     seen = stop_and_resume(cfg, "packs", ["packs.csv"], n_first=1)
     assert [k for k, _ in seen] == ["c0000-0001_t000000000", "c0002_t000000000"]
 
