@@ -289,9 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     from .config import ConfigError
 
     args = build_parser().parse_args(argv)
-    from .xla_flags import configure_compile_cache
+    from .xla_flags import CLI_MIN_COMPILE_S, configure_compile_cache
 
-    configure_compile_cache()
+    configure_compile_cache(min_compile_s=CLI_MIN_COMPILE_S)
     try:
         return args.func(args)
     except (ConfigError, TraceFileError) as e:

@@ -79,16 +79,18 @@ def configure() -> None:
     configure_gpu_memory()
 
 
-def configure_compile_cache(path: str | None = None) -> None:
+def configure_compile_cache(path: str | None = None, min_compile_s: float | None = None) -> None:
     """Keep compiled executables on disk (JAX's persistent compilation cache), so a second run of
     a study skips long compiles (the fused EKF kernel's Triton compile takes ~2 min on an H100).
     Default folder ``~/.cache/mocomp/jax``; ``JAX_COMPILATION_CACHE_DIR`` wins if set.
 
-    Programs are kept from ``MIN_COMPILE_S`` seconds of compile; ``cache_every_program`` lowers
-    that to 0 once the backend is known to be a GPU (``runner.run_study``)."""
+    Programs are kept from ``min_compile_s`` seconds of compile (default ``MIN_COMPILE_S``; the
+    CLI passes ``CLI_MIN_COMPILE_S``); ``cache_every_program`` lowers that to 0 once the backend is
+    known to be a GPU (``runner.run_study``)."""
     import jax
 
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      MIN_COMPILE_S if min_compile_s is None else min_compile_s)
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return
     folder = path or os.path.join(os.path.expanduser("~"), ".cache", "mocomp", "jax")
@@ -103,6 +105,13 @@ def configure_compile_cache(path: str | None = None) -> None:
 #: compile in milliseconds (with every program kept, one run of the test suite wrote 7,400 cache
 #: entries, 216 MB, and was not faster).
 MIN_COMPILE_S = 2.0
+
+#: The CLI keeps every program, on a CPU too: a study run from the command line compiles a dozen
+#: or two programs of 0.1-1 s, which a second run of it would compile again.  Measured on the
+#: 2-core CPU, ``mocomp run configs/fig9a_noise.toml`` (the README's first command) run again took
+#: 4.8-5.3 s instead of 6.3-6.8 s (its first condition 1.0 s instead of 2.4-2.7 s), for 18 cache
+#: entries, 1.9 MB.  The tests and library calls keep ``MIN_COMPILE_S``.
+CLI_MIN_COMPILE_S = 0.0
 
 
 def cache_every_program() -> None:

@@ -68,3 +68,20 @@ def test_gpu_memory_is_not_reserved_up_front_unless_the_user_chose(monkeypatch):
         xla_flags.configure()
         assert os.environ[var] == value
         assert [v for v in xla_flags.GPU_ALLOCATOR_VARS if v in os.environ] == [var]
+
+
+def test_the_cli_keeps_every_program_and_the_library_the_long_ones(monkeypatch, tmp_path):
+    """``mocomp`` configures the persistent cache with ``CLI_MIN_COMPILE_S`` (every program);
+    ``configure_compile_cache()`` alone keeps ``MIN_COMPILE_S``.  The setting is restored."""
+    import jax
+
+    from mocomp.experiments import cli
+
+    old = jax.config.jax_persistent_cache_min_compile_time_secs
+    try:
+        xla_flags.configure_compile_cache()
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == xla_flags.MIN_COMPILE_S
+        assert cli.main(["run", str(tmp_path / "missing.toml")]) == 2  # refused after configuring
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == xla_flags.CLI_MIN_COMPILE_S == 0.0
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", old)
