@@ -15,6 +15,7 @@ mocomp's own keys, to skip that, was tried and removed: on one H200 it saved 0.5
 Fig. 9A's 2.6 s piece, 0.07 s of the 6.6 s process (results/bench/h200/lease5), and on a CPU a
 loaded executable crashed the process (segmentation fault) because jaxlib registers its LAPACK
 custom calls only when a program using them is lowered.
+
 XLA's GPU autotuning is off by default (``xla_gpu_autotune_level = 0`` on a GPU backend): it
 tries kernel configurations of the small matrix products at compile time and costs most of a cold
 run without making these programs faster.  On one H200 (``mocomp bench suite``,

@@ -139,36 +139,43 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     packs = condition_packs(sigs, min(ev.chunk, ev.trials), ev.chunk, cfg.sweep.pack and jax.process_count() == 1)
     ctx.expect(len(packs) * n_chunks)
 
-    def compute(cis, lo, hi):
+    def call_modes(cis):
+        """Per predictor, how a pack is computed: "shared" (one call of the unpacked program: the
+        conditions give it the same parameters), "per_trace" (one call, a parameter set per
+        trace) or "each" (a call per condition: a single condition, or a kernel backend)."""
+        if len(cis) == 1:
+            return ["each"] * len(cfg.predictors)
+        return ["shared" if _same_params([setups[ci][j][1] for ci in cis])
+                else "per_trace" if backends[cis[0]][j] == "xla" else "each"
+                for j in range(len(cfg.predictors))]
+
+    def compute(cis, modes, lo, hi):
         c0 = cis[0]
         parts = {(ci, pc.name): [] for ci in cis for pc in cfg.predictors}
         for blo, bhi in trial_blocks(hi - lo, mesh):
             block_keys, n = shard_trials(keys[lo + blo:lo + bhi], mesh)
             npad = block_keys.shape[0]
             traces = [source(block_keys, conds[ci], times[ci]) for ci in cis]  # (y, z) per condition
-            jobs, calls = [], []
-            if len(cis) > 1:
+            if any(m != "each" for m in modes):
                 y_all = jnp.concatenate([tr[0] for tr in traces])
                 z_all = jnp.concatenate([tr[1] for tr in traces])
-            for j, pc in enumerate(cfg.predictors):
-                pred, backend = setups[c0][j][0], backends[c0][j]
+            jobs, calls = [], []
+            for j, (pc, mode) in enumerate(zip(cfg.predictors, modes)):
+                fn = batch_checked_fn(setups[c0][j][0], n_inits[c0], conds[c0].total_horizon, mesh,
+                                      backends[c0][j], per_trace=mode == "per_trace")
                 plist = [setups[ci][j][1] for ci in cis]
-                shared = len(cis) > 1 and _same_params(plist)
-                if shared:  # the pack in one call of the unpacked program
-                    fn = batch_checked_fn(pred, n_inits[c0], conds[c0].total_horizon, mesh, backend)
+                if mode == "shared":
                     jobs.append((fn, (plist[0], z_all, y_all)))
                     calls.append((pc.name, cis))
-                elif len(cis) > 1 and backend == "xla":  # the pack in one call, a parameter set per trace
+                elif mode == "per_trace":
                     params = jax.tree.map(
                         lambda *xs: jnp.concatenate([jnp.broadcast_to(x, (npad,) + jnp.shape(x)) for x in xs]),
                         *plist)
-                    fn = batch_checked_fn(pred, n_inits[c0], conds[c0].total_horizon, mesh, backend, per_trace=True)
                     jobs.append((fn, (params, z_all, y_all)))
                     calls.append((pc.name, cis))
                 else:
-                    fn = batch_checked_fn(pred, n_inits[c0], conds[c0].total_horizon, mesh, backend)
-                    for ci, (y, z) in zip(cis, traces):
-                        jobs.append((fn, (setups[ci][j][1], z, y)))
+                    for ci, params, (y, z) in zip(cis, plist, traces):
+                        jobs.append((fn, (params, z, y)))
                         calls.append((pc.name, [ci]))
             programs = compiled_all(jobs)
             for (name, cs), program, (_, args) in zip(calls, programs, jobs):
@@ -178,20 +185,18 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
                     rows_i = slice(i * npad, i * npad + n)
                     # a diverged trace is stored as NaN: counted, never averaged in
                     parts[(ci, name)].append(np.where(sound[rows_i], r[rows_i], np.nan))
-        if len(cis) == 1:
-            return {name: np.concatenate(v) for (_, name), v in parts.items()}
         return {f"{name}/{ci}": np.concatenate(v) for (ci, name), v in parts.items()}
 
     per_cond = {(ci, pc.name): [] for ci in range(len(conds)) for pc in cfg.predictors}
     for cis in packs:
-        key = "c" + "-".join(f"{ci:04d}" for ci in cis)
+        key, modes = "c" + "-".join(f"{ci:04d}" for ci in cis), call_modes(cis)
         for k in range(n_chunks):
             lo, hi = k * ev.chunk, min(ev.trials, (k + 1) * ev.chunk)
-            chunk = ctx.piece(f"{key}_t{lo:09d}", lambda: compute(cis, lo, hi),
+            chunk = ctx.piece(f"{key}_t{lo:09d}", lambda: compute(cis, modes, lo, hi),
                               f"{_pack_label(cfg, cis, len(conds))} trials {lo}-{hi - 1}")
             for ci in cis:
                 for pc in cfg.predictors:
-                    per_cond[(ci, pc.name)].append(chunk[pc.name if len(cis) == 1 else f"{pc.name}/{ci}"])
+                    per_cond[(ci, pc.name)].append(chunk[f"{pc.name}/{ci}"])
     rows, trials = [], {}
     for ci, (value, cond) in enumerate(zip(cfg.sweep.values, conds)):
         for pc in cfg.predictors:

@@ -1,4 +1,5 @@
-"""Shared by the study tests of this folder: an interrupted run resumed through the skeleton."""
+"""Shared by the study tests of this folder: an interrupted run resumed through the skeleton, and
+a small sweep of all five predictors."""
 import pytest
 
 from mocomp.experiments.checkpoint import ChunkStore
@@ -54,3 +55,37 @@ def stop_and_resume(monkeypatch, tmp_path):
         return seen
 
     return check
+
+
+SMALL_SWEEP = """
+kind = "sweep"
+name = "{name}"
+[eval]
+init_s = 12.0
+eval_s = 2.0
+trials = {trials}
+chunk = {chunk}
+[sweep]
+param = "sensor.sigma_mm"
+values = [0.3, 1.0, 2.5]
+pack = {pack}
+[predictors.ar]
+order = 10
+[predictors.fading_ar]
+order = 10
+[predictors.ekf]
+[predictors.wflc]
+[predictors.last_cycle]
+"""
+
+
+@pytest.fixture
+def small_sweep(tmp_path):
+    """``make(name, trials, chunk, pack=False)``: the path of a sweep config over three noise levels
+    with all five predictors and 14 s traces."""
+    def make(name, trials, chunk, pack=False):
+        path = tmp_path / f"{name}.toml"
+        path.write_text(SMALL_SWEEP.format(name=name, trials=trials, chunk=chunk, pack=str(pack).lower()))
+        return path
+
+    return make

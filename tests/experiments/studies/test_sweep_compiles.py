@@ -7,26 +7,6 @@ from jax._src import monitoring
 
 from mocomp.experiments import runner
 
-CONFIG = """
-kind = "sweep"
-name = "compiles"
-[eval]
-init_s = 12.0
-eval_s = 2.0
-trials = 4
-chunk = 2
-[sweep]
-param = "sensor.sigma_mm"
-values = [0.3, 1.0, 2.5]
-[predictors.ar]
-order = 10
-[predictors.fading_ar]
-order = 10
-[predictors.ekf]
-[predictors.wflc]
-[predictors.last_cycle]
-"""
-
 
 @pytest.fixture
 def compile_events():
@@ -45,11 +25,10 @@ def compile_events():
     jax.config.update("jax_enable_compilation_cache", enabled)
 
 
-def test_each_predictor_compiles_once_and_no_later_condition_compiles(tmp_path, compile_events):
+def test_each_predictor_compiles_once_and_no_later_condition_compiles(tmp_path, compile_events, small_sweep):
     from mocomp.experiments import evaluation as sweep
 
-    cfg = tmp_path / "c.toml"
-    cfg.write_text(CONFIG)
+    cfg = small_sweep("compiles", 4, 2)
     marks = []
 
     def log(line):

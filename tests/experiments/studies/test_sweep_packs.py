@@ -1,5 +1,6 @@
-"""Packed sweep conditions (``sweep.pack = true``, off by default): conditions that
-share their predictor programs run in one call per predictor with a parameter set per trace.
+"""Packed sweep conditions (``sweep.pack = true``, off by default): conditions that share their
+predictor programs run in one call per predictor (a parameter set per trace where the conditions'
+parameters differ).
 Reference: the same sweep unpacked (one call per condition, the CPU default); per-trial RMSEs
 agree to 1e-5 relative (float32 rounding of the same arithmetic in other vector lanes)."""
 import numpy as np
@@ -7,27 +8,6 @@ import pytest
 
 from mocomp.experiments import runner
 from mocomp.experiments.studies import sweep
-
-CONFIG = """
-kind = "sweep"
-name = "packs"
-[eval]
-init_s = 12.0
-eval_s = 2.0
-trials = 3
-chunk = {chunk}
-[sweep]
-param = "sensor.sigma_mm"
-values = [0.3, 1.0, 2.5]
-pack = {pack}
-[predictors.ar]
-order = 10
-[predictors.fading_ar]
-order = 10
-[predictors.ekf]
-[predictors.wflc]
-[predictors.last_cycle]
-"""
 
 
 def test_condition_packs_group_equal_signatures_up_to_the_chunk():
@@ -38,18 +18,16 @@ def test_condition_packs_group_equal_signatures_up_to_the_chunk():
     assert sweep.condition_packs(sigs, 10, 30, False) == [[0], [1], [2], [3], [4]]
 
 
-def _run(tmp_path, name, chunk, pack, monkeypatch, lines):
-    cfg = tmp_path / f"{name}.toml"
-    cfg.write_text(CONFIG.format(chunk=chunk, pack=str(pack).lower()))
-    _, res = runner.run_study(cfg, tmp_path / name, log=lines.append)
+def _run(tmp_path, small_sweep, name, chunk, pack, lines):
+    _, res = runner.run_study(small_sweep(name, 3, chunk, pack), tmp_path / name, log=lines.append)
     return res
 
 
-def test_packed_sweep_equals_the_unpacked_one(tmp_path, monkeypatch):
+def test_packed_sweep_equals_the_unpacked_one(tmp_path, monkeypatch, small_sweep):
     from mocomp.experiments import evaluation
 
     plain_lines, packed_lines = [], []
-    plain = _run(tmp_path, "plain", 9, False, monkeypatch, plain_lines)  # chunk 9, not packed: the default
+    plain = _run(tmp_path, small_sweep, "plain", 9, False, plain_lines)  # chunk 9, not packed: the default
     evaluation.batch_checked_fn.cache_clear()
     real, built = evaluation.batch_checked_fn, set()
 
@@ -58,7 +36,7 @@ def test_packed_sweep_equals_the_unpacked_one(tmp_path, monkeypatch):
         return real(pred, *a, per_trace=per_trace, **k)
 
     monkeypatch.setattr(evaluation, "batch_checked_fn", recording)
-    packed = _run(tmp_path, "packed", 9, True, monkeypatch, packed_lines)
+    packed = _run(tmp_path, small_sweep, "packed", 9, True, packed_lines)
     assert any("conditions 1-3/3" in line for line in packed_lines), packed_lines
     assert not any("conditions" in line for line in plain_lines)
     # one program per predictor for the pack, nothing per condition: the unpacked program where
@@ -74,11 +52,9 @@ def test_packed_sweep_equals_the_unpacked_one(tmp_path, monkeypatch):
     np.testing.assert_allclose(tb["rmse_mean_mm"], ta["rmse_mean_mm"], rtol=1e-5)
 
 
-def test_an_interrupted_packed_sweep_resumes_to_the_uninterrupted_csv(tmp_path, monkeypatch, stop_and_resume):
+def test_an_interrupted_packed_sweep_resumes_to_the_uninterrupted_csv(small_sweep, stop_and_resume):
     """chunk 6 of 3 trials: packs of two conditions ([1, 2], [3]); stopped after the first."""
-    cfg = tmp_path / "r.toml"
-    cfg.write_text(CONFIG.format(chunk=6, pack="true"))
-    seen = stop_and_resume(cfg, "packs", ["packs.csv"], n_first=1)
+    seen = stop_and_resume(small_sweep("packs", 3, 6, True), "packs", ["packs.csv"], n_first=1)
     assert [k for k, _ in seen] == ["c0000-0001_t000000000", "c0002_t000000000"]
 
 
