@@ -76,10 +76,14 @@ def main(argv=None) -> int:
         import tomllib
 
         n_values = len(tomllib.loads(config.read_text())["sweep"]["values"])
+
+        def fig9a(chunk: int, *sets: str) -> list[str]:
+            return [*mocomp, "run", str(config), "--set", f"eval.trials={args.trials}", "--set", f"eval.chunk={chunk}",
+                    *(a for kv in sets for a in ("--set", kv)), "--out", str(Path(tmp) / "f9")]
+
         # a piece of every noise level's trials: the conditions are packed into one call per predictor
-        run_f9 = [*mocomp, "run", str(config), "--set", f"eval.trials={args.trials}", "--set", "sweep.pack=true",
-                  "--set", f"eval.chunk={args.trials * n_values}", "--out", str(Path(tmp) / "f9")]
-        unpacked = [*run_f9[:-6], "--set", f"eval.chunk={args.trials}", *run_f9[-2:]]
+        run_f9 = fig9a(args.trials * n_values, "sweep.pack=true")
+        unpacked = fig9a(args.trials)
         if "startup" not in args.skip:
             step("process start-up per GPU allocator", [*mocomp, "bench", "startup", "--out", str(out)],
                  "suite_startup.log")
