@@ -1,7 +1,9 @@
 """Compile several jitted programs side by side, once each.
 
-A Fig. 9 sweep runs five predictor programs on the same batch; compiled one after the other, their
-compile times add up and dominate a cold run on a GPU.  ``compiled_all`` lowers every program for
+A Fig. 9 sweep runs five predictor programs on the same batch, made by a trace generator;
+compiled one after the other, their compile times add up and dominate a cold run on a GPU.  The
+sweep hands the generator and the predictors (lowered for the generator's output shapes) to one
+``compiled_all`` call, so the generator's compile is not a step before theirs.  ``compiled_all`` lowers every program for
 its arguments' shapes and compiles those not yet compiled in a thread pool (XLA compiles outside
 the GIL), then returns the executables.  The executables are cached by (program, argument shapes
 and dtypes), so later conditions and pieces of the same shape compile nothing.  The numbers are

@@ -88,12 +88,18 @@ class TraceSource:
         else:
             self.tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), named_template(m.template))
 
-    def __call__(self, keys, cond_cfg, t):
+    def job(self, keys, cond_cfg, t) -> tuple:
+        """The jitted generator of one condition's (y, z) batch and its arguments, ``(fn, args)``:
+        ``fn(*args)`` is the batch, and ``experiments.compile_pool.compiled_all`` can compile it
+        beside the predictors' programs."""
         m, s = cond_cfg.motion, cond_cfg.sensor
         if m.source == "trace_csv":
-            return _recorded_batch_fn(keys, t, self.t_src, self.y_src, jnp.asarray(s.sigma_mm, self.dtype))
+            return _recorded_batch_fn, (keys, t, self.t_src, self.y_src, jnp.asarray(s.sigma_mm, self.dtype))
         cond = make_condition(m.bpm, m.delta_bpm, m.step_time_s, m.sigma_hr_bpm, s.sigma_mm,
                               m.amplitude_scale, dtype=self.dtype)
         duration = float(t.shape[0]) / s.rate_hz
-        fn = _template_batch_fn(duration, self.max_bpm, m.random_phase)
-        return fn(keys, t, self.tpl, cond)
+        return _template_batch_fn(duration, self.max_bpm, m.random_phase), (keys, t, self.tpl, cond)
+
+    def __call__(self, keys, cond_cfg, t):
+        fn, args = self.job(keys, cond_cfg, t)
+        return fn(*args)

@@ -98,6 +98,35 @@ def _pack_label(cfg, cis: list[int], n_conds: int) -> str:
     return f"conditions {which}/{n_conds} {cfg.sweep.param}={','.join(f'{v:g}' for v in vals)}"
 
 
+def _stacked(avals, mesh):
+    """The shape of the conditions' batches ``avals`` concatenated on the trial axis, laid out
+    over ``mesh`` as ``shard_trials`` lays out trials."""
+    import jax
+
+    rows = sum(a.shape[0] for a in avals)
+    return jax.ShapeDtypeStruct((rows,) + avals[0].shape[1:], avals[0].dtype, sharding=_trial_sharding(mesh))
+
+
+def _trial_sharding(mesh):
+    """The trial axis split over ``mesh`` (``sharding.shard_trials``), None on one device."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from ..sharding import AXIS
+
+    if mesh.devices.size == 1 and jax.process_count() == 1:
+        return None
+    return NamedSharding(mesh, PartitionSpec(AXIS))
+
+
+def _placed(x, mesh):
+    """``x`` laid out as ``_trial_sharding`` (no copy where it already is)."""
+    import jax
+
+    sharding = _trial_sharding(mesh)
+    return x if sharding is None else jax.device_put(x, sharding)
+
+
 def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     """Every condition x predictor of ``cfg``; per-trial RMSEs kept in ``_trials``.
 
@@ -155,36 +184,39 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
         for blo, bhi in trial_blocks(hi - lo, mesh):
             block_keys, n = shard_trials(keys[lo + blo:lo + bhi], mesh)
             npad = block_keys.shape[0]
-            traces = [source(block_keys, conds[ci], times[ci]) for ci in cis]  # (y, z) per condition
-            if any(m != "each" for m in modes):
-                y_all = jnp.concatenate([tr[0] for tr in traces])
-                z_all = jnp.concatenate([tr[1] for tr in traces])
-            jobs, calls = [], []
+            # the trace generators are compiled beside the predictors (one pool, ``compiled_all``):
+            # the predictors are lowered for the generators' output shapes, not their values
+            sources = [source.job(block_keys, conds[ci], times[ci]) for ci in cis]
+            avals = [tuple(_stacked([a], mesh) for a in jax.eval_shape(fn, *args)) for fn, args in sources]
+            if any(m != "each" for m in modes):  # the packed batch: the conditions one after the other
+                avals.append(tuple(_stacked(a, mesh) for a in zip(*avals)))  # (y, z) per condition, then all
+            calls = []  # (predictor, conditions, jitted fn, params, index of its (y, z) in avals)
             for j, (pc, mode) in enumerate(zip(cfg.predictors, modes)):
                 fn = batch_checked_fn(setups[c0][j][0], n_inits[c0], conds[c0].total_horizon, mesh,
                                       backends[c0][j], per_trace=mode == "per_trace")
                 plist = [setups[ci][j][1] for ci in cis]
                 if mode == "shared":
-                    jobs.append((fn, (plist[0], z_all, y_all)))
-                    calls.append((pc.name, cis))
+                    calls.append((pc.name, cis, fn, plist[0], -1))
                 elif mode == "per_trace":
                     params = jax.tree.map(
                         lambda *xs: jnp.concatenate([jnp.broadcast_to(x, (npad,) + jnp.shape(x)) for x in xs]),
                         *plist)
-                    jobs.append((fn, (params, z_all, y_all)))
-                    calls.append((pc.name, cis))
+                    calls.append((pc.name, cis, fn, params, -1))
                 else:
-                    for ci, params, (y, z) in zip(cis, plist, traces):
-                        jobs.append((fn, (params, z, y)))
-                        calls.append((pc.name, [ci]))
-            programs = compiled_all(jobs)
-            for (name, cs), program, (_, args) in zip(calls, programs, jobs):
-                r, sound = program(*args)
+                    calls.extend((pc.name, [ci], fn, params, i) for i, (ci, params) in enumerate(zip(cis, plist)))
+            programs = compiled_all(sources + [(fn, (params, avals[i][1], avals[i][0]))
+                                               for _, _, fn, params, i in calls])
+            traces = [tuple(_placed(x, mesh) for x in program(*args)) for program, (_, args) in zip(programs, sources)]
+            if len(avals) > len(traces):
+                traces.append(tuple(_placed(jnp.concatenate(parts), mesh) for parts in zip(*traces)))
+            for (name, cs, _, params, i), program in zip(calls, programs[len(sources):]):
+                y, z = traces[i]
+                r, sound = program(params, z, y)
                 r, sound = gather_trials(r, npad * len(cs)), gather_trials(sound, npad * len(cs))
-                for i, ci in enumerate(cs):
-                    rows_i = slice(i * npad, i * npad + n)
+                for k, ci in enumerate(cs):
+                    rows_k = slice(k * npad, k * npad + n)
                     # a diverged trace is stored as NaN: counted, never averaged in
-                    parts[(ci, name)].append(np.where(sound[rows_i], r[rows_i], np.nan))
+                    parts[(ci, name)].append(np.where(sound[rows_k], r[rows_k], np.nan))
         return {f"{name}/{ci}": np.concatenate(v) for (ci, name), v in parts.items()}
 
     per_cond = {(ci, pc.name): [] for ci in range(len(conds)) for pc in cfg.predictors}
