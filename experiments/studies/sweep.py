@@ -209,9 +209,11 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
             traces = [tuple(_placed(x, mesh) for x in program(*args)) for program, (_, args) in zip(programs, sources)]
             if len(avals) > len(traces):
                 traces.append(tuple(_placed(jnp.concatenate(parts), mesh) for parts in zip(*traces)))
-            for (name, cs, _, params, i), program in zip(calls, programs[len(sources):]):
-                y, z = traces[i]
-                r, sound = program(params, z, y)
+            # every call is dispatched before the first result is waited for (JAX runs them
+            # asynchronously): the device is not left idle while Python dispatches the next one
+            outs = [program(params, traces[i][1], traces[i][0])
+                    for (_, _, _, params, i), program in zip(calls, programs[len(sources):])]
+            for (name, cs, _, _, _), (r, sound) in zip(calls, outs):
                 r, sound = gather_trials(r, npad * len(cs)), gather_trials(sound, npad * len(cs))
                 for k, ci in enumerate(cs):
                     rows_k = slice(k * npad, k * npad + n)
