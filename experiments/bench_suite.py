@@ -7,16 +7,16 @@ what is measured):
 
 0. **Process start-up** (``mocomp bench startup``): importing JAX, the devices and the first
    device operation, in fresh processes, for each way JAX can take GPU memory.
-1. **Fig. 9A at ``--trials`` trials per point, cold**: the whole ``mocomp run`` (Python start-up
-   included) with an empty persistent compilation cache, predictor programs compiled side by side
-   (``experiments.compile_pool``), the ten noise levels packed into one call per predictor
-   (``sweep.pack = true``, ``eval.chunk`` = 10 x trials; ``studies.sweep.run``); then the same **warm** (the cache the
-   cold run filled), warm with JAX's up-front GPU memory reservation
-   (``XLA_PYTHON_CLIENT_PREALLOCATE=true``; ``xla_flags.configure_gpu_memory``) and warm with one
-   condition per call (``eval.chunk`` = trials), for the A/Bs; then cold with one condition per
-   call; then cold with ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other), for the A/B; then
-   cold with ``MOCOMP_XLA_AUTOTUNE=xla`` (XLA's own autotuning, which ``experiments.compile_pool``
-   switches off by default on a GPU).
+1. **Fig. 9A at ``--trials`` trials per point**, the whole ``mocomp run`` (Python start-up
+   included) as shipped (one condition per call, predictor programs compiled side by side,
+   ``experiments.compile_pool``): **cold** (an empty persistent compilation cache), **warm** (the
+   cache the cold run filled) and warm with JAX's up-front GPU memory reservation
+   (``XLA_PYTHON_CLIENT_PREALLOCATE=true``; ``xla_flags.configure_gpu_memory``); then cold and warm
+   with the ten noise levels packed into one call per predictor (``sweep.pack = true``,
+   ``eval.chunk`` = 10 x trials; ``studies.sweep.run``) on a cache of their own; then cold with
+   ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other) and cold with
+   ``MOCOMP_XLA_AUTOTUNE=xla`` (XLA's own autotuning, which ``experiments.compile_pool`` switches
+   off by default on a GPU), for the A/Bs.
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
    (``mocomp bench mjx --systems arm arm_step arm_replay``), default and ``--arm-fast``, with the IK at
    every period and at the 12 ms cycle, on the 4 ms model and with 4 physics substeps.
@@ -81,22 +81,26 @@ def main(argv=None) -> int:
             return [*mocomp, "run", str(config), "--set", f"eval.trials={args.trials}", "--set", f"eval.chunk={chunk}",
                     *(a for kv in sets for a in ("--set", kv)), "--out", str(Path(tmp) / "f9")]
 
-        # a piece of every noise level's trials: the conditions are packed into one call per predictor
-        run_f9 = fig9a(args.trials * n_values, "sweep.pack=true")
-        unpacked = fig9a(args.trials)
+        run_f9 = fig9a(args.trials)  # the default: one condition per call
+        # a piece of every noise level's trials: the conditions packed into one call per predictor
+        packed = fig9a(args.trials * n_values, "sweep.pack=true")
         if "startup" not in args.skip:
             step("process start-up per GPU allocator", [*mocomp, "bench", "startup", "--out", str(out)],
                  "suite_startup.log")
         if "fig9a" not in args.skip:
+            # the default (one condition per call): cold, warm on the cache it filled, warm with
+            # JAX's memory reservation; then packed, cold and warm on a cache of its own (its
+            # programs have other shapes); then the compile A/Bs, each on an empty cache
             cache = str(Path(tmp) / "cache_parallel")
             step("fig9a cold (parallel compile)", run_f9, "suite_fig9a_cold.log", JAX_COMPILATION_CACHE_DIR=cache)
             step("fig9a warm (persistent cache)", run_f9, "suite_fig9a_warm.log", JAX_COMPILATION_CACHE_DIR=cache)
             step("fig9a warm, GPU memory preallocated (JAX's default)", run_f9, "suite_fig9a_warm_prealloc.log",
                  JAX_COMPILATION_CACHE_DIR=cache, XLA_PYTHON_CLIENT_PREALLOCATE="true")
-            step("fig9a warm, one condition per call (chunk = trials)", unpacked, "suite_fig9a_warm_unpacked.log",
-                 JAX_COMPILATION_CACHE_DIR=cache)
-            step("fig9a cold, one condition per call (chunk = trials)", unpacked, "suite_fig9a_cold_unpacked.log",
-                 JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_unpacked"))
+            cache_packed = str(Path(tmp) / "cache_packed")
+            step("fig9a cold, packed (sweep.pack = true)", packed, "suite_fig9a_cold_packed.log",
+                 JAX_COMPILATION_CACHE_DIR=cache_packed)
+            step("fig9a warm, packed (sweep.pack = true)", packed, "suite_fig9a_warm_packed.log",
+                 JAX_COMPILATION_CACHE_DIR=cache_packed)
             step("fig9a cold (serial compile)", run_f9, "suite_fig9a_cold_serial.log",
                  JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_serial"), MOCOMP_PARALLEL_COMPILE="0")
             step("fig9a cold (XLA's default autotuning)", run_f9, "suite_fig9a_cold_xla_autotune.log",

@@ -63,9 +63,10 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
     table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
     assert len(table) == len(seen) + 1 == 12 and (table.rc == 0).all()
-    assert all("eval.chunk=100" in c and "sweep.pack=true" in c for c in seen[:3])  # 10 noise levels x 10 trials
-    assert "eval.chunk=10" in seen[3] and "eval.chunk=100" not in seen[3]  # the unpacked A/B
-    assert "sweep.pack=true" not in seen[3]
+    # the default first (one condition per call: chunk = trials), cold, warm, warm preallocated
+    assert all("eval.chunk=10" in c and "eval.chunk=100" not in c and "sweep.pack=true" not in c for c in seen[:3])
+    # then packed, cold and warm on a cache of their own: 10 noise levels x 10 trials per piece
+    assert all("eval.chunk=100" in c and "sweep.pack=true" in c for c in seen[3:5])
 
 
 def test_fused_kernel_ir_size_counts_the_state_and_the_calls():
