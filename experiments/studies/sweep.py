@@ -138,10 +138,14 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     parameters (in Fig. 9A all but the EKF, whose sigma_R follows the sensor), else one parameter
     set per trace (``batch_rmse_checked(per_trace=True)``; the fused EKF kernel, which takes one
     set, then still runs once per condition).  Per trace the arithmetic is that of the unpacked
-    call; the numbers agree to float32 rounding (tested on the CPU).  Off by default because its
-    gain is not established: on one H200 (results/bench/h200/lease5, every predictor with
-    per-trace parameters) a warm packed Fig. 9A at 10^4 trials took 6.68 s and the cold one
-    13.97 s, with no like-for-like unpacked run beside them (BENCHMARKS.md, fifth H200 lease).
+    call; the numbers agree to float32 rounding (tested on the CPU).  Off by default because it
+    loses cold: on one H100 (results/bench/h100/lease3) a cold packed Fig. 9A at 10^4 trials took
+    13.8 s against 9.95 s unpacked (the per-trace EKF program compiles slower), and warm 6.73 s,
+    at most 0.6 s less than unpacked (BENCHMARKS.md, third H100 lease).
+
+    The trace generator of each condition is compiled in the same ``compiled_all`` pool as the
+    predictors (which are lowered for its output shapes), and a block's predictor calls are all
+    dispatched before the first result is waited for.
     """
     import jax
     import jax.numpy as jnp
