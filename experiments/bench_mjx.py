@@ -2,7 +2,7 @@
 
     python -m mocomp.experiments.bench_mjx [--systems mci servo arm arm_step arm_replay] [--batch 1 16 256] [--seconds 2]
                                     [--dtype float32] [--repeat 3] [--arm-fast] [--arm-ik-every 1 3]
-                                    [--arm-substeps 1 4]
+                                    [--arm-substeps 1 4] [--compile-first]
                                     [--out results/bench]
 
 Systems, each timed as the batched jitted function the library / study code builds:
@@ -42,7 +42,9 @@ Systems, each timed as the batched jitted function the library / study code buil
 Metric: ``steps_per_s`` = batch x physics steps per trace / run seconds, i.e. instrument-steps
 (1 kHz ``mjx.step`` calls) for mci and servo -- the predictor's 28 Hz steps are not counted --
 and arm-steps (``mjx.step`` calls: 250 Hz, or 250 S Hz with ``--arm-substeps S``) for the arm.
-``compile_plus_first_s`` is lowering + XLA compilation + the first call; ``run_s`` is the best
+``compile_plus_first_s`` is lowering + XLA compilation + the first call (``--compile-first``:
+every case's program compiled side by side in threads before any is timed, then its own compile's
+wall time beside the others + the first call); ``run_s`` is the best
 of ``--repeat`` further calls, each ended by ``block_until_ready``.  ``xla_mem_mb`` is XLA's
 estimate of the executable's arguments + outputs + temporaries (NaN where the backend gives none).  ``tracking_rmse_mm`` is a sanity
 check of the simulated motion (RMS of instrument / focus minus true target over the trace; for
@@ -63,7 +65,9 @@ import dataclasses  # noqa: E402
 import functools  # noqa: E402
 import itertools  # noqa: E402
 import math  # noqa: E402
+import os  # noqa: E402
 import time  # noqa: E402
+from concurrent.futures import ThreadPoolExecutor  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, Callable  # noqa: E402
@@ -388,13 +392,15 @@ CASES = {"mci": mci_case, "servo": servo_case, "arm": arm_case, "arm_step": arm_
 
 # ---- timing --------------------------------------------------------------------------------------
 
-def time_fn(fn, args, repeat: int):
-    """(compile + first call s, best run s, outputs, compiled): AOT-compile ``fn`` for ``args``,
-    call once, then the best of ``repeat`` calls, each until the outputs are ready."""
+def time_fn(fn, args, repeat: int, compiled=None, compile_s: float = 0.0):
+    """(compile + first call s, best run s, outputs, compiled): AOT-compile ``fn`` for ``args``
+    (or take ``compiled``, which took ``compile_s``), call once, then the best of ``repeat`` calls,
+    each until the outputs are ready."""
     t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
+    if compiled is None:
+        compiled = fn.lower(*args).compile()
     out = jax.block_until_ready(compiled(*args))
-    first = time.perf_counter() - t0
+    first = compile_s + time.perf_counter() - t0
     best = float("inf")
     for _ in range(max(1, repeat)):
         t0 = time.perf_counter()
@@ -403,9 +409,28 @@ def time_fn(fn, args, repeat: int):
     return first, best, out, compiled
 
 
-def run_case(case: Case, repeat: int = 3) -> dict:
-    """Time ``case``; the row of the table (also keeps the outputs under the key '_out')."""
-    first, best, out, compiled = time_fn(case.fn, case.args, repeat)
+def compile_side_by_side(cases: list[Case]) -> list[tuple]:
+    """(executable, compile seconds) of each case's program, compiled in a thread pool (XLA
+    compiles outside the GIL; lowering stays in this thread), or (None, 0) for a ``Chain``, which
+    lowers its second stage only when it compiles.  Each case's seconds are its own compile's wall
+    time while the others compiled beside it."""
+    def compile_one(lowered):
+        t0 = time.perf_counter()
+        return lowered.compile(), time.perf_counter() - t0
+
+    lowered = {i: c.fn.lower(*c.args) for i, c in enumerate(cases) if not isinstance(c.fn, Chain)}
+    done = [(None, 0.0)] * len(cases)
+    if lowered:
+        with ThreadPoolExecutor(max_workers=min(len(lowered), os.cpu_count() or 1)) as pool:
+            for i, result in zip(lowered, pool.map(compile_one, lowered.values())):
+                done[i] = result
+    return done
+
+
+def run_case(case: Case, repeat: int = 3, compiled=None, compile_s: float = 0.0) -> dict:
+    """Time ``case`` (``compiled``: its executable, compiled in ``compile_s``); the row of the
+    table (also keeps the outputs under the key '_out')."""
+    first, best, out, compiled = time_fn(case.fn, case.args, repeat, compiled, compile_s)
     row = {"system": case.system, "batch": case.batch, "sim_steps_per_trace": case.steps_per_trace,
            "dtype": jnp.dtype(case.dtype).name, "compile_plus_first_s": first, "run_s": best,
            "steps_per_s": case.batch * case.steps_per_trace / best, "xla_mem_mb": xla_memory_mb(compiled),
@@ -478,6 +503,10 @@ def main(argv=None) -> int:
     ap.add_argument("--arm-substeps", type=int, nargs="+", default=[1], metavar="S",
                     help="arm and arm_step: models.arm.make_arm(substeps=S), S physics steps (time step 4 ms / S) "
                          "per 250 Hz control period; one row per S (variant suffix _s<S>), each beside its arm_step")
+    ap.add_argument("--compile-first", action="store_true",
+                    help="compile every case's program side by side in threads before timing any (the timed runs "
+                         "stay one after the other; compile_plus_first_s is then each program's compile beside the "
+                         "others plus its first call)")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
     if any(b < 1 for b in args.batch + args.unroll + args.arm_ik_every + args.arm_substeps) or args.seconds <= 0 \
@@ -486,7 +515,7 @@ def main(argv=None) -> int:
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     configure_compile_cache()
     print(header(), flush=True)
-    rows = []
+    specs = []  # (system, batch, kw, variant, printed name)
     for system in args.systems:
         arm_like = system in ("arm", "arm_step", "arm_replay")
         for unroll, substeps, ik_every in itertools.product(
@@ -502,13 +531,30 @@ def main(argv=None) -> int:
             if arm_like and substeps > 1:
                 kw["substeps"], variant = substeps, f"{variant}_s{substeps}"
             kw["unroll"] = unroll
-            for b in args.batch:
-                rows.append(dict(BENCHES[system](b, args.seconds, dtype, args.repeat, **kw), unroll=unroll,
-                                 variant=variant))
-                r = rows[-1]
-                name = f"{system} {variant}" if ik_every > 1 or substeps > 1 else system
-                print(f"  {name} batch {b} unroll {unroll}: {r['steps_per_s']:.3g} steps/s "
-                      f"(compile+first {r['compile_plus_first_s']:.1f} s)", flush=True)
+            name = f"{system} {variant}" if ik_every > 1 or substeps > 1 else system
+            specs.extend((system, b, kw, variant, name) for b in args.batch)
+    rows = [None] * len(specs)
+
+    def record(i, row):
+        system, b, kw, variant, name = specs[i]
+        row.pop("_out", None)
+        rows[i] = dict(row, unroll=kw["unroll"], variant=variant)
+        print(f"  {name} batch {b} unroll {kw['unroll']}: {row['steps_per_s']:.3g} steps/s "
+              f"(compile+first {row['compile_plus_first_s']:.1f} s)", flush=True)
+
+    if not args.compile_first:
+        for i, (system, b, kw, _, _) in enumerate(specs):
+            record(i, BENCHES[system](b, args.seconds, dtype, args.repeat, **kw))
+    else:
+        # two waves: arm_replay replays the closed loop's torques, so its cases are built after
+        # the loop's programs are compiled (the persistent cache then holds them)
+        waves = [[i for i, sp in enumerate(specs) if sp[0] != "arm_replay"],
+                 [i for i, sp in enumerate(specs) if sp[0] == "arm_replay"]]
+        with _x64(dtype):
+            for wave in filter(None, waves):
+                cases = [CASES[specs[i][0]](specs[i][1], args.seconds, dtype, **specs[i][2]) for i in wave]
+                for i, case, (ex, secs) in zip(wave, cases, compile_side_by_side(cases)):
+                    record(i, run_case(case, args.repeat, ex, secs))
     report(pd.DataFrame(rows).reindex(columns=COLUMNS), args.out, "mjx", args.dtype)
     return 0
 

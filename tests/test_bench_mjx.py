@@ -172,3 +172,22 @@ def test_arm_replay_is_the_closed_loop_without_its_controller():
 def test_servo_rejects_too_short_span():
     with pytest.raises(ValueError, match="seconds"):
         bench_mjx.servo_config(B, 0.1)
+
+
+def test_compile_first_gives_the_serial_rows(tmp_path):
+    """``--compile-first`` (every program compiled side by side before any is timed; arm_replay
+    in a second wave, after the loop it replays) writes the rows of the serial run: the same
+    systems and variants in the same order, the same simulated motion (``tracking_rmse_mm``, the
+    same compiled arithmetic), a positive rate."""
+    argv = ["--systems", "mci", "arm_step", "arm_replay", "--batch", str(B), "--seconds", "0.02", "--repeat", "1",
+            "--arm-substeps", "2"]
+    tables = []
+    for extra, out in (([], tmp_path / "serial"), (["--compile-first"], tmp_path / "first")):
+        assert bench_mjx.main([*argv, *extra, "--out", str(out)]) == 0
+        tables.append(pd.read_csv(out / f"mjx_{jax.devices()[0].platform}_float32.csv"))
+    serial, first = tables
+    assert first["system"].tolist() == serial["system"].tolist() == ["mci", "arm_step", "arm_replay"]
+    assert first["variant"].tolist() == serial["variant"].tolist()
+    assert first["sim_steps_per_trace"].tolist() == serial["sim_steps_per_trace"].tolist()
+    np.testing.assert_array_equal(first["tracking_rmse_mm"], serial["tracking_rmse_mm"])
+    assert (first["steps_per_s"] > 0).all() and (first["compile_plus_first_s"] >= first["run_s"]).all()
