@@ -506,7 +506,8 @@ def main(argv=None) -> int:
     ap.add_argument("--compile-first", action="store_true",
                     help="compile every case's program side by side in threads before timing any (the timed runs "
                          "stay one after the other; compile_plus_first_s is then each program's compile beside the "
-                         "others plus its first call)")
+                         "others plus its first call). On a GPU, XLA's autotuning then times kernels on a shared "
+                         "card: compare its rates with a serial run before relying on them")
     ap.add_argument("--out", default="results/bench")
     args = ap.parse_args(argv)
     if any(b < 1 for b in args.batch + args.unroll + args.arm_ik_every + args.arm_substeps) or args.seconds <= 0 \
