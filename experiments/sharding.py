@@ -69,6 +69,20 @@ def trial_blocks(n: int, mesh: jax.sharding.Mesh) -> list[tuple[int, int]]:
     return [(lo, min(n, lo + step)) for lo in range(0, n, step)]
 
 
+def trial_sharding(mesh: jax.sharding.Mesh) -> NamedSharding | None:
+    """The layout of trial arrays: the leading axis split over ``mesh``; None on one device of
+    one process (arrays then stay where JAX puts them)."""
+    if mesh.devices.size == 1 and jax.process_count() == 1:
+        return None
+    return NamedSharding(mesh, PartitionSpec(AXIS))
+
+
+def place_trials(x, mesh: jax.sharding.Mesh):
+    """``x`` (leading axis = trials) laid out as ``trial_sharding`` (no copy where it already is)."""
+    sharding = trial_sharding(mesh)
+    return x if sharding is None else jax.device_put(x, sharding)
+
+
 def shard_trials(x, mesh: jax.sharding.Mesh):
     """Pad ``x`` (leading axis = trials) to ``padded_size`` with copies of its last row, and lay
     it out over ``mesh``; returns (sharded array, original length)."""
@@ -76,9 +90,7 @@ def shard_trials(x, mesh: jax.sharding.Mesh):
     pad = padded_size(n, mesh) - n
     if pad:
         x = jax.numpy.concatenate([x, jax.numpy.repeat(x[-1:], pad, axis=0)])
-    if mesh.devices.size == 1 and jax.process_count() == 1:
-        return x, n
-    return jax.device_put(x, NamedSharding(mesh, PartitionSpec(AXIS))), n
+    return place_trials(x, mesh), n
 
 
 def shard_over_trials(f, mesh: jax.sharding.Mesh, split_params: bool = False):

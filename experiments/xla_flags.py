@@ -109,7 +109,7 @@ MIN_COMPILE_S = 2.0
 #: The CLI keeps every program, on a CPU too: a study run from the command line compiles a dozen
 #: or two programs of 0.1-1 s, which a second run of it would compile again.  Measured on the
 #: 2-core CPU, ``mocomp run configs/fig9a_noise.toml`` (the README's first command) run again took
-#: 4.8-5.3 s instead of 6.3-6.8 s (its first condition 1.0 s instead of 2.4-2.7 s), for 18 cache
+#: 5.15-5.32 s instead of 6.27-6.77 s (its first condition 1.07-1.10 s instead of 2.44-2.72 s; BENCHMARKS.md), for 18 cache
 #: entries, 1.9 MB.  The tests and library calls keep ``MIN_COMPILE_S``.
 CLI_MIN_COMPILE_S = 0.0
 

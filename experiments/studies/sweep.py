@@ -103,28 +103,10 @@ def _stacked(avals, mesh):
     over ``mesh`` as ``shard_trials`` lays out trials."""
     import jax
 
+    from ..sharding import trial_sharding
+
     rows = sum(a.shape[0] for a in avals)
-    return jax.ShapeDtypeStruct((rows,) + avals[0].shape[1:], avals[0].dtype, sharding=_trial_sharding(mesh))
-
-
-def _trial_sharding(mesh):
-    """The trial axis split over ``mesh`` (``sharding.shard_trials``), None on one device."""
-    import jax
-    from jax.sharding import NamedSharding, PartitionSpec
-
-    from ..sharding import AXIS
-
-    if mesh.devices.size == 1 and jax.process_count() == 1:
-        return None
-    return NamedSharding(mesh, PartitionSpec(AXIS))
-
-
-def _placed(x, mesh):
-    """``x`` laid out as ``_trial_sharding`` (no copy where it already is)."""
-    import jax
-
-    sharding = _trial_sharding(mesh)
-    return x if sharding is None else jax.device_put(x, sharding)
+    return jax.ShapeDtypeStruct((rows,) + avals[0].shape[1:], avals[0].dtype, sharding=trial_sharding(mesh))
 
 
 def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
@@ -154,7 +136,7 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
     from mocomp.models.predictors import backend_for
 
     from ..compile_pool import compiled_all
-    from ..sharding import gather_trials, shard_trials, trial_blocks, trial_mesh
+    from ..sharding import gather_trials, place_trials, shard_trials, trial_blocks, trial_mesh
     from ..evaluation import TraceSource, batch_checked_fn, predictor_setup
 
     mesh = trial_mesh(ctx.n_devices)
@@ -210,9 +192,9 @@ def run(cfg: SweepStudyConfig, ctx: RunContext) -> Results:
                     calls.extend((pc.name, [ci], fn, params, i) for i, (ci, params) in enumerate(zip(cis, plist)))
             programs = compiled_all(sources + [(fn, (params, avals[i][1], avals[i][0]))
                                                for _, _, fn, params, i in calls])
-            traces = [tuple(_placed(x, mesh) for x in program(*args)) for program, (_, args) in zip(programs, sources)]
+            traces = [tuple(place_trials(x, mesh) for x in program(*args)) for program, (_, args) in zip(programs, sources)]
             if len(avals) > len(traces):
-                traces.append(tuple(_placed(jnp.concatenate(parts), mesh) for parts in zip(*traces)))
+                traces.append(tuple(place_trials(jnp.concatenate(parts), mesh) for parts in zip(*traces)))
             # every call is dispatched before the first result is waited for (JAX runs them
             # asynchronously): the device is not left idle while Python dispatches the next one
             outs = [program(params, traces[i][1], traces[i][0])
