@@ -18,30 +18,15 @@ import numpy as np
 
 
 @functools.lru_cache(maxsize=32)
-def _band_bins(n_fft: int, rate_hz: float, f_lo: float, f_hi: float) -> tuple[int, int]:
-    """First index and count of the rfft bins of ``n_fft`` points at ``rate_hz`` inside [f_lo, f_hi] Hz."""
+def _band_basis(n: int, n_fft: int, rate_hz: float, f_lo: float, f_hi: float):
+    """Hamming-windowed DFT rows of the in-band bins (float64 NumPy): (n, 2 nb) and the bins' Hz."""
     freqs = np.fft.rfftfreq(n_fft, 1.0 / rate_hz)
     band = np.nonzero((freqs >= f_lo) & (freqs <= f_hi))[0]
     if band.size == 0:
         raise ValueError(f"no FFT bin of {n_fft} points at {rate_hz} Hz lies in [{f_lo}, {f_hi}] Hz")
-    return int(band[0]), int(band.size)
-
-
-def band_basis(n: int, n_fft: int, rate_hz: float, f_lo: float, f_hi: float, dtype=jnp.float32):
-    """Hamming-windowed DFT rows of the in-band bins, (n, 2 nb) as [cos | sin], and the bins' Hz.
-
-    Built inside the traced program from integer indices, not embedded as a constant: the phase
-    ``2 pi ((j k) mod n_fft) / n_fft`` is reduced exactly in int32 before the cosine, so float32
-    rows match the float64 NumPy ones to ~4e-7.  (The NumPy basis at N = 280, 4096 points, 28 Hz
-    is a 656 KB float32 constant that every Fourier predictor's program would carry.)
-    """
-    k0, nb = _band_bins(n_fft, float(rate_hz), float(f_lo), float(f_hi))
-    j = jnp.arange(n, dtype=jnp.int32)[:, None]
-    k = (k0 + jnp.arange(nb, dtype=jnp.int32))[None, :]
-    ang = (2.0 * np.pi / n_fft) * ((j * k) % n_fft).astype(dtype)
-    win = jnp.asarray(np.hamming(n), dtype)[:, None]
-    basis = jnp.concatenate([win * jnp.cos(ang), win * jnp.sin(ang)], axis=1)
-    return basis, np.fft.rfftfreq(n_fft, 1.0 / rate_hz)[k0:k0 + nb]
+    ang = 2.0 * np.pi * np.outer(np.arange(n), band) / n_fft
+    win = np.hamming(n)[:, None]
+    return np.concatenate([win * np.cos(ang), win * np.sin(ang)], axis=1), freqs[band]
 
 
 def dominant_frequency(z: jax.Array, rate_hz: float, f_lo: float = 0.5, f_hi: float = 2.5,
@@ -56,14 +41,13 @@ def dominant_frequency(z: jax.Array, rate_hz: float, f_lo: float = 0.5, f_hi: fl
     zero-pad to 4096 points (0.007 Hz) by default.
 
     Only the in-band bins are needed, so the spectrum is the DFT of those bins as one product
-    with a fixed (N, 2 n_band) basis (``band_basis``; batched, a single matrix product: ~12x
-    faster on the CPU than the full zero-padded FFT); ties go to the lowest bin, as ``argmax`` of
-    the FFT did.
+    with a fixed (N, 2 n_band) basis (batched, a single matrix product: ~12x faster on the CPU
+    than the full zero-padded FFT); ties go to the lowest bin, as ``argmax`` of the FFT did.
     """
     n = z.shape[0]
     n_fft = max(int(nfft), n)
-    basis, freqs = band_basis(n, n_fft, float(rate_hz), float(f_lo), float(f_hi), z.dtype)
-    proj = jnp.matmul(z - jnp.mean(z), basis, precision=jax.lax.Precision.HIGHEST)
+    basis, freqs = _band_basis(n, n_fft, float(rate_hz), float(f_lo), float(f_hi))
+    proj = jnp.matmul(z - jnp.mean(z), jnp.asarray(basis, z.dtype), precision=jax.lax.Precision.HIGHEST)
     nb = freqs.size
     power = proj[:nb] ** 2 + proj[nb:] ** 2
     return 2.0 * jnp.pi * jnp.asarray(freqs, z.dtype)[jnp.argmax(power)]

@@ -209,27 +209,6 @@ def test_dominant_frequency_equals_numpy_fft():
     assert one == ref[0]
 
 
-@pytest.mark.parametrize("dtype,tol", [("float64", 1e-12), ("float32", 2e-6)])
-def test_band_basis_equals_numpy_dft(dtype, tol):
-    """spectral.band_basis (built in the program) equals the Hamming-windowed DFT rows of the in-band
-    rfft bins, written with NumPy in float64: |diff| <= 1e-12 in float64, <= 2e-6 in float32 (the
-    rows' entries are at most 1); the bins are the same as np.fft.rfftfreq's, bit for bit."""
-    from mocomp.models.predictors.spectral import band_basis
-
-    n, nfft = N_INIT, 4096
-    freqs = np.fft.rfftfreq(nfft, 1.0 / RATE)
-    bins = np.nonzero((freqs >= 0.5) & (freqs <= 2.5))[0]
-    ang = 2.0 * np.pi * np.outer(np.arange(n), bins) / nfft
-    ref = np.hamming(n)[:, None] * np.concatenate([np.cos(ang), np.sin(ang)], axis=1)
-    with jax.enable_x64(dtype == "float64"):
-        got, hz = jax.jit(lambda: band_basis(n, nfft, RATE, 0.5, 2.5, jnp.dtype(dtype))[0])(), \
-            band_basis(n, nfft, RATE, 0.5, 2.5)[1]
-        got = np.asarray(got)
-    assert got.dtype == np.dtype(dtype) and got.shape == ref.shape
-    assert np.abs(got - ref).max() <= tol
-    np.testing.assert_array_equal(hz, freqs[bins])
-
-
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_kernel_batch_independence(dtype, monkeypatch):
     """A trace's kernel RMSE is bit-identical in a batch of 5 or of 37 (positions 0, 9, 30) and on 1 thread or all."""
