@@ -19,11 +19,12 @@ what is measured):
    off by default on a GPU), for the A/Bs.
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
    (``mocomp bench mjx --systems arm arm_step arm_replay``), default and ``--arm-fast``, with the IK at
-   every period and at the 12 ms cycle, on the 4 ms model and with 4 physics substeps.  (On the
-   H100 of lease 3 each of these runs took about 170 s, mostly eight compiles of 14-19 s one after
-   the other; ``bench mjx --compile-first`` compiles them side by side, but XLA's GPU autotuning
-   then times its kernels on a shared card, so it is not used here until an A/B on one card shows
-   the same rates.)
+   every period and at the 12 ms cycle, on the 4 ms model and with 4 physics substeps, every
+   case's program compiled side by side before any is timed (``--compile-first``).  (On the H100
+   of lease 3, compiled one after the other, each of these runs took about 170 s, mostly eight
+   compiles of 14-19 s.  On one H200, ``arm`` and ``arm_step`` at 32768 traces and 4 substeps ran
+   at the same rates either way, 5.12/5.17 and 5.50/5.54 x 10^7 steps/s, in 58 s serial against
+   33 s side by side: BENCHMARKS.md, "A sixth H200 lease".)
 3. **The fused EKF kernel**: cold compile (empty cache) and trace-steps/s beside the XLA EKF
    (``mocomp bench predictors --predictors ekf ekf_fused``).
 4. **The fused kernel's variants** (``mocomp bench fused``): compile seconds,
@@ -112,7 +113,7 @@ def main(argv=None) -> int:
         if "arm" not in args.skip:
             arm = [*mocomp, "bench", "mjx", "--systems", "arm", "arm_step", "arm_replay", "--batch", str(args.arm_batch),
                    "--seconds", "1", "--repeat", "2", "--arm-ik-every", "1", "3", "--arm-substeps", "1", "4",
-                   "--out", str(out)]
+                   "--compile-first", "--out", str(out)]
             step("arm + arm_step (default)", arm, "suite_arm.log")
             step("arm + arm_step (--arm-fast)", [*arm, "--arm-fast"], "suite_arm_fast.log")
         if "ekf" not in args.skip:

@@ -24,7 +24,11 @@ f < 1) in the others and the plain update P - u u^T / denom cancels catastrophic
 positivity and returned NaN in 20/20 float32 trials at sigma_R <= 0.001 mm and on ~97 % of the
 samples of a noiseless 10-minute trace, in float64 too.  As a bound on that wind-up, trace(P) is
 capped at n / delta, the largest value it can have at the start (P(0) <= (delta I)^{-1}, below):
-S is scaled down when the cap is reached.  For f = 1 trace(P) never grows, and at any noise level
+S is scaled down when the cap is reached.  The trace of the update is taken in closed form,
+trace(P') = (|S|^2 - |P Z^T|^2 / alpha) / f, so that one pass over S writes the capped S'
+instead of a reduction over the new S and a second rescaling pass (on an H200 at 10^5 traces, 1.75
+against 1.55 x 10^8 trace-steps/s; BENCHMARKS.md, "A sixth H200 lease").  For f = 1 trace(P) never
+grows, and at any noise level
 of the paper's figures the cap is never reached, so the recursion is eqs. (2)-(3) unchanged.
 
 Initialisation: the paper starts from R[0] = 0, a[0] = 0, where R is singular for the first n
@@ -113,9 +117,11 @@ class ARPredictor(XLAOnly):
         pz = state.sqrt_cov @ phi                              # P Z^T
         alpha = f + phi @ phi                                  # f + Z P Z^T
         gamma = 1.0 / (alpha + jnp.sqrt(f * alpha))
-        sqrt_cov = (state.sqrt_cov - jnp.outer(gamma * pz, phi)) / jnp.sqrt(f)
-        trace = jnp.sum(sqrt_cov * sqrt_cov)
-        sqrt_cov = sqrt_cov * jnp.sqrt(jnp.minimum(1.0, state.trace_cap / trace))
+        # trace(P') = (trace(P) - |P Z^T|^2 / alpha) / f, trace(P) = |S|^2 of the current S (no
+        # drift), so the cap's scale folds into the one pass that writes S'.
+        trace = (jnp.sum(state.sqrt_cov * state.sqrt_cov) - (pz @ pz) / alpha) / f
+        cap = jnp.where(trace > state.trace_cap, jnp.sqrt(state.trace_cap / trace), 1.0)
+        sqrt_cov = (state.sqrt_cov - jnp.outer(gamma * pz, phi)) / jnp.sqrt(f) * cap
         gain = pz / alpha                                      # R[k]^{-1} Z[k]^T
         coef = state.coef + gain * (z - zrow @ state.coef)     # eq. (3)
         window = jnp.concatenate([zrow[1:], jnp.reshape(z, (1,)).astype(zrow.dtype)])

@@ -310,6 +310,29 @@ def test_square_root_rls_is_the_plain_recursion_and_its_cap_is_idle_at_noise(f):
         assert peak < 1e-2
 
 
+@pytest.mark.parametrize("f", [1.0, 0.985])
+def test_trace_cap_scales_the_update_to_the_cap(f):
+    """When the Sherman-Morrison update would take trace(P) above the cap, the step returns
+    P' * cap / trace(P'), P' the plain NumPy update (float64, 1e-9 relative): the step's trace of
+    P' comes from |S|^2 and |P Z^T|^2 / alpha in closed form, not from a second pass over S.
+    Below the cap, the step is the plain update."""
+    _, z = _trace(14.0, sigma=0.3)
+    with jax.enable_x64(True):
+        pred = make_predictor("fading_ar" if f < 1 else "ar", RATE)
+        p = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), pred.default_params())
+        zz = jnp.asarray(z)
+        state = pred.init(p, zz[:280])
+        cov = np.asarray(state.sqrt_cov @ state.sqrt_cov.T)
+        zrow = np.asarray(state.window)
+        pz = cov @ zrow
+        plain = (cov - np.outer(pz, pz) / (f + zrow @ pz)) / f
+        for frac, want in ((0.5, 0.5 * plain), (2.0, plain)):
+            cap = frac * np.trace(plain)
+            got = pred.step(p, state._replace(trace_cap=jnp.asarray(cap)), zz[280])
+            got = np.asarray(got.sqrt_cov @ got.sqrt_cov.T)
+            assert np.max(np.abs(got - want)) / np.max(np.abs(want)) < 1e-9, frac
+
+
 def test_option_specs_are_declared_by_each_class():
     """One spec per option, in the predictor's class: every static option and flag is a field of
     the dataclass (or a run flag naming a backend the class offers), every param a field of its
