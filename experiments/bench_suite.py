@@ -31,7 +31,8 @@ what is measured):
    trace-steps/s and registers/spills for each way of writing the kernel, each in a cold process.
 
 Writes ``suite_<platform>.csv`` (one row per measurement: what, wall seconds, the command) and
-one log per step under ``--out``; the benchmarks themselves write their usual CSVs there too.
+one log per step under ``--out``; the benchmarks themselves write their usual CSVs there too
+(the arm's two runs under ``arm/`` and ``arm_fast/``).
 """
 from __future__ import annotations
 
@@ -113,9 +114,11 @@ def main(argv=None) -> int:
         if "arm" not in args.skip:
             arm = [*mocomp, "bench", "mjx", "--systems", "arm", "arm_step", "arm_replay", "--batch", str(args.arm_batch),
                    "--seconds", "1", "--repeat", "2", "--arm-ik-every", "1", "3", "--arm-substeps", "1", "4",
-                   "--compile-first", "--out", str(out)]
-            step("arm + arm_step (default)", arm, "suite_arm.log")
-            step("arm + arm_step (--arm-fast)", [*arm, "--arm-fast"], "suite_arm_fast.log")
+                   "--compile-first"]
+            # each run's CSV in a folder of its own (one name per platform: the second would replace the first)
+            step("arm + arm_step (default)", [*arm, "--out", str(out / "arm")], "suite_arm.log")
+            step("arm + arm_step (--arm-fast)", [*arm, "--arm-fast", "--out", str(out / "arm_fast")],
+                 "suite_arm_fast.log")
         if "ekf" not in args.skip:
             step("EKF XLA vs fused kernel, cold compile",
                  [*mocomp, "bench", "predictors", "--predictors", "ekf", "ekf_fused", "--batch",

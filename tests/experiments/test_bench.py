@@ -67,6 +67,10 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     assert all("eval.chunk=10" in c and "eval.chunk=100" not in c and "sweep.pack=true" not in c for c in seen[:3])
     # then packed, cold and warm on a cache of their own: 10 noise levels x 10 trials per piece
     assert all("eval.chunk=100" in c and "sweep.pack=true" in c for c in seen[3:5])
+    # the arm's two runs: programs compiled side by side, each run's CSV in a folder of its own
+    arm = [c for c in seen if "mjx" in c]
+    assert len(arm) == 2 and all("--compile-first" in c for c in arm)
+    assert [Path(c[c.index("--out") + 1]).name for c in arm] == ["arm", "arm_fast"]
 
 
 def test_fused_kernel_ir_size_counts_the_state_and_the_calls():
