@@ -10,6 +10,12 @@ average-magnitude-difference search over whole lags, refined by a parabola throu
 The lag is searched within [0.6, 1.5] times the cycle length found at initialisation by the FFT
 peak (so it cannot jump to a multiple or a fraction of the period).  No smoothing is attempted,
 so at a fixed rate the error equals the measurement noise sigma_R.
+
+The search's costs are window sums, so a step updates them instead of recomputing them: for each
+lag L the sum of (z[i] - z[i - L])^2 over the window gains the newest sample's term and loses the
+oldest one's, O(lags) a step instead of O(lags x window) (``init`` sums them directly).  The
+running sums are floored at 0; their rounding grows like eps sqrt(steps) relative to each sum, and
+``tests/models/test_predictors.py`` checks them against the direct sums over a 10-minute trace.
 """
 from __future__ import annotations
 
@@ -33,6 +39,7 @@ class LastCycleState(NamedTuple):
     buffer: jax.Array  # (L,) recent measurements, newest last
     period0: jax.Array  # () cycle length at initialisation (samples)
     period: jax.Array   # () current cycle length (samples)
+    sums: jax.Array     # (lags,) window sums of (z[i] - z[i - lag])^2, lags lo-1 .. hi+1
 
 
 @dataclass(frozen=True)
@@ -69,15 +76,20 @@ class LastCycle(XLAOnly):
         lo, hi, win = self._lags
         return max(self.n_fft, hi + win + 2)
 
-    def _estimate_period(self, buffer: jax.Array, period0: jax.Array) -> jax.Array:
+    def window_sums(self, buffer: jax.Array) -> jax.Array:
+        """Sum over the last ``window`` samples of (z[i] - z[i - lag])^2, for lags lo-1 .. hi+1."""
         lo, hi, win = self._lags
         n = buffer.shape[0]
-        recent = buffer[n - win:]
         lags = jnp.arange(lo - 1, hi + 2)
         idx = (n - win) - lags[:, None] + jnp.arange(win)[None, :]
-        diff = buffer[idx] - recent[None, :]
-        cost = jnp.mean(diff * diff, axis=1)
-        lag_f = lags.astype(buffer.dtype)
+        diff = buffer[idx] - buffer[n - win:][None, :]
+        return jnp.sum(diff * diff, axis=1)
+
+    def _period(self, sums: jax.Array, period0: jax.Array) -> jax.Array:
+        """The allowed lag of least cost, refined by a parabola through it and its neighbours."""
+        lo, hi, win = self._lags
+        cost = sums / win
+        lag_f = jnp.arange(lo - 1, hi + 2).astype(sums.dtype)
         allowed = (lag_f >= 0.6 * period0) & (lag_f <= 1.5 * period0)
         allowed = allowed.at[0].set(False).at[-1].set(False)
         j = jnp.argmin(jnp.where(allowed, cost, jnp.inf))
@@ -91,13 +103,23 @@ class LastCycle(XLAOnly):
         omega = dominant_frequency(history[-self.n_fft:], self.rate_hz, nfft=self.nfft)
         period0 = (2.0 * jnp.pi * self.rate_hz / omega).astype(history.dtype)
         buffer = history[-(hi + win + 2):]
-        period = self._estimate_period(buffer, period0) if self.adaptive else period0
-        return LastCycleState(buffer=buffer, period0=period0, period=period)
+        sums = self.window_sums(buffer)
+        period = self._period(sums, period0) if self.adaptive else period0
+        return LastCycleState(buffer=buffer, period0=period0, period=period, sums=sums)
 
     def step(self, params: LastCycleParams, state: LastCycleState, z: jax.Array) -> LastCycleState:
-        buffer = jnp.concatenate([state.buffer[1:], jnp.reshape(z, (1,)).astype(state.buffer.dtype)])
-        period = self._estimate_period(buffer, state.period0) if self.adaptive else state.period
-        return LastCycleState(buffer=buffer, period0=state.period0, period=period)
+        lo, hi, win = self._lags
+        old = state.buffer
+        n = old.shape[0]
+        buffer = jnp.concatenate([old[1:], jnp.reshape(z, (1,)).astype(old.dtype)])
+        if not self.adaptive:
+            return state._replace(buffer=buffer)
+        lags = jnp.arange(lo - 1, hi + 2)
+        d_in = buffer[n - 1] - buffer[n - 1 - lags]       # the newest sample's terms
+        d_out = old[n - win] - old[n - win - lags]         # the terms that leave the window
+        sums = jnp.maximum(state.sums + (d_in * d_in - d_out * d_out), 0.0)
+        return LastCycleState(buffer=buffer, period0=state.period0, period=self._period(sums, state.period0),
+                              sums=sums)
 
     def predict(self, params: LastCycleParams, state: LastCycleState, k: int) -> jax.Array:
         p = state.period

@@ -333,6 +333,33 @@ def test_trace_cap_scales_the_update_to_the_cap(f):
             assert np.max(np.abs(got - want)) / np.max(np.abs(want)) < 1e-9, frac
 
 
+@pytest.mark.parametrize("x64,tol,dp", [(True, 1e-12, 1e-9), (False, 5e-5, 1e-3)])
+def test_last_cycle_running_sums_equal_the_direct_ones(x64, tol, dp):
+    """The last cycle's window sums, updated a sample at a time, equal the sums computed afresh
+    from the buffer at every step of a 10-minute trace (sigma_R = 0.3 mm, a 4 bpm rate step):
+    relative to the largest sum, within 1e-12 in float64 and 5e-5 in float32 (measured 1.2e-14 and
+    9e-6), and the cycle length chosen from them equals the one chosen from the direct sums within
+    1e-9 and 1e-3 samples at every step (measured 7e-15 and 1.9e-6)."""
+    dt = jnp.float64 if x64 else jnp.float32
+    _, z = _trace(600.0, sigma=0.3, delta_bpm=4.0)
+    with jax.enable_x64(x64):
+        pred = make_predictor("last_cycle", RATE)
+        p = pred.default_params()
+        zz = jnp.asarray(z, dt)
+        n0 = pred.min_history()
+
+        def body(state, zk):
+            state = pred.step(p, state, zk)
+            direct = pred.window_sums(state.buffer)
+            err = jnp.max(jnp.abs(state.sums - direct)) / jnp.max(direct)
+            return state, (err, state.period - pred._period(direct, state.period0))
+
+        _, (err, dperiod) = jax.jit(lambda z0, zs: jax.lax.scan(body, pred.init(p, z0), zs))(zz[:n0], zz[n0:])
+        err, dperiod = np.asarray(err), np.abs(np.asarray(dperiod))
+    assert err.size > 16000 and err.max() <= tol, err.max()
+    assert dperiod.max() <= dp, dperiod.max()
+
+
 def test_option_specs_are_declared_by_each_class():
     """One spec per option, in the predictor's class: every static option and flag is a field of
     the dataclass (or a run flag naming a backend the class offers), every param a field of its
