@@ -92,6 +92,13 @@ class ARPredictor(XLAOnly):
     def min_history(self) -> int:
         return 2 * self.order + 1
 
+    @property
+    def cpu_traces_per_block(self) -> int:
+        """Traces per block of a batch on the CPU (``base.blocked_vmap``): as many float32 square
+        roots S (n x n) as fill 2 MiB, the L2 of the 2-core CPU (582 for n = 30).  There, at 10^4
+        traces, the AR ran 1.8x and the fading AR 1.6x faster in blocks (BENCHMARKS.md)."""
+        return max(64, (2 << 20) // (4 * self.order * self.order))
+
     def init(self, params: ARParams, history: jax.Array) -> ARState:
         n = self.order
         dtype = history.dtype

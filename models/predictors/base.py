@@ -166,15 +166,37 @@ def batch_rmse_checked(predictor: Predictor, params, z: jax.Array, y: jax.Array,
     trace (several conditions of a sweep in one call); XLA only.
     """
     check_backend(predictor, backend)
+    block = cpu_block(predictor)
     if per_trace:
         if backend != "xla":
             raise ValueError(f"{predictor.name}: per-trace parameters need backend='xla', got {backend!r}")
-        return jax.vmap(lambda p, zz, yy: rmse_checked(predictor, p, zz, yy, n_init, horizon))(params, z, y)
+        return blocked_vmap(lambda p, zz, yy: rmse_checked(predictor, p, zz, yy, n_init, horizon),
+                            (params, z, y), block)
     if backend == "kernel":
         out = predictor.kernel_rmse_checked(params, z, y, n_init, horizon)
         if out is not None:
             return out
-    return jax.vmap(lambda zz, yy: rmse_checked(predictor, params, zz, yy, n_init, horizon))(z, y)
+    return blocked_vmap(lambda zz, yy: rmse_checked(predictor, params, zz, yy, n_init, horizon), (z, y), block)
+
+
+def cpu_block(predictor: Predictor) -> int | None:
+    """Traces per block of a batch on the CPU: the predictor's ``cpu_traces_per_block`` (None: the
+    whole batch at once), used only when JAX's default backend is the CPU."""
+    block = getattr(predictor, "cpu_traces_per_block", None)
+    return block if block and jax.default_backend() == "cpu" else None
+
+
+def blocked_vmap(f, batched: tuple, block: int | None):
+    """``jax.vmap(f)(*batched)``, or, with ``block`` and more than two blocks' worth of traces,
+    the same over consecutive blocks of ``block`` traces one after the other (``jax.lax.map``;
+    the remainder as one smaller block): the same per-trace arithmetic with a working set a CPU
+    cache holds.  A predictor whose per-trace state is large, the AR's 30 x 30 square root, ran
+    1.6-1.8x faster at 10^4 traces on the 2-core CPU; at 10^3 (two blocks) nothing was gained, so
+    a batch of up to two blocks runs whole."""
+    n = jax.tree.leaves(batched)[0].shape[0]
+    if block is None or n <= 2 * block:
+        return jax.vmap(f)(*batched)
+    return jax.lax.map(lambda a: f(*a), batched, batch_size=block)
 
 
 def prediction_table(predictor: Predictor, params, z: jax.Array, n0: int, k_max: int) -> jax.Array:

@@ -360,6 +360,35 @@ def test_last_cycle_running_sums_equal_the_direct_ones(x64, tol, dp):
     assert dperiod.max() <= dp, dperiod.max()
 
 
+@pytest.mark.parametrize("per_trace", [False, True])
+def test_cpu_blocks_give_the_vmapped_numbers(per_trace):
+    """On the CPU the AR's batch runs in blocks of ``cpu_traces_per_block`` traces
+    (``base.blocked_vmap``, 582 for n = 30), with a remainder: every trace's RMSE equals the plain
+    ``jax.vmap``'s within 1e-5 relative (float32; measured <= 1e-6: XLA's CPU code vectorises
+    blocks of 582 and 136 differently from one batch of 1300) and its soundness flag exactly
+    (1300 traces, per-trace parameters too)."""
+    from mocomp.models.predictors.base import batch_rmse_checked, cpu_block
+
+    pred = make_predictor("fading_ar", RATE)
+    assert cpu_block(pred) == pred.cpu_traces_per_block == 582
+    n = 1300
+    y, z = _noiseless(14.0, jnp.float32, n=n, sigma=0.3, seed=3)
+    p = pred.default_params()
+    if per_trace:
+        p = p._replace(fading=jnp.linspace(0.97, 1.0, n, dtype=jnp.float32))
+    plain = jax.jit(lambda pp, zz, yy: jax.vmap(
+        lambda a, b, c: rmse_checked(pred, a, b, c, 280, 1), in_axes=(0 if per_trace else None, 0, 0))(pp, zz, yy))
+    got = jax.jit(lambda pp, zz, yy: batch_rmse_checked(pred, pp, zz, yy, 280, 1, per_trace=per_trace))(p, z, y)
+    want = plain(p, z, y)
+    # the batch really runs as blocks: a top-level scan over its 2 whole blocks, then the
+    # remainder's own time scan (112 steps); unblocked there is only the time scan
+    jaxpr = jax.make_jaxpr(lambda pp, zz, yy: batch_rmse_checked(pred, pp, zz, yy, 280, 1, per_trace=per_trace))(p, z, y)
+    assert [e.params["length"] for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"] == [2, 112]
+    np.testing.assert_allclose(np.asarray(got[0]), np.asarray(want[0]), rtol=1e-5, atol=0)
+    np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
+    assert np.asarray(got[1]).all() and np.isfinite(np.asarray(got[0])).all()
+
+
 def test_option_specs_are_declared_by_each_class():
     """One spec per option, in the predictor's class: every static option and flag is a field of
     the dataclass (or a run flag naming a backend the class offers), every param a field of its
