@@ -72,24 +72,27 @@ class LastCycle(XLAOnly):
         win = max(2, int(round(self.window_s * self.rate_hz)))
         return lo, hi, win
 
+    def _lag_values(self) -> jax.Array:
+        """The searched lags lo-1 .. hi+1 (samples; the ends only serve the parabola)."""
+        lo, hi, _ = self._lags
+        return jnp.arange(lo - 1, hi + 2)
+
     def min_history(self) -> int:
         lo, hi, win = self._lags
         return max(self.n_fft, hi + win + 2)
 
     def window_sums(self, buffer: jax.Array) -> jax.Array:
         """Sum over the last ``window`` samples of (z[i] - z[i - lag])^2, for lags lo-1 .. hi+1."""
-        lo, hi, win = self._lags
+        win = self._lags[2]
         n = buffer.shape[0]
-        lags = jnp.arange(lo - 1, hi + 2)
-        idx = (n - win) - lags[:, None] + jnp.arange(win)[None, :]
+        idx = (n - win) - self._lag_values()[:, None] + jnp.arange(win)[None, :]
         diff = buffer[idx] - buffer[n - win:][None, :]
         return jnp.sum(diff * diff, axis=1)
 
     def _period(self, sums: jax.Array, period0: jax.Array) -> jax.Array:
         """The allowed lag of least cost, refined by a parabola through it and its neighbours."""
-        lo, hi, win = self._lags
-        cost = sums / win
-        lag_f = jnp.arange(lo - 1, hi + 2).astype(sums.dtype)
+        cost = sums / self._lags[2]
+        lag_f = self._lag_values().astype(sums.dtype)
         allowed = (lag_f >= 0.6 * period0) & (lag_f <= 1.5 * period0)
         allowed = allowed.at[0].set(False).at[-1].set(False)
         j = jnp.argmin(jnp.where(allowed, cost, jnp.inf))
@@ -108,13 +111,12 @@ class LastCycle(XLAOnly):
         return LastCycleState(buffer=buffer, period0=period0, period=period, sums=sums)
 
     def step(self, params: LastCycleParams, state: LastCycleState, z: jax.Array) -> LastCycleState:
-        lo, hi, win = self._lags
         old = state.buffer
-        n = old.shape[0]
+        n, win = old.shape[0], self._lags[2]
         buffer = jnp.concatenate([old[1:], jnp.reshape(z, (1,)).astype(old.dtype)])
         if not self.adaptive:
             return state._replace(buffer=buffer)
-        lags = jnp.arange(lo - 1, hi + 2)
+        lags = self._lag_values()
         d_in = buffer[n - 1] - buffer[n - 1 - lags]       # the newest sample's terms
         d_out = old[n - win] - old[n - win - lags]         # the terms that leave the window
         sums = jnp.maximum(state.sums + (d_in * d_in - d_out * d_out), 0.0)

@@ -284,19 +284,25 @@ def test_rls_nearly_noise_free_float32_stays_finite_and_accurate(name):
     assert np.asarray(r).max() < 0.05
 
 
+def _ar_started(f):
+    """(predictor, float64 params, trace, state after 280 samples, P = S S^T) of the AR (f = 1)
+    or the fading AR on a noisy 14 s trace; call inside ``jax.enable_x64(True)``."""
+    _, z = _trace(14.0, sigma=0.3)
+    pred = make_predictor("fading_ar" if f < 1 else "ar", RATE)
+    p = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), pred.default_params())
+    zz = jnp.asarray(z)
+    state = pred.init(p, zz[:280])
+    return pred, p, zz, state, np.asarray(state.sqrt_cov @ state.sqrt_cov.T)
+
+
 @pytest.mark.parametrize("f", [1.0, 0.985])
 def test_square_root_rls_is_the_plain_recursion_and_its_cap_is_idle_at_noise(f):
     """Potter's update of S (P = S S^T) equals the plain Sherman-Morrison update of P,
     (P - P Z^T Z P / (f + Z P Z^T)) / f, to 1e-9 relative (float64) along a noisy rollout, and
     the trace bound n / delta is never reached at sigma_R = 0.3 mm (so eqs. (2)-(3) are unchanged
     there: the NumPy reference above holds)."""
-    _, z = _trace(14.0, sigma=0.3)
     with jax.enable_x64(True):
-        pred = make_predictor("fading_ar" if f < 1 else "ar", RATE)
-        p = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), pred.default_params())
-        zz = jnp.asarray(z)
-        state = pred.init(p, zz[:280])
-        cov = np.asarray(state.sqrt_cov @ state.sqrt_cov.T)
+        pred, p, zz, state, cov = _ar_started(f)
         worst, peak = 0.0, 0.0
         for k in range(280, 380):
             zrow = np.asarray(state.window)
@@ -316,13 +322,8 @@ def test_trace_cap_scales_the_update_to_the_cap(f):
     P' * cap / trace(P'), P' the plain NumPy update (float64, 1e-9 relative): the step's trace of
     P' comes from |S|^2 and |P Z^T|^2 / alpha in closed form, not from a second pass over S.
     Below the cap, the step is the plain update."""
-    _, z = _trace(14.0, sigma=0.3)
     with jax.enable_x64(True):
-        pred = make_predictor("fading_ar" if f < 1 else "ar", RATE)
-        p = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), pred.default_params())
-        zz = jnp.asarray(z)
-        state = pred.init(p, zz[:280])
-        cov = np.asarray(state.sqrt_cov @ state.sqrt_cov.T)
+        pred, p, zz, state, cov = _ar_started(f)
         zrow = np.asarray(state.window)
         pz = cov @ zrow
         plain = (cov - np.outer(pz, pz) / (f + zrow @ pz)) / f
@@ -378,11 +379,14 @@ def test_cpu_blocks_give_the_vmapped_numbers(per_trace):
         p = p._replace(fading=jnp.linspace(0.97, 1.0, n, dtype=jnp.float32))
     plain = jax.jit(lambda pp, zz, yy: jax.vmap(
         lambda a, b, c: rmse_checked(pred, a, b, c, 280, 1), in_axes=(0 if per_trace else None, 0, 0))(pp, zz, yy))
-    got = jax.jit(lambda pp, zz, yy: batch_rmse_checked(pred, pp, zz, yy, 280, 1, per_trace=per_trace))(p, z, y)
-    want = plain(p, z, y)
+
+    def blocked(pp, zz, yy):
+        return batch_rmse_checked(pred, pp, zz, yy, 280, 1, per_trace=per_trace)
+
+    got, want = jax.jit(blocked)(p, z, y), plain(p, z, y)
     # the batch really runs as blocks: a top-level scan over its 2 whole blocks, then the
     # remainder's own time scan (112 steps); unblocked there is only the time scan
-    jaxpr = jax.make_jaxpr(lambda pp, zz, yy: batch_rmse_checked(pred, pp, zz, yy, 280, 1, per_trace=per_trace))(p, z, y)
+    jaxpr = jax.make_jaxpr(blocked)(p, z, y)
     assert [e.params["length"] for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"] == [2, 112]
     np.testing.assert_allclose(np.asarray(got[0]), np.asarray(want[0]), rtol=1e-5, atol=0)
     np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
