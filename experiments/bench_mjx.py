@@ -80,7 +80,7 @@ from mujoco import mjx  # noqa: E402
 
 from mocomp.mocap.template import default_template  # noqa: E402
 from mocomp.mocap.traces import cardiac_batch, make_condition  # noqa: E402
-from mocomp.models import arm, mci  # noqa: E402
+from mocomp.models import arm, mci, mjx_util  # noqa: E402
 from mocomp.models.predictors import PREDICTORS, make_predictor  # noqa: E402
 
 from .studies import servo as servo_study  # noqa: E402  (config + chain of the servo study)
@@ -318,13 +318,13 @@ def _focus_path(model: mjx.Model, q: jax.Array, ctrl: jax.Array, us: jax.Array |
     """``mjx.step`` alone from ``q`` at rest: under ``ctrl`` fixed (``us`` None, ``n`` steps) or
     with ``us[k]`` as the control of step k; the focus positions before each step."""
     focus = arm.ids(arm.load_model(differentiable=False)).focus
-    d = mjx.forward(model, mjx.make_data(model, impl="jax").replace(qpos=q, ctrl=ctrl))
+    d = mjx_util.forward(model, mjx.make_data(model, impl="jax").replace(qpos=q, ctrl=ctrl))
     if us is None:
         def body(dd, _):
-            return mjx.step(model, dd), dd.site_xpos[focus]
+            return mjx_util.step(model, dd), dd.site_xpos[focus]
     else:
         def body(dd, u):
-            return mjx.step(model, dd.replace(ctrl=u)), dd.site_xpos[focus]
+            return mjx_util.step(model, dd.replace(ctrl=u)), dd.site_xpos[focus]
     return jax.lax.scan(body, d, us, length=n, unroll=unroll)[1]
 
 

@@ -488,6 +488,7 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
     return _rollout(arm, target, q0, g, center, unroll, None if k == 1 else k)
 
 
+
 def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
     """``rollout``: the scan over control periods (``cycle`` None) or over interpolation cycles
     of ``cycle`` periods (``_cycle_scan``; at ``cycle`` = 1 the same controller, which the tests
@@ -499,7 +500,7 @@ def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
     cmd = delay_signal(target, dt, g.latency_s)
     data = mjx.make_data(model, impl="jax")
     data = data.replace(qpos=q0.astype(data.qpos.dtype))
-    data = mjx.forward(model, data)
+    data = mjx_util.forward(model, data)
     r0 = data.site_xmat[idx.focus]
     st = initial_state(data.site_xpos[idx.focus], data.qpos)
 
@@ -507,7 +508,7 @@ def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
         # the target marker (a mocap body, no contact) is drawn by the viewer only: moving it in
         # the rollout changes no output and cost a scatter per step, so it stays where it is
         d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys))
-        return mjx.step(model, d)
+        return mjx_util.step(model, d)
 
     def physics(d, tau):  # one control period: opts.substeps physics steps under the held torque
         if opts.substeps == 1:

@@ -536,7 +536,7 @@ def rollout(servo: Servo, r: jax.Array, noise: jax.Array, q0: jax.Array,
         d = d.replace(ctrl=d.ctrl.at[0].set(f),
                       qfrc_applied=d.qfrc_applied.at[0].set(ext),
                       mocap_pos=d.mocap_pos.at[0].set(tip0.at[0].add(tgt_k)))
-        d = mjx.step(model, d)
+        d = mjx_util.step(model, d)
         return (d, c), (q, f, fc)
 
     _, (q, f, fc) = jax.lax.scan(body, (data, ctl), (r, noise, target), unroll=unroll)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
 import mujoco
 from mujoco import mjx
 
@@ -34,3 +35,13 @@ def impl() -> str:
 def put_model(m: mujoco.MjModel) -> mjx.Model:
     """MJX model on the default device, in the implementation ``impl()`` names."""
     return mjx.put_model(m, impl=impl())
+
+
+#: ``mjx.step`` and ``mjx.forward`` as jitted calls, for the rollouts to use.  Inside a rollout
+#: each becomes a nested call whose traced program JAX keeps by its arguments' structure, shapes
+#: and dtypes, so the rollouts of one process over models of the same structure trace MJX's step
+#: once, not once each (the arm variants of tests/test_arm_fast.py: tracing and lowering 40 -> 22 s
+#: on 2 CPU cores).  XLA inlines the calls: the compiled rollouts are bitwise those of the bare
+#: functions (tests/models/test_mci.py; the arm's rollouts measured bitwise equal too).
+step = jax.jit(mjx.step)
+forward = jax.jit(mjx.forward)

@@ -105,6 +105,29 @@ def test_closed_loop_matches_numpy(x64):
     np.testing.assert_allclose(np.asarray(q), q_ref, rtol=0, atol=1e-10)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_rollout_through_the_jitted_step_is_bitwise_the_bare_one(dtype, monkeypatch):
+    """``mjx_util.step`` (``mjx.step`` as a jitted call, so that rollouts share its trace) gives
+    the closed loop of the bare ``mjx.step`` bit for bit: XLA inlines the call."""
+    from mocomp.models import mjx_util
+
+    with jax.enable_x64(dtype == jnp.float64):
+        servo, _ = mci.make_servo(dtype)
+        n = 300
+        r = jnp.asarray(2e-3 * np.sin(2 * np.pi * 3 * np.arange(n) * 1e-3), dtype)
+        noise = jnp.asarray(float(servo.phys.pot_noise) * np.random.default_rng(3).normal(size=n), dtype)
+
+        def run():  # a fresh jit each time, so that it traces the step it finds now
+            return jax.jit(lambda s, r, nz: mci.rollout(s, r, nz, jnp.asarray(0.0, dtype)))(servo, r, noise)
+
+        q_jit, f_jit = run()
+        monkeypatch.setattr(mjx_util, "step", mjx.step)
+        q_bare, f_bare = run()
+    assert np.ptp(np.asarray(q_bare)) > 1e-3  # it moved
+    np.testing.assert_array_equal(np.asarray(q_jit), np.asarray(q_bare))
+    np.testing.assert_array_equal(np.asarray(f_jit), np.asarray(f_bare))
+
+
 def test_quantised_reading_and_force_droop_match_numpy(x64):
     """The Section 3 non-idealities in the loop: the same NumPy loop with y = lsb round(y / lsb)
     and F = u (1 - droop (q / 27 mm)^2); a 20 mm offset makes the droop 2.7 % of the force."""
