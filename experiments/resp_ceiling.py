@@ -228,7 +228,7 @@ def main(argv=None) -> int:
     snapshot = None
     if snap_path.is_file():
         s = pd.read_csv(snap_path)
-        snapshot = s[s.method.isin(["lagged_drift", "lagged", "linear", "deformation"])].sort_values("rmse_median_mm")
+        snapshot = s[s.method.isin(["lagged_level", "lagged_drift", "lagged", "linear", "deformation"])].sort_values("rmse_median_mm")
         snapshot = snapshot.groupby("method", sort=False).head(1)
     cmd = "python -m mocomp.experiments.resp_ceiling --out results"
     fmt = dict(index=False, float_format="%.6g", lineterminator="\n")
