@@ -82,7 +82,7 @@ def _cmd_mci(args) -> int:
 
 
 BENCH_SUITES = {"predictors": "bench", "compare": "bench_compare", "mjx": "bench_mjx", "suite": "bench_suite",
-                "fused": "bench_fused_compile", "startup": "bench_startup"}
+                "fused": "bench_fused_compile", "startup": "bench_startup", "trace": "bench_trace"}
 
 
 def _cmd_bench(args) -> int:
@@ -262,7 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks (BENCHMARKS.md): predictors (trace-steps/s), compare "
                                      "(EKF vs NumPy loop vs dynamax), mjx (MCI, servo, arm steps/s), "
                                      "fused (the fused EKF kernel's compile per variant), startup (JAX's start-up "
-                                     "per GPU allocator), suite (all GPU rows)")
+                                     "per GPU allocator), trace (the arm's tracing, MJX's step jitted or bare), "
+                                     "suite (all GPU rows)")
     b.add_argument("suite", choices=sorted(BENCH_SUITES))
     b.add_argument("args", nargs=argparse.REMAINDER, help="options of the suite (--help for them)")
     b.set_defaults(func=_cmd_bench)

@@ -136,6 +136,25 @@ def test_triton_cpu_compile_of_the_kernel_or_a_reason(monkeypatch):
     assert "not installed" in triton_cpu_stats(spec, timeout=1)["triton_note"]
 
 
+def test_bench_trace_times_each_variant_and_refuses_no_repeat(monkeypatch, tmp_path):
+    """``mocomp bench trace``: one positive lowering time per variant in a process, in either
+    mode; the bare mode puts the bare MJX functions in place (restored here after the test)."""
+    from mujoco import mjx
+
+    from mocomp.experiments import bench_trace
+    from mocomp.models import mjx_util
+
+    monkeypatch.setattr(bench_trace, "VARIANTS", [("float32", "default", {})])
+    monkeypatch.setattr(mjx_util, "step", mjx_util.step)  # restored after the bare mode
+    monkeypatch.setattr(mjx_util, "forward", mjx_util.forward)
+    for mode in ("jit", "bare"):
+        (row,) = bench_trace.lower_times(mode)
+        assert row["mode"] == mode and row["variant"] == "default" and row["lower_s"] > 0
+    assert mjx_util.step is mjx.step
+    assert bench_trace.main(["--out", str(tmp_path), "--repeat", "0"]) == 2
+    assert not list(tmp_path.iterdir())
+
+
 def test_bench_startup_writes_one_row_per_process(tmp_path):
     """``mocomp bench startup``: a fresh process per variant and repeat, its phase times positive."""
     from mocomp.experiments import bench_startup
