@@ -6,7 +6,7 @@
 a rollout each becomes a nested call whose traced program JAX keeps by its arguments' structure,
 so the rollouts of one process over models of the same structure trace MJX once.  This times
 ``jax.jit(arm.batch_rollout).lower`` for the arm's variants (``VARIANTS``: dtype x evaluation
-option x IK rate x substeps, the set of tests/test_arm_fast.py), one after another in a fresh
+option x IK rate x substeps, the models and controllers of tests/test_arm_fast.py), one after another in a fresh
 process per mode (``jit``: as shipped; ``bare``: ``mjx_util.step`` / ``forward`` replaced by the
 bare functions), the modes alternated ``--repeat`` times.  Compilation is not timed: XLA inlines
 the calls, and the compiled rollouts are bitwise the same (tests/models/test_mci.py).
@@ -26,12 +26,12 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
-#: (dtype, name, make_arm options): the arm variants of tests/test_arm_fast.py
+#: (dtype, name, make_arm options): the models and controllers of tests/test_arm_fast.py
 VARIANTS = [("float64", "default", {}), ("float64", "fast", {"fast": True}),
             ("float32", "default", {}), ("float32", "fast", {"fast": True}),
             ("float64", "ik3", {"ik_every": 3}), ("float32", "fast_ik3", {"fast": True, "ik_every": 3}),
             ("float64", "s2", {"substeps": 2}), ("float64", "s4", {"substeps": 4})]
-STEPS, BATCH = 250, 2  # 1 s at 250 Hz, as the tests
+SECONDS, BATCH = 1.0, 2  # 250 control periods of 4 ms, as the tests
 
 
 def lower_times(mode: str) -> list[dict]:
@@ -49,7 +49,7 @@ def lower_times(mode: str) -> list[dict]:
     for dtype_name, name, opts in VARIANTS:
         dtype = getattr(jnp, dtype_name)
         with jax.enable_x64(dtype == jnp.float64):
-            args = bench_mjx.arm_case(BATCH, STEPS * 0.004, dtype).args[1:]
+            args = bench_mjx.arm_case(BATCH, SECONDS, dtype).args[1:]
             a = arm.make_arm(dtype, **opts)
             t0 = time.perf_counter()
             jax.jit(arm.batch_rollout).lower(a, *args)

@@ -488,7 +488,6 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
     return _rollout(arm, target, q0, g, center, unroll, None if k == 1 else k)
 
 
-
 def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
     """``rollout``: the scan over control periods (``cycle`` None) or over interpolation cycles
     of ``cycle`` periods (``_cycle_scan``; at ``cycle`` = 1 the same controller, which the tests
