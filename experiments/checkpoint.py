@@ -10,7 +10,8 @@ One mechanism for every study kind:
 
 Pieces live in ``<out_dir>/_work/<name>/`` beside a manifest (config digest, keys, versions,
 commit, device).  ``resume=True`` reuses the pieces of the same digest and refuses pieces of a
-different configuration; without it, old pieces are discarded.  A second concurrent run of the
+different configuration; without it a folder holding finished pieces is refused, and
+``restart=True`` discards them (finished work is never dropped silently).  A second concurrent run of the
 same study into the same folder is refused (``flock``, released by the kernel if the process is
 killed, so a ``kill -9`` leaves no stale lock).
 
@@ -26,33 +27,45 @@ import contextlib
 import fcntl
 import hashlib
 import json
-import os
 import shutil
+import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from .config import ConfigError
+from .outputs import write_all
+
+
+class RunBusy(ConfigError):
+    """Another run of the same study holds the output folder's lock (nothing of it may be touched)."""
+
+
+class CorruptPiece(Exception):
+    """A saved piece that cannot be read back (a file cut short by a crash or a full disk)."""
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary file in the same folder, then rename (never a partial file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    """Write through a temporary file in the same folder, flush it to disk, then rename (never a
+    partial file, also after a power cut): ``outputs.write_all`` of one file."""
+    write_all({Path(path): write})
 
 
 def save_npz(path: Path, arrays: dict) -> None:
     with Path(path).open("wb") as fh:
         np.savez(fh, **arrays)
+
+
+def load_npz(path: Path) -> dict:
+    """Every array of a saved piece; ``CorruptPiece`` if the file cannot be read back whole."""
+    try:
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as e:
+        raise CorruptPiece(f"the saved piece {path} is unreadable ({type(e).__name__}: {e})") from None
 
 
 def digest(obj) -> str:
@@ -121,8 +134,11 @@ class ChunkStore:
             return {k: np.asarray(v) for k, v in compute().items()}, False
         path = self.work / f"{key}.npz"
         if path.exists():
-            with np.load(path) as f:
-                return {k: f[k] for k in f.files}, True
+            try:
+                return load_npz(path), True
+            except CorruptPiece as e:  # cut short by a crash: computed again
+                print(f"warning: {e}; computing it again", file=sys.stderr)
+                path.unlink()
         arrays = {k: np.asarray(v) for k, v in compute().items()}
         atomic_write(path, lambda p: save_npz(p, arrays))
         partial = self.work / f"{key}.partial.npz"
@@ -149,8 +165,12 @@ class ChunkStore:
         path = self.work / f"{key}.partial.npz"
         if not path.exists():
             return None
-        with np.load(path) as f:
-            return {k: f[k] for k in f.files}
+        try:
+            return load_npz(path)
+        except CorruptPiece as e:
+            print(f"warning: {e}; starting the piece over", file=sys.stderr)
+            path.unlink()
+            return None
 
     def finish(self) -> None:
         if self.work is not None:
@@ -158,7 +178,8 @@ class ChunkStore:
 
 
 @contextlib.contextmanager
-def chunk_store(out_dir: str | Path, name: str, digest: str, manifest: dict, resume: bool):
+def locked(out_dir: str | Path, name: str):
+    """Hold the lock of study ``name`` in ``out_dir`` (``RunBusy`` if another run holds it)."""
     out_dir = Path(out_dir)
     lock_path = out_dir / "_work" / f"{name}.lock"
     lock_path.parent.mkdir(parents=True, exist_ok=True)
@@ -166,24 +187,59 @@ def chunk_store(out_dir: str | Path, name: str, digest: str, manifest: dict, res
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise ConfigError(f"another run of study {name!r} is writing into {out_dir}; "
-                              "wait for it or use --out to write elsewhere") from None
+            raise RunBusy(f"another run of study {name!r} is writing into {out_dir}; "
+                          "wait for it or use --out to write elsewhere") from None
         try:
-            work = out_dir / "_work" / name
-            mpath = work / "manifest.json"
-            if resume and mpath.exists():
-                old = json.loads(mpath.read_text())
-                if old.get("digest") != digest:
-                    raise ConfigError(
-                        f"cannot resume: {work} holds pieces of a different configuration (digest "
-                        f"{old.get('digest')} != {digest}); run without --resume to start over")
-                for stale in work.glob(".*.tmp"):  # a write cut off by a kill: recomputed
-                    stale.unlink()
-            elif work.exists():
-                shutil.rmtree(work)
-            if not mpath.exists():
-                atomic_write(mpath, lambda p: p.write_text(json.dumps({"digest": digest, **manifest},
-                                                                       indent=2, default=str)))
-            yield ChunkStore(work)
+            yield lock_path
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _old_manifest(mpath: Path) -> dict | None:
+    if not mpath.exists():
+        return None
+    try:
+        return json.loads(mpath.read_text())
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise ConfigError(f"the manifest {mpath} of an interrupted run is unreadable ({e}); "
+                          "--restart discards that run's pieces and starts over") from None
+
+
+@contextlib.contextmanager
+def chunk_store(out_dir: str | Path, name: str, digest: str, manifest: dict, resume: bool,
+                restart: bool = False):
+    """The store of study ``name`` under ``out_dir``, locked for this run.
+
+    Finished pieces of an interrupted run are never discarded silently: ``resume`` reuses them
+    when their digest is this run's and refuses them otherwise; without ``resume`` a folder that
+    holds pieces is refused (``--resume`` or ``--restart``); ``restart`` discards them."""
+    out_dir = Path(out_dir)
+    with locked(out_dir, name):
+        work = out_dir / "_work" / name
+        mpath = work / "manifest.json"
+        if work.exists() and not restart:
+            old = _old_manifest(mpath)
+            n = len(list(work.glob("*.npz")))
+            same = old is not None and old.get("digest") == digest
+            if resume and old is not None and not same:
+                raise ConfigError(
+                    f"cannot resume: {work} holds pieces of a different configuration (digest "
+                    f"{old.get('digest')} != {digest}); --restart discards them and starts over")
+            if not resume and n:
+                which = "this same configuration" if same else "another configuration"
+                hint = ("--resume reuses them (the same numbers)" if same
+                        else "use another --out to keep them")
+                raise ConfigError(
+                    f"{work} holds {n} finished piece(s) of an interrupted run of {which}; "
+                    f"{hint}, --restart discards them and starts over")
+            if not resume or old is None:
+                shutil.rmtree(work)
+            else:
+                for stale in work.glob(".*.tmp"):  # a write cut off by a kill: recomputed
+                    stale.unlink()
+        elif work.exists():
+            shutil.rmtree(work)
+        if not mpath.exists():
+            atomic_write(mpath, lambda p: p.write_text(json.dumps({"digest": digest, **manifest},
+                                                                   indent=2, default=str)))
+        yield ChunkStore(work)

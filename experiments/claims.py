@@ -428,7 +428,7 @@ def run_source(key: str, work: Path, overrides: tuple[str, ...] = (), log=None):
         except ConfigError as e:  # ... or start over when its size or config changed
             if "cannot resume" not in str(e):
                 raise
-            runner.run_study(config, out, resume=False, overrides=(*src.overrides, *overrides), log=log)
+            runner.run_study(config, out, restart=True, overrides=(*src.overrides, *overrides), log=log)
     return ResultFiles(out, cfg.name)
 
 
@@ -455,11 +455,18 @@ def evaluate(claims, files_of: Callable[[str], object]) -> pd.DataFrame:
 
 def reproduce(out_dir: str | Path = "results", work: str | Path = "runs/reproduce",
               only: tuple[str, ...] = (), log=None) -> pd.DataFrame:
-    """Run every source, evaluate every claim, write ``<out_dir>/claims.csv``."""
+    """Run every source, evaluate every claim, write ``<out_dir>/claims.csv``.
+
+    ``only`` (claim ids or sources), ``out_dir`` and ``work`` are checked before any study runs.
+    """
     from .checkpoint import atomic_write
+    from .outputs import check_out_dir, check_targets
 
     _load_respiratory()
-    work = Path(work)
+    check_only(only)
+    out = check_out_dir(out_dir) / "claims.csv"
+    check_targets([out])
+    work = check_out_dir(work, "--work")
     claims = [c for c in CLAIMS if not only or c.source in only or c.id in only]
     cache: dict = {}
 
@@ -469,11 +476,22 @@ def reproduce(out_dir: str | Path = "results", work: str | Path = "runs/reproduc
         return cache[key]
 
     table = evaluate(claims, files_of)
-    out = Path(out_dir) / "claims.csv"
     if only and out.is_file():
         table = merge_rows(read_table(out), table)
     atomic_write(out, lambda p: table.to_csv(p, index=False, lineterminator="\n"))
     return table
+
+
+def check_only(only) -> None:
+    """Refuse ``only`` entries that are neither a registered claim id nor a source, listing both
+    (an unknown one would select nothing and write an empty claims.csv)."""
+    from .config import ConfigError
+
+    ids = [c.id for c in CLAIMS]
+    unknown = [x for x in only if x not in SOURCES and x not in ids]
+    if unknown:
+        raise ConfigError(f"--only: unknown claim id or source {', '.join(map(repr, unknown))}; "
+                          f"sources: {', '.join(map(repr, SOURCES))}; claim ids: {', '.join(map(repr, ids))}")
 
 
 def read_table(path: str | Path) -> pd.DataFrame:

@@ -26,7 +26,8 @@ def _cmd_run(args) -> int:
     from .runner import compare_with_reference, load_config, run_study
 
     _, cfg = load_config(args.config, args.set)  # validated (overrides included) before anything
-    _, results = run_study(cfg, args.out, resume=args.resume, n_devices=args.devices)
+    _, results = run_study(cfg, args.out, resume=args.resume, n_devices=args.devices,
+                           restart=args.restart)
     print(results.table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     if jax.process_index() != 0:
         print(f"process {jax.process_index()}: results are written by process 0 under {args.out}/")
@@ -92,9 +93,9 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_plot(args) -> int:
-    from .runner import plot_result
+    from .plots import plot_result_set
 
-    for path in plot_result(args.result, args.out):
+    for path in plot_result_set(args.result, args.out):
         print(f"wrote {path}")
     return 0
 
@@ -174,6 +175,8 @@ def _run_arguments(r) -> None:
                    help="output folder (default: runs, git-ignored; the committed results were "
                         "written with --out results)")
     r.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    r.add_argument("--restart", action="store_true",
+                   help="discard the finished pieces of an interrupted run and start over")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set eval.trials=10000 (value read as TOML)")
     r.add_argument("--devices", type=int, default=None,

@@ -155,6 +155,10 @@ def validate_study(cfg) -> None:
     """Cross-field checks, run on every condition of the sweep."""
     if not cfg.sweep.values:
         raise ConfigError("sweep.values is empty; give at least one value")
+    twice = sorted({v for v in cfg.sweep.values if list(cfg.sweep.values).count(v) > 1})
+    if twice:
+        raise ConfigError(f"sweep.values holds {twice} more than once; each value is one condition "
+                          "(more trials: eval.trials)")
     if cfg.motion.source != "template" and not cfg.motion.csv:
         raise ConfigError(f"motion.csv must name a file when motion.source = {cfg.motion.source!r}")
     for c in conditions(cfg):

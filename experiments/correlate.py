@@ -62,7 +62,7 @@ from mocomp.models.resp_comparators import METHODS, make_estimator
 from .config import ConfigError, check_value
 from .predict_csv import check_finite
 from .resp_common import init_then_treat_mask, snapshot_mask  # noqa: F401 (the timeline; re-exported)
-from .checkpoint import atomic_write
+from .outputs import check_out_dir, check_targets, write_all
 from .runner import jnp_dtype, precision
 
 FIFO_RANGE = (2, 100)
@@ -236,6 +236,9 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     ``mocap.io.TraceFileError`` (file and line), bad options ``ConfigError`` (option, range)."""
     check_options(model, xray_every_s, fifo, delta_mm, dtype)
     check_stage(init_xrays, init_interval_s)
+    if out is not None:  # before anything is read or computed
+        check_out_dir(Path(out).parent)
+        check_targets([Path(out), summary_path(out)])
     if not (isinstance(vel_window_s, (int, float)) and 0 < vel_window_s <= 10):
         raise ConfigError(f"vel_window_s = {vel_window_s!r} is out of range; allowed (0, 10] s")
     (t, ext_raw, ext, intl, ext_names, int_names, source, alignment), said = \
@@ -295,8 +298,8 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
         out = Path(out)
         js = summary_path(out)
         summary["summary_json"] = str(js)
-        atomic_write(out, lambda p: df.to_csv(p, index=False, float_format="%.6g", lineterminator="\n"))
-        atomic_write(js, lambda p: p.write_text(json.dumps(summary, indent=2, allow_nan=True) + "\n"))
+        write_all({out: lambda p: df.to_csv(p, index=False, float_format="%.6g", lineterminator="\n"),
+                   js: lambda p: p.write_text(json.dumps(summary, indent=2, allow_nan=True) + "\n")})
     return df, summary
 
 

@@ -1,6 +1,7 @@
 """Plots in the style of Yuen et al. (2009) Fig. 9: RMSE against the swept condition."""
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib
@@ -9,6 +10,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+
+from .config import ConfigError  # noqa: E402
+from .study import ResultFiles  # noqa: E402
 
 LABELS = {"last_cycle": "Last cycle", "wflc": "WFLC", "ar": "AR filter",
           "fading_ar": "Fading AR filter", "ekf": "EKF"}
@@ -69,3 +73,40 @@ def plot_result_csv(csv_path: str | Path, out: str | Path | None = None) -> Path
     if not np.isfinite(table["rmse_mean_mm"]).any():
         raise ValueError(f"{csv_path}: no finite RMSE to plot")
     return plot_sweep(table, out or csv_path.with_suffix(".png"))
+
+
+@dataclass(frozen=True)
+class _ReadFiles(ResultFiles):
+    """ResultFiles that remember the paths a plot asked for (to name them when it fails)."""
+
+    asked: list = field(default_factory=list)
+
+    def path(self, suffix: str, ext: str) -> Path:
+        p = super().path(suffix, ext)
+        if p not in self.asked:
+            self.asked.append(p)
+        return p
+
+
+def plot_result_set(result: str | Path, out: str | Path | None = None) -> list[Path]:
+    """``mocomp plot``: redraw the plots of a finished result set from any of its files.
+
+    Refused with a ConfigError naming the file: an ``out`` (default: the result's folder) that is
+    not a writable folder, a file of the set that the study's plots read and is missing, and
+    files they cannot read (not CSV, columns missing: damaged, or not what the JSON's kind says).
+    """
+    from .outputs import check_out_dir
+    from .runner import result_files
+
+    study, files = result_files(result, out)
+    check_out_dir(files.out or files.folder)
+    files = _ReadFiles(files.folder, files.name, files.out)
+    try:
+        return study.plot(files)
+    except FileNotFoundError as e:
+        raise ConfigError(f"{e.filename}: missing from the result set {files.name!r} of {str(files.folder)!r} "
+                          f"(its {study.kind!r} plots read it); rerun the study") from None
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        read = ", ".join(str(p) for p in files.asked if p.is_file())
+        what = f"no column or key {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
+        raise ConfigError(f"{read}: not a readable {study.kind!r} result ({what}); rerun the study") from None

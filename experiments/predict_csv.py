@@ -21,6 +21,7 @@ from mocomp.models.predictors import make_predictor, option_specs, rollout
 
 from .config import ConfigError, check_value
 from .checkpoint import atomic_write
+from .outputs import check_out_dir, check_targets
 from .runner import jnp_dtype, precision
 
 
@@ -73,6 +74,8 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
     Row s holds the position predicted for t_s from the measurements up to t_(s-horizon) only;
     it is empty for the rows used to initialise the predictor (the first ``init_s`` seconds).
     """
+    check_out_dir(Path(out).parent)  # before anything is read or computed
+    check_targets([Path(out)])
     table = read_table(trace)
     cols = table_columns(table, ("t", "z"), min_rows=8, uniform=True)
     t, z = cols["t"], cols["z"]
@@ -88,6 +91,10 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
     if horizon < 1:
         raise ConfigError(f"--horizon = {horizon}: allowed >= 1 sample")
     need = pred.min_history() + horizon - 1
+    if need >= len(z):
+        raise ConfigError(f"--horizon = {horizon}: allowed 1 to {len(z) - pred.min_history()} "
+                          f"samples for {predictor} on this trace of {len(z)} samples "
+                          f"({predictor} needs {pred.min_history()} samples of history)")
     if n_init < need or n_init >= len(z):
         raise ConfigError(f"--init-s = {init_s}: {predictor} needs at least {need} samples "
                           f"({need / rate:.2f} s at {rate:.3g} Hz) and the trace has {len(z)}")

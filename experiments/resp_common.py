@@ -104,6 +104,15 @@ def interact_paths(real) -> list[Path]:
         raise ConfigError(f"real.traces: {e}") from None
 
 
+def read_pairs(paths) -> list:
+    """The IntERAct pairs of ``paths`` (``mocap.resp_io.read_interact``), all read before a study
+    computes anything: a bad file is refused (``TraceFileError``: file and line) with no piece
+    done."""
+    from mocomp.mocap.resp_io import read_interact
+
+    return [read_interact(p) for p in paths]
+
+
 def skipped(ctx, what: str, folder: Path, key: str) -> str:
     msg = (f"{what} skipped: the folder {ctx.rel(folder)} is absent "
            f"(set {key} or MOCOMP_DATA)")

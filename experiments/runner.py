@@ -31,10 +31,11 @@ import numpy as np
 import pandas as pd
 
 from . import schema
-from .checkpoint import ChunkStore, atomic_write, chunk_store, digest, save_npz
+from .checkpoint import ChunkStore, RunBusy, atomic_write, chunk_store, digest, locked, save_npz
 from mocomp.mocap.io import TraceFileError
 
 from .config import ConfigError
+from .outputs import check_out_dir
 from .registry import get_study
 from .study import Results, ResultFiles, RunContext, Study, _stderr
 
@@ -50,7 +51,7 @@ def read_toml(path: str | Path) -> dict:
     if path.is_dir():
         raise ConfigError(f"config {str(path)!r} is a directory, not a TOML file")
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark is accepted
     except FileNotFoundError:
         raise ConfigError(f"config file {str(path)!r} does not exist") from None
     except PermissionError:
@@ -122,7 +123,13 @@ def input_digests(paths) -> dict:
     """{recorded path: sha256 of the file's bytes}: inputs are keyed by content."""
     import hashlib
 
-    return {rel(p): hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths}
+    out = {}
+    for p in paths:
+        try:
+            out[rel(p)] = hashlib.sha256(Path(p).read_bytes()).hexdigest()
+        except OSError as e:
+            raise ConfigError(f"input file {str(p)!r} cannot be read ({e.strerror})") from None
+    return out
 
 
 def environment() -> dict:
@@ -163,26 +170,15 @@ def jnp_dtype(dtype: str):
 
 # ---- running ----------------------------------------------------------------------------------
 
-def check_out_dir(out_dir: Path) -> None:
-    """Refuse an output folder that is a file or cannot be written, before computing anything."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError(f"--out {str(out_dir)!r} is a file, not a folder")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ConfigError(f"--out {str(out_dir)!r} cannot be created ({e.strerror})") from None
-    if not os.access(out_dir, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out {str(out_dir)!r} is not writable")
-
-
 def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
-              overrides=(), n_devices: int | None = None,
+              overrides=(), n_devices: int | None = None, restart: bool = False,
               log: Callable[[str], None] | None = None) -> tuple[Study, Results]:
     """Validate and run the study of ``config`` (a TOML file, table or config object); publish
     its result set under ``out_dir``.
 
     Returns (study, results).  ``resume=True`` reuses the finished pieces of an interrupted run
-    of the same digest (config + input contents) and refuses pieces of another.  ``n_devices``
+    of the same digest (config + input contents) and refuses pieces of another; without it, a
+    folder holding finished pieces is refused, and ``restart=True`` discards them.  ``n_devices``
     limits the devices a shardable study's trials are sharded over (default: all).
     """
     import jax
@@ -191,6 +187,8 @@ def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
 
     log = log or _stderr
     study, cfg = load_config(config, overrides)
+    if not str(out_dir).strip():
+        raise ConfigError("--out is empty: name the folder to write into")
     out_dir = Path(out_dir)
     if n_devices is not None and not study.shardable:
         raise ConfigError(f"--devices applies to studies whose trials are sharded; "
@@ -202,6 +200,9 @@ def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
         raise ConfigError(f"--devices = {n_devices} is outside [1, {jax.device_count()}] "
                           f"(the devices JAX sees)")
     cache_every_program()
+    if resume and restart:
+        raise ConfigError("--resume and --restart exclude each other: reuse the pieces of an "
+                          "interrupted run, or discard them")
     if resume and jax.process_count() > 1:
         raise ConfigError("--resume is not supported with several processes; resume the pieces "
                           "written by process 0 with a single-process run (same numbers)")
@@ -217,14 +218,16 @@ def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
     manifest = {"kind": study.kind, "config": config_dict, "inputs": inputs,
                 "environment": environment()}
     try:
-        return study, _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, log)
+        return study, _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, log, restart)
+    except RunBusy:  # another run's folder: touch nothing of it
+        raise
     except (ConfigError, TraceFileError):
         _clean_refused(out_dir, cfg.name, created)  # refused input: leave nothing behind
         raise
 
 
-def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, log) -> Results:
-    with chunk_store(out_dir, cfg.name, dig, manifest, resume) as store:
+def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, log, restart=False) -> Results:
+    with chunk_store(out_dir, cfg.name, dig, manifest, resume, restart) as store:
         work = store.work
         if resume and _finish_publish(work, out_dir):
             log(f"[{cfg.name}] completed the publication of an interrupted run")
@@ -247,15 +250,19 @@ def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, log) -> Resul
 
 def _clean_refused(out_dir: Path, name: str, created: bool) -> None:
     """Remove what a refused run made: its work folder when it holds no piece, its lock, and the
-    output folder if this run created it and it is empty."""
+    output folder if this run created it and it is empty.  Done holding the lock, so that a run
+    that started meanwhile keeps everything."""
     import shutil
 
     work = out_dir / "_work" / name
-    if work.exists() and not any(work.glob("*.npz")):
-        shutil.rmtree(work, ignore_errors=True)
-    lock = out_dir / "_work" / f"{name}.lock"
-    if lock.exists() and not work.exists():
-        lock.unlink()
+    try:
+        with locked(out_dir, name) as lock:
+            if work.exists() and not any(work.glob("*.npz")):
+                shutil.rmtree(work, ignore_errors=True)
+            if not work.exists():
+                lock.unlink()
+    except RunBusy:
+        return
     for folder in (out_dir / "_work", out_dir if created else None):
         if folder is not None and folder.exists() and not any(folder.iterdir()):
             folder.rmdir()

@@ -109,7 +109,14 @@ def _check(path: str, value, meta: dict) -> None:
                 check_value(f"{path}[{i}]", v, meta)
         return
     check_value(path, value, meta)
-    if meta.get("pattern") == "name" and not (value and value.replace("_", "").replace("-", "").isalnum()):
+    if meta.get("pattern") == "name":
+        check_name(path, value)
+
+
+def check_name(path: str, value) -> None:
+    """Refuse a name that cannot name files: letters, digits, '_' or '-' only (no '/', no '.',
+    not empty), so ``<out>/<name>.csv`` stays a plain file of ``<out>``."""
+    if not (isinstance(value, str) and value and value.replace("_", "").replace("-", "").isalnum()):
         raise ConfigError(f"{path} = {value!r} must be letters, digits, '_' or '-' (it names files)")
 
 

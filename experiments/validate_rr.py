@@ -16,8 +16,9 @@ from mocomp.mocap.hrv import window_stats
 from mocomp.mocap.rr import list_records, read_rr
 from mocomp.mocap.rr_synth import DEFAULT_POPULATION, draw_subject, ecgsyn_subject, subject_rr
 
-from .checkpoint import atomic_write
 from .config import ConfigError
+from .outputs import check_out_dir, check_targets, write_all
+from .schema import check_name
 
 VALIDATE_STATS = ("mean_nn_ms", "sdnn_ms", "rmssd_ms", "lf_hf", "mean_hr_bpm")
 
@@ -45,8 +46,13 @@ def validate_rr(folder_or_files, out_dir: str | Path = "results", fmt: str = "au
     ``out_of_range='split'``) and cut into 5-minute windows; the table gives, per statistic, the
     quartiles over the real windows, over ``n_synthetic`` synthetic subjects (one window each) and
     over ECGSYN's default model.  Prints it and writes ``<out_dir>/<name>.csv`` (summary) and
-    ``<name>_windows.csv`` (every real window, with its record).
+    ``<name>_windows.csv`` (every real window, with its record), both or neither.  ``name`` and
+    ``out_dir`` are checked before anything is read or computed.
     """
+    check_name("--name", name)
+    out_dir = check_out_dir(out_dir)
+    summary_csv, windows_csv = out_dir / f"{name}.csv", out_dir / f"{name}_windows.csv"
+    check_targets([summary_csv, windows_csv])
     per_rec = []
     for p in list_records(folder_or_files, fmt):
         s = read_rr(p, fmt, out_of_range=out_of_range)
@@ -71,9 +77,9 @@ def validate_rr(folder_or_files, out_dir: str | Path = "results", fmt: str = "au
     print(f"{len(real)} real 5-min windows from {real['record'].nunique()} file(s) or record(s); "
           f"{n_synthetic} synthetic subjects; quartiles q25 / median / q75")
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-    out_dir = Path(out_dir)
-    atomic_write(out_dir / f"{name}.csv", lambda p: table.to_csv(p, index=False, float_format="%.6g",
-                                                                 lineterminator="\n"))
-    atomic_write(out_dir / f"{name}_windows.csv", lambda p: real.to_csv(p, index=False, float_format="%.6g",
-                                                                        lineterminator="\n"))
+    write_all({summary_csv: lambda p: _write_csv(table, p), windows_csv: lambda p: _write_csv(real, p)})
     return table
+
+
+def _write_csv(df: pd.DataFrame, p: Path) -> None:
+    df.to_csv(p, index=False, float_format="%.6g", lineterminator="\n")

@@ -234,6 +234,11 @@ def _read_table(path: Path, limits: tuple, what: str,
     return data, lines
 
 
+#: How much sparser than the internal stream the external one may be and still be interpolated
+#: onto its times (the IntERAct pairs share one grid; a gross mismatch is a unit error).
+MAX_UPSAMPLING = 2.0
+
+
 def align_pair(t_int: np.ndarray, t_ext: np.ndarray, ext: np.ndarray, internal_path, external_path,
                lines_int=None, lines_ext=None, tol_s: float = 1e-3, min_samples: int = 4):
     """Put an external stream onto the internal stream's time grid.
@@ -244,7 +249,9 @@ def align_pair(t_int: np.ndarray, t_ext: np.ndarray, ext: np.ndarray, internal_p
     internal ones (to ``tol_s``) the values are used as they are, otherwise the external signal
     is linearly interpolated at the internal times.  Returns (mask of the kept internal samples,
     external values on them (n_kept, ...), ``PairAlignment``).  Refuses, naming both files and
-    their first/last lines, streams that do not overlap over ``min_samples`` internal samples.
+    their first/last lines, streams that do not overlap over ``min_samples`` internal samples, and
+    an external stream more than ``MAX_UPSAMPLING`` times sparser than the internal one in the
+    common span (a time unit error, such as milliseconds, shows up so).
     Both time arrays must already be finite and strictly increasing (the readers check that)."""
     t_int, t_ext = np.asarray(t_int, float), np.asarray(t_ext, float)
     lines_int = list(range(1, t_int.size + 1)) if lines_int is None else list(lines_int)
@@ -263,6 +270,14 @@ def align_pair(t_int: np.ndarray, t_ext: np.ndarray, ext: np.ndarray, internal_p
     n_trim_i, n_trim_e = int((~keep).sum()), int((~keep_e).sum())
     if same:
         on_grid, n_res = ve, 0
+    elif te.size < max(min_samples, ti.size / MAX_UPSAMPLING):
+        med = lambda t: float(np.median(np.diff(t))) if t.size > 1 else float("nan")  # noqa: E731
+        raise TraceFileError(
+            f"{external_path}, lines {lines_ext[0]}-{lines_ext[-1]}: {te.size} external sample(s) "
+            f"(median spacing {med(t_ext):.6g} s) in the common span {lo:g} to {hi:g} s against "
+            f"{ti.size} internal ones (median spacing {med(t_int):.6g} s, {internal_path}); the "
+            f"external stream may be at most {MAX_UPSAMPLING:g}x sparser than the internal one to "
+            f"be interpolated onto it (are both files' times in seconds?)")
     else:  # every kept internal time lies inside the external range: interpolation, never extrapolation
         flat = np.asarray(ext, float).reshape(t_ext.size, -1)
         on_grid = np.stack([np.interp(ti, t_ext, flat[:, j]) for j in range(flat.shape[1])], 1)
@@ -335,7 +350,8 @@ def read_paired_csv(path: str | Path, min_rows: int = 4) -> PairedRecording:
     """A CSV with a header: ``t``, external columns named ``ext_*`` and internal ones ``int_*``
     (other columns are ignored).  Refuses, naming file and line, a missing ``t``/``ext_*``/
     ``int_*`` column, a row with the wrong field count, NaN/inf/non-numeric fields, positions
-    beyond ±1000 mm and non-increasing time (``mocap.io.table_columns``); accepts what
+    beyond ±1000 mm, non-increasing or non-uniform time (``mocap.io.table_columns``: the models
+    count the IR samples in seconds, so a gap would stretch them); accepts what
     ``mocap.io.read_table`` accepts (byte-order mark, comments, quoted names, trailing comma)."""
     table = read_table(path)
     header = list(table.header)
@@ -348,6 +364,6 @@ def read_paired_csv(path: str | Path, min_rows: int = 4) -> PairedRecording:
     dup = sorted({h for h in header if header.count(h) > 1})
     if dup:
         raise TraceFileError(f"{table.path}, line {table.header_line}: duplicated column(s) {dup}")
-    cols = table_columns(table, ("t", *ext, *intl), min_rows=min_rows)
+    cols = table_columns(table, ("t", *ext, *intl), min_rows=min_rows, uniform=True)
     return PairedRecording(table.path, cols["t"], np.stack([cols[c] for c in ext], 1),
                            np.stack([cols[c] for c in intl], 1), ext, intl)

@@ -66,10 +66,15 @@ class RespCorrelationConfig:
                                     doc="clip of the polynomial models' signal; -1: extrapolate"))
 
 
+#: The patient axes of ``[internal]`` must be perpendicular to within this |cosine| (0.6 deg).
+AXIS_COS_TOL = 0.01
+
+
 @dataclass(frozen=True)
 class RespInternalConfig:
-    """World directions (unit vectors) of the patient axes LR, SI, AP: the patient lies on the
-    couch under the vertical beam, SI along world y, AP vertical."""
+    """World directions (unit vectors, mutually perpendicular: ``AXIS_COS_TOL``) of the patient
+    axes LR, SI, AP: the patient lies on the couch under the vertical beam, SI along world y, AP
+    vertical."""
 
     lr_axis: tuple[float, ...] = field(default=(1.0, 0.0, 0.0), metadata=field_range(-1.0, 1.0))
     si_axis: tuple[float, ...] = field(default=(0.0, 1.0, 0.0), metadata=field_range(-1.0, 1.0))
@@ -96,10 +101,14 @@ class RespRealConfig:
     treat_s: float = field(default=100.0, metadata=field_range(1.0, 3600.0, doc="at most ... s of treatment"))
 
 
+#: The latency predictors; 'ekf' is accepted and skipped with a note (``EKF_SKIP``).
+PREDICTION_METHODS = ("none", "nlms", "ar", "rls", "wavelet_lms", "ekf", "future")
+
+
 @dataclass(frozen=True)
 class RespPredictionConfig:
     methods: tuple[str, ...] = field(default=("none", "nlms", "rls", "wavelet_lms", "future"), metadata={
-        "choices": ("none", "nlms", "ar", "rls", "wavelet_lms", "ekf", "future"),
+        "choices": PREDICTION_METHODS,
         "doc": "latency predictors; 'future' is the non-causal ideal (the model's own output h ahead)"})
     nlms_order: int = field(default=12, metadata=field_range(1, 500))
     nlms_mu: float = field(default=0.3, metadata=field_range(0.0, 2.0, False))
@@ -163,10 +172,19 @@ def _validate(cfg: ArmTrackingConfig) -> None:
     if cfg.dtype != "float32":
         raise ConfigError(f"dtype = {cfg.dtype!r}: an arm_tracking study runs in float32 only "
                           f"(allowed: 'float32')")
-    for key in ("lr_axis", "si_axis", "ap_axis"):
+    axes = ("lr_axis", "si_axis", "ap_axis")
+    for key in axes:
         v = getattr(cfg.internal, key)
         if len(v) != 3 or not any(v):
             raise ConfigError(f"internal.{key} = {list(v)} must be a non-zero 3-vector")
+    for i, a in enumerate(axes):
+        for b in axes[i + 1:]:
+            va, vb = (getattr(cfg.internal, k) for k in (a, b))
+            cos = float(np.dot(va, vb) / (np.linalg.norm(va) * np.linalg.norm(vb)))
+            if abs(cos) > AXIS_COS_TOL:
+                raise ConfigError(f"internal.{a} = {list(va)} and internal.{b} = {list(vb)} are not "
+                                  f"perpendicular (cosine {cos:.3g}); the patient axes LR, SI, AP must be "
+                                  f"mutually perpendicular world directions (|cosine| <= {AXIS_COS_TOL:g})")
     step = 250.0 / cfg.sensor.ir_rate_hz
     if abs(step - round(step)) > 1e-9:
         raise ConfigError(f"sensor.ir_rate_hz = {cfg.sensor.ir_rate_hz}: 250 Hz / rate must be an integer "
@@ -178,8 +196,11 @@ def _validate(cfg: ArmTrackingConfig) -> None:
     if c.min_snapshots > c.table_size:
         raise ConfigError(f"correlation.min_snapshots = {c.min_snapshots} must not exceed "
                           f"correlation.table_size = {c.table_size}")
-    if not cfg.prediction.methods:
-        raise ConfigError("prediction.methods must not be empty, e.g. ['none', 'nlms', 'future']")
+    if not [m for m in cfg.prediction.methods if m != "ekf"]:
+        allowed = [m for m in PREDICTION_METHODS if m != "ekf"]
+        raise ConfigError(f"prediction.methods = {list(cfg.prediction.methods)} leaves no method to run "
+                          f"('ekf' is skipped: breathing is outside its heart band); list at least one of "
+                          f"{allowed}, e.g. ['none', 'nlms', 'future']")
     if not cfg.correlation.models:
         raise ConfigError("correlation.models must not be empty, e.g. ['deformation']")
     if cfg.synthetic.event_t_lo_s > cfg.synthetic.event_t_hi_s:
@@ -192,6 +213,25 @@ def _validate(cfg: ArmTrackingConfig) -> None:
     if cfg.synthetic.patients == 0 and not real:
         raise ConfigError("no trace to run: synthetic.patients = 0 and no real data "
                           "(real.enabled = false or the IntERAct folder is absent)")
+    w = cfg.eval.warmup_s
+    if cfg.synthetic.patients:
+        rate, sy = cfg.sensor.ir_rate_hz, cfg.synthetic
+        L = int(round(cfg.sensor.xray_interval_s * rate))
+        if L < 1:
+            raise ConfigError(f"sensor.xray_interval_s = {cfg.sensor.xray_interval_s} is shorter than one IR "
+                              f"sample at sensor.ir_rate_hz = {rate}; allowed: >= {1.0 / rate:g} s")
+        scored_s = int(round(sy.treat_s * rate)) // L * L / rate   # whole X-ray intervals
+        if scored_s <= 0:
+            raise ConfigError(f"synthetic.treat_s = {sy.treat_s} is shorter than one X-ray interval "
+                              f"(sensor.xray_interval_s = {cfg.sensor.xray_interval_s}); allowed: "
+                              f"synthetic.treat_s >= sensor.xray_interval_s")
+        if w >= scored_s:
+            raise ConfigError(f"eval.warmup_s = {w} leaves no synthetic treatment sample scored: it must be "
+                              f"below synthetic.treat_s = {sy.treat_s} (the whole X-ray intervals of it: "
+                              f"{scored_s:g} s); allowed [0, {scored_s:g})")
+    if real and w >= cfg.real.treat_s:
+        raise ConfigError(f"eval.warmup_s = {w} leaves no real treatment sample scored: it must be below "
+                          f"real.treat_s = {cfg.real.treat_s}; allowed [0, {cfg.real.treat_s:g})")
     table1(cfg)
 
 
@@ -447,7 +487,8 @@ def run(cfg: ArmTrackingConfig, ctx: RunContext) -> Results:
     from ..schema import to_dict
 
     t1 = table1(cfg)
-    traces = synthetic_traces(cfg) + real_traces(cfg, ctx)
+    real = real_traces(cfg, ctx)   # the recorded pairs read (and checked) before anything is computed
+    traces = synthetic_traces(cfg) + real
     if not traces:
         raise ConfigError("no trace to run: synthetic.patients = 0 and no real data")
     mj = arm.load_model(differentiable=False)

@@ -30,8 +30,8 @@ from mocomp.models.resp_comparators import METHODS
 from ..checkpoint import pack_rows, unpack_rows
 from ..config import ConfigError, check_value, field_range
 from ..resp_common import (KEY_DERIVATION, check_folder, interact_folder, interact_paths, method_setup,
-                           monitor_params, real_snapshots, setup_of, skipped, synthetic_raw, track_jit,
-                           track_kwargs)
+                           monitor_params, read_pairs, real_snapshots, setup_of, skipped, synthetic_raw,
+                           track_jit, track_kwargs)
 from ..resp_sections import (InteractConfig, PatientsConfig, PatientsEvalConfig, RespSensorConfig,
                              TreatmentConfig, check_ir_clock, check_nonempty, check_patients, check_treatment)
 from ..schema import Common
@@ -323,23 +323,21 @@ def _real_trace(cfg, ctx, i, pair, key):
 
 
 def run(cfg: RespCorrelationConfig, ctx: RunContext) -> Results:
-    from mocomp.mocap.resp_io import read_interact
-
     cc = cfg.correlation_study
-    notes, paths = [], []
+    notes, pairs = [], []
     if cc.real:
         folder, _ = interact_folder(cfg.real)
-        paths = interact_paths(cfg.real)
+        pairs = read_pairs(interact_paths(cfg.real))  # a bad file is refused before the synthetic part
         if not folder.is_dir():
             notes.append(skipped(ctx, "real part", folder, "real.folder"))
     n_chunks = -(-cfg.eval.patients // cfg.eval.chunk)
-    ctx.expect((len(_by_fifo(cfg)) * n_chunks + 1 if cc.synthetic else 0) + len(paths))
+    ctx.expect((len(_by_fifo(cfg)) * n_chunks + 1 if cc.synthetic else 0) + len(pairs))
     rows, series, reg = [], [], []
     if cc.synthetic:
         _synthetic(cfg, ctx, rows, series, reg)
     key = jax.random.PRNGKey(cfg.seed)
-    for i, p in enumerate(paths):
-        got = _real_trace(cfg, ctx, i, read_interact(p), key)
+    for i, pair in enumerate(pairs):
+        got = _real_trace(cfg, ctx, i, pair, key)
         reg.extend(unpack_rows(got, "reg"))
         rows.extend(unpack_rows(got))
         series.extend(unpack_rows(got, "series"))

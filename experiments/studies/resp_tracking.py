@@ -25,7 +25,7 @@ from mocomp.mocap.resp_data import extmarker_files, extmarker_pairs, interact_fi
 
 from ..config import field_choices
 from ..resp_common import (KEY_DERIVATION, check_folder, extmarker_folder, interact_folder, interact_paths,
-                           run_trace, setup_of, skipped, synthetic_raw)
+                           read_pairs, run_trace, setup_of, skipped, synthetic_raw)
 from ..resp_sections import (PatientsConfig, RealConfig, RespEvalConfig, RespSensorConfig, TreatmentConfig,
                              check_ir_clock, check_nonempty, check_patients, check_treatment, methods_field)
 from ..schema import Common
@@ -102,14 +102,13 @@ def run_synthetic(cfg: RespTrackingConfig, ctx: RunContext) -> Results:
 
 def run_real(cfg: RespTrackingConfig, ctx: RunContext) -> Results:
     """The IntERAct pairs (and, with ``real.extmarker``, the ExtMarker sessions): one piece per
-    trace.  The plot's time series (the first trace) is kept in ``_trace``."""
-    from mocomp.mocap.resp_io import read_interact
-
+    trace.  Every recording is read (and checked) before the first piece.  The plot's time series
+    (the first trace) is kept in ``_trace``."""
     setup = setup_of(cfg)
     key = jax.random.PRNGKey(cfg.seed)
     notes: list[str] = []
     folder, _ = interact_folder(cfg.real)
-    paths = interact_paths(cfg.real)
+    pairs = read_pairs(interact_paths(cfg.real))
     if not folder.is_dir():
         notes.append(skipped(ctx, "IntERAct part", folder, "real.folder"))
     em_pairs = []
@@ -119,10 +118,9 @@ def run_real(cfg: RespTrackingConfig, ctx: RunContext) -> Results:
             em_pairs = extmarker_pairs(em, cfg.real.extmarker_input, cfg.real.extmarker_rate_hz)
         else:
             notes.append(skipped(ctx, "ExtMarker part", em, "real.extmarker_folder"))
-    ctx.expect(len(paths) + len(em_pairs))
+    ctx.expect(len(pairs) + len(em_pairs))
     rows, first = [], None
-    for i, p in enumerate(paths):
-        pair = read_interact(p)
+    for i, pair in enumerate(pairs):
         r, tr = run_trace(cfg, setup, ctx, pair.name, pair.t, pair.internal, pair.external,
                           jax.random.fold_in(key, i), f"interact{i:03d}")
         rows.extend(r)

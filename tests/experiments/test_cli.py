@@ -40,6 +40,7 @@ order = 10
     ('[predictors.fading_ar]\nfading = 1.2', "predictors.fading_ar.fading = 1.2 is out of range; allowed (0.0, 1.0]"),
     ('[predictors.kalman]', "unknown predictor 'kalman'"),
     ('[sweep]\nparam = "sensor.sigma_mm"\nvalues = []', "sweep.values is empty"),
+    ('[sweep]\nparam = "sensor.sigma_mm"\nvalues = [0.3, 0.6, 0.3]', "sweep.values holds [0.3] more than once"),
     ('[sweep]\nparam = "sensor.colour"\nvalues = [1.0]', "sensor has no numeric key 'colour'"),
     ('[eval]\ninit_s = 5.0', "eval.init_s = 5.0: ekf needs 280 samples"),
     ('[motion]\nbpm = 150.0', "predictors.ekf.harmonics = 8"),
@@ -61,6 +62,15 @@ def test_cli_bad_config_exits_2_and_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "sensor.sigma_mm = -2.0 is out of range; allowed [0.0, 50.0]" in err
     assert not out.exists()
+
+
+def test_a_config_with_a_byte_order_mark_runs_like_the_plain_one(tmp_path):
+    from mocomp.experiments.runner import read_toml
+
+    plain, bom = tmp_path / "plain.toml", tmp_path / "bom.toml"
+    plain.write_text(GOOD)
+    bom.write_bytes(b"\xef\xbb\xbf" + GOOD.encode())
+    assert read_toml(bom) == read_toml(plain)
 
 
 def test_cli_run_and_plot(tmp_path):
@@ -201,3 +211,130 @@ def test_list_names_every_study_model_predictor_and_template(capsys):
     fading = next(ln for ln in lines if ln.split()[:1] == ["fading_ar"])
     assert "fading = 0.985" in fading
     assert not any("issue" in ln.lower() for ln in lines)
+
+
+# ---- validate-rr, reproduce, plot: bad --out / --name / --only / result sets ------------------------
+
+def _rr_record(path, n=1000, seed=2):
+    """An RR text record of ``n`` beats (~13 min: two 5-minute windows)."""
+    rr = 0.8 + 0.05 * np.random.default_rng(seed).standard_normal(n)
+    path.write_text("\n".join(f"{v:.4f}" for v in rr) + "\n")
+    return path
+
+
+def _refused(capsys, argv, *needles) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in err
+    return err
+
+
+@pytest.mark.parametrize("out,needle", [
+    ("afile", "is a file, not a folder"),
+    ("/sys/mocomp_unwritable", "cannot be created"),
+    ("/sys", "is not writable"),
+])
+def test_validate_rr_bad_out_exits_2_before_computing(tmp_path, capsys, out, needle):
+    rec = _rr_record(tmp_path / "rec.txt")
+    if out == "afile":
+        out = tmp_path / "afile"
+        out.write_text("keep me\n")
+    _refused(capsys, ["validate-rr", str(rec), "--out", str(out)], f"--out {str(out)!r}", needle)
+    assert "real 5-min windows" not in capsys.readouterr().out  # refused before computing
+    if out == tmp_path / "afile":
+        assert out.read_text() == "keep me\n"
+
+
+def test_validate_rr_target_that_is_a_folder_exits_2_and_writes_no_partial_set(tmp_path, capsys):
+    rec = _rr_record(tmp_path / "rec.txt")
+    out = tmp_path / "res"
+    (out / "rr_validation_windows.csv").mkdir(parents=True)
+    _refused(capsys, ["validate-rr", str(rec), "--out", str(out)],
+             str(out / "rr_validation_windows.csv"), "is a folder")
+    assert sorted(p.name for p in out.iterdir()) == ["rr_validation_windows.csv"]
+
+
+def test_result_set_is_written_all_or_nothing(tmp_path):
+    """A writer that fails leaves none of the set's files (nor a temporary) behind."""
+    from mocomp.experiments.outputs import write_all
+
+    def fail(p):
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        write_all({tmp_path / "a.csv": lambda p: p.write_text("a\n"), tmp_path / "b.csv": fail})
+    assert not any(tmp_path.iterdir())
+    write_all({tmp_path / "a.csv": lambda p: p.write_text("a\n"), tmp_path / "b.csv": lambda p: p.write_text("b\n")})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.csv", "b.csv"]
+
+
+@pytest.mark.parametrize("name", ["../escaped", "a/b", "", ".hidden", "a b"])
+def test_validate_rr_bad_name_exits_2_and_writes_nothing(tmp_path, capsys, name):
+    rec = _rr_record(tmp_path / "rec.txt")
+    out = tmp_path / "sub" / "res"
+    _refused(capsys, ["validate-rr", str(rec), "--out", str(out), "--name", name],
+             f"--name = {name!r} must be letters, digits, '_' or '-'")
+    assert not (tmp_path / "sub").exists()
+
+
+@pytest.fixture
+def no_study_runs(monkeypatch):
+    """``reproduce`` must refuse bad input before any study runs (they take minutes)."""
+    from mocomp.experiments import claims
+
+    def run_source(key, *a, **kw):
+        raise AssertionError(f"source {key!r} ran before the input was checked")
+
+    monkeypatch.setattr(claims, "run_source", run_source)
+
+
+def test_reproduce_unknown_only_exits_2_listing_ids_and_sources(tmp_path, capsys, no_study_runs):
+    out, work = tmp_path / "o", tmp_path / "w"
+    err = _refused(capsys, ["reproduce", "--out", str(out), "--work", str(work), "--only", "fig9a", "bogus_claim"],
+                   "--only", "'bogus_claim'", "'fig9a'", "'Y-9A-ekf'")
+    assert "'fig9b'" in err
+    assert not out.exists() and not work.exists()
+
+
+@pytest.mark.parametrize("option", ["--out", "--work"])
+def test_reproduce_out_or_work_that_is_a_file_exits_2(tmp_path, capsys, option, no_study_runs):
+    afile = tmp_path / "afile"
+    afile.write_text("keep me\n")
+    other = tmp_path / "other"
+    argv = ["reproduce", "--only", "fig9a", option, str(afile),
+            "--work" if option == "--out" else "--out", str(other)]
+    _refused(capsys, argv, f"{option} {str(afile)!r} is a file, not a folder")
+    assert afile.read_text() == "keep me\n"
+    assert not (other / "fig9a").exists() and not (other / "claims.csv").exists()
+
+
+def _sweep_result_set(folder, csv_bytes=None):
+    """A result set's JSON of a sweep study, with ``csv_bytes`` as its CSV (none if None)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "r.json").write_text('{"kind": "sweep", "config": {"title": "t"}}')
+    if csv_bytes is not None:
+        (folder / "r.csv").write_bytes(csv_bytes)
+    return folder / "r.json"
+
+
+def test_plot_out_that_is_a_file_exits_2(tmp_path, capsys):
+    meta = _sweep_result_set(tmp_path / "rs", b"garbage\n1\n")
+    afile = tmp_path / "afile"
+    afile.write_text("keep me\n")
+    _refused(capsys, ["plot", str(meta), "--out", str(afile)], f"--out {str(afile)!r} is a file, not a folder")
+    assert afile.read_text() == "keep me\n"
+
+
+def test_plot_result_set_without_its_csv_exits_2_naming_it(tmp_path, capsys):
+    meta = _sweep_result_set(tmp_path / "rs")
+    _refused(capsys, ["plot", str(meta)], str(tmp_path / "rs" / "r.csv"), "missing")
+    assert not list((tmp_path / "rs").glob("*.png"))
+
+
+@pytest.mark.parametrize("csv_bytes", [b"hello,world\n1,2\n", b"", b"\x00\xff\xfe garbage\n"])
+def test_plot_garbage_csv_exits_2_naming_it(tmp_path, capsys, csv_bytes):
+    meta = _sweep_result_set(tmp_path / "rs", csv_bytes)
+    _refused(capsys, ["plot", str(meta)], str(tmp_path / "rs" / "r.csv"), "'sweep'")
+    assert not list((tmp_path / "rs").glob("*.png"))

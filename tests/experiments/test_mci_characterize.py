@@ -70,3 +70,16 @@ def test_overshoot_against_the_second_order_closed_form():
     y_over = 1 - np.exp(-w * t) * (1 + w * t)          # critically damped
     assert mc.overshoot_pct(y_over) < 1e-6
     assert mc.overshoot_pct(1.03 * y_over) < 1e-6     # settled 3 % high: no overshoot
+
+
+@pytest.mark.parametrize("args,needle", [(["--seed", "-1"], "--seed = -1 is out of range"),
+                                         (["--seed", str(2 ** 32)], "allowed integers [0, 4294967295]")])
+def test_bad_seed_or_out_exits_2_before_computing(tmp_path, capsys, args, needle):
+    from mocomp.experiments.cli import main
+
+    out = tmp_path / "o"
+    assert main(["mci-characterize", "--out", str(out), *args]) == 2
+    assert needle in capsys.readouterr().err and not out.exists()
+    (tmp_path / "afile").write_text("")
+    assert main(["mci-characterize", "--out", str(tmp_path / "afile")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err

@@ -113,6 +113,19 @@ def test_non_overlapping_pair_refused_exit_2(shared_data, tmp_path, capsys):
     assert not out.exists() and not out.with_suffix(".json").exists()
 
 
+def test_external_times_in_milliseconds_refused_exit_2(shared_data, tmp_path, capsys):
+    """External time stamps 1000x too large leave one external sample in the common span: the
+    pair is refused (naming both streams' spacing and the unit), not interpolated into nonsense."""
+    internal, external = _real_pair(shared_data)
+    ms = [f"{float(x.split()[0]) * 1000:g} {x.split()[1]}" for x in external]
+    src = _write_pair(tmp_path, internal, ms)
+    code, out = _correlate(tmp_path, src)
+    err = capsys.readouterr().err
+    assert code == 2 and "rec_resp.txt, lines 1-200: 1 external sample(s)" in err
+    assert "at most 2x sparser" in err and "in seconds?" in err
+    assert not out.exists() and not out.with_suffix(".json").exists()
+
+
 def test_broken_time_in_one_stream_refused_with_line(shared_data, tmp_path):
     internal, external = _real_pair(shared_data, n=50)
     external[20] = external[18]
@@ -155,6 +168,16 @@ def test_predict_accepts_real_export_variants(tmp_path, variant):
     a, b = pd.read_csv(tmp_path / "a.csv"), pd.read_csv(tmp_path / "b.csv")
     assert list(b.columns) == ["t", "z", "prediction"]
     pd.testing.assert_frame_equal(a, b)
+
+
+def test_paired_csv_with_a_gap_in_time_refused_with_line(tmp_path):
+    """Rows 20-49 missing (6 s at 5 Hz): refused at the first line after the gap."""
+    t = np.arange(60) / 5.0
+    rows = [f"{a:.1f},{np.sin(a):.5f},0.1,0.2,0.3" for i, a in enumerate(t) if not 20 <= i < 50]
+    p = tmp_path / "gap.csv"
+    p.write_text("t,ext_ap,int_lr,int_si,int_ap\n" + "\n".join(rows) + "\n")
+    with pytest.raises(TraceFileError, match=r"gap\.csv, line 22: sample spacing 6.2 s .* uniformly"):
+        read_paired_csv(p)
 
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
@@ -214,6 +237,31 @@ def test_predict_refuses_1e30_with_line_and_bound(tmp_path, capsys):
     assert main(["predict", str(trace), "--predictor", "ar", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "huge.csv, line 102: column 'z' = '1e30' is beyond ±1000 mm" in err
+    assert not out.exists()
+
+
+def test_predict_names_the_horizon_when_it_exceeds_the_trace(tmp_path, capsys):
+    trace = tmp_path / "tr.csv"
+    trace.write_text("t,z\n" + "\n".join(_trace_lines()) + "\n")  # 1200 samples
+    out = tmp_path / "p.csv"
+    assert main(["predict", str(trace), "--predictor", "ar", "--horizon", "100000", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--horizon = 100000: allowed 1 to" in err and "1200 samples" in err and "--init-s" not in err
+    assert not out.exists()
+
+
+def test_predict_and_correlate_refuse_an_unwritable_out_before_reading(shared_data, tmp_path, capsys):
+    """/sys is read-only for root too; a folder where the CSV or its summary goes is refused."""
+    trace = tmp_path / "tr.csv"
+    trace.write_text("t,z\n" + "\n".join(_trace_lines()) + "\n")
+    assert main(["predict", str(trace), "--predictor", "ar", "--out", "/sys/p.csv"]) == 2
+    assert "--out '/sys' is not writable" in capsys.readouterr().err
+    src = _write_pair(tmp_path, *_real_pair(shared_data))
+    code, _ = _correlate(tmp_path, src, out_name="/sys/c.csv")
+    assert code == 2 and "--out '/sys' is not writable" in capsys.readouterr().err
+    (tmp_path / "o.json").mkdir()  # where the summary of o.csv goes
+    code, out = _correlate(tmp_path, src)
+    assert code == 2 and "is a folder, where a result file goes" in capsys.readouterr().err
     assert not out.exists()
 
 

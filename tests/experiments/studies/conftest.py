@@ -89,3 +89,21 @@ def small_sweep(tmp_path):
         return path
 
     return make
+
+
+@pytest.fixture
+def bad_pair_folder(shared_data, tmp_path):
+    """An IntERAct folder: ``a_good`` (a whole recorded pair) and ``b_bad`` (its first 300 lines,
+    the internal file with ``nan`` at line 50)."""
+    src = shared_data / "respiratory" / "interact_lark" / "1.Mean_motion_1_092"
+    folder = tmp_path / "bad_pairs"
+    folder.mkdir()
+    for suffix in ("", "_resp"):
+        text = src.with_name(src.name + suffix + ".txt").read_text()
+        (folder / f"a_good{suffix}.txt").write_text(text)
+        lines = text.splitlines(keepends=True)[:300]
+        if not suffix:
+            f = lines[49].split()
+            lines[49] = " ".join([f[0], "nan", *f[2:]]) + "\n"
+        (folder / f"b_bad{suffix}.txt").write_text("".join(lines))
+    return folder

@@ -4,6 +4,7 @@ missing: refused; default and absent: skipped), the real pairs read, and a tiny 
 SIGKILL after its first piece, then resumed: CSVs byte-identical to an uninterrupted run, whose
 tables are checked against the correlation model's own error (an independent reference)."""
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -64,6 +65,27 @@ def test_config_validation():
     load_config(CONFIG, study.tiny)
     # the calibration's file keys the digest (no real data read here)
     assert study.inputs(load_config(tomllib.loads(TINY))[1]) == [T1]
+
+
+@pytest.mark.parametrize("sets, msg", [
+    # 'ekf' is skipped (heart band): alone it leaves nothing to run
+    (['prediction.methods=["ekf"]'], r"prediction\.methods = \['ekf'\] leaves no method.*'none', 'nlms'"),
+    (["eval.warmup_s=1000"], r"eval\.warmup_s = 1000.* below synthetic\.treat_s = 10\.0.*allowed \[0, 10\)"),
+    (["internal.si_axis=[1.0, 0.0, 0.0]"], r"internal\.lr_axis = .* and internal\.si_axis = .* not perpendicular"),
+    (["internal.ap_axis=[0.0, -1.0, 0.1]"], r"internal\.si_axis = .* and internal\.ap_axis = .* not perpendicular"),
+], ids=["ekf_only", "warmup_beyond_treatment", "si_parallel_to_lr", "ap_near_si"])
+def test_refused_before_computing(tmp_path, capsys, sets, msg):
+    """Bad settings exit 2 with a message naming the key, before any piece: no output folder."""
+    from mocomp.experiments.cli import main
+
+    cfg = tmp_path / "at_tiny.toml"
+    cfg.write_text(TINY)
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out), *(a for s in sets for a in ("--set", s))]) == 2
+    err = capsys.readouterr().err
+    assert re.search(msg, err), err
+    assert "Traceback" not in err
+    assert not out.exists()
 
 
 def test_real_data_folders(tmp_path, monkeypatch):

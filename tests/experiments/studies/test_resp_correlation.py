@@ -38,6 +38,35 @@ def test_config_refused_with_key_and_range(raw, msg):
         load_config(raw)
 
 
+def test_a_bad_real_pair_is_refused_before_computing(bad_pair_folder, tmp_path, capsys):
+    """The real pairs are read before the synthetic part: a bad file exits 2 naming file and line,
+    and the run leaves nothing (no piece, no manifest, no output folder)."""
+    from mocomp.experiments.cli import main
+
+    cfg = tmp_path / "rc.toml"
+    cfg.write_text(f"""kind = "resp_correlation"
+name = "rc_bad"
+[correlation_study]
+models = ["linear:5"]
+regression_snapshots = 5
+[eval]
+patients = 2
+chunk = 1
+[treatment]
+treat_s = 20.0
+[sensor]
+ir_rate_hz = 10.0
+[real]
+folder = "{bad_pair_folder}"
+""")
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "b_bad.txt, line 50" in err and "'nan' is not finite" in err, err
+    assert "Traceback" not in err and "patients 0-0" not in err  # nothing computed
+    assert not out.exists()
+
+
 def test_regression_rms():
     from mocomp.experiments.studies.resp_correlation import regression_rms
 

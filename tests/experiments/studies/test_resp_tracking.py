@@ -78,6 +78,22 @@ def test_a_named_missing_folder_is_refused(tmp_path, capsys):
     assert not (tmp_path / "out" / "r.json").exists()
 
 
+def test_a_bad_real_pair_is_refused_before_computing(bad_pair_folder, tmp_path, capsys):
+    """Every pair is read before the first piece: the bad second pair exits 2 naming file and line,
+    and the good first pair leaves no piece (no output folder at all)."""
+    from mocomp.experiments.cli import main
+
+    cfg = tmp_path / "r.toml"
+    cfg.write_text(f'kind = "resp_tracking"\nname = "r"\nmode = "real"\nmethods = ["linear"]\n'
+                   f'[real]\nfolder = "{bad_pair_folder}"\n')
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "b_bad.txt, line 50" in err and "'nan' is not finite" in err, err
+    assert "Traceback" not in err and "a_good" not in err  # the good pair was not computed
+    assert not out.exists()
+
+
 def test_a_default_folder_absent_is_skipped(tmp_path, monkeypatch):
     monkeypatch.setenv("MOCOMP_DATA", str(tmp_path / "no_data_here"))
     msgs = []

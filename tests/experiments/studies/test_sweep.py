@@ -110,6 +110,98 @@ def test_resume_refuses_a_changed_config(tmp_path):
         run_study(changed, tmp_path, resume=True, log=_quiet)
 
 
+def _interrupted(cfg, out, pieces):
+    """Run ``cfg`` into ``out`` and stop it after ``pieces`` finished pieces."""
+    calls = []
+
+    def die(msg):
+        calls.append(msg)
+        if sum("trials" in m for m in calls) == pieces:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        run_study(cfg, out, log=die)
+    return sorted((out / "_work" / cfg.name).glob("c*.npz"))
+
+
+def test_a_run_without_resume_keeps_finished_pieces_and_restart_discards_them(tmp_path):
+    """Finished work is never dropped silently: without --resume the folder is refused (pieces
+    untouched, for this config and for another); --restart starts over and gives the same CSV."""
+    cfg = _cfg(eval={"chunk": 2})
+    run_study(cfg, tmp_path / "ref", log=_quiet)
+    out = tmp_path / "run"
+    pieces = _interrupted(cfg, out, 2)
+    assert len(pieces) == 2
+    before = {p.name: p.read_bytes() for p in pieces}
+    with pytest.raises(ConfigError, match=r"holds 2 finished piece\(s\) .* this same configuration.*--resume"):
+        run_study(cfg, out, log=_quiet)
+    with pytest.raises(ConfigError, match="another configuration.*--restart"):
+        run_study(dataclasses.replace(cfg, seed=99), out, log=_quiet)
+    with pytest.raises(ConfigError, match="exclude each other"):
+        run_study(cfg, out, resume=True, restart=True, log=_quiet)
+    assert {p.name: p.read_bytes() for p in (out / "_work" / "small").glob("c*.npz")} == before
+    logs = []
+    run_study(cfg, out, restart=True, log=logs.append)
+    assert not any("reused" in m for m in logs)
+    assert (tmp_path / "ref" / "small.csv").read_bytes() == (out / "small.csv").read_bytes()
+
+
+def test_resume_computes_a_piece_cut_short_on_disk_again(tmp_path, capsys):
+    cfg = _cfg(eval={"chunk": 2})
+    run_study(cfg, tmp_path / "ref", log=_quiet)
+    out = tmp_path / "run"
+    pieces = _interrupted(cfg, out, 3)
+    pieces[0].write_bytes(pieces[0].read_bytes()[:40])  # a crash mid-write on a disk without rename
+    pieces[1].write_bytes(b"")
+    logs = []
+    run_study(cfg, out, resume=True, log=logs.append)
+    assert sum("reused" in m for m in logs) == 1
+    assert capsys.readouterr().err.count("unreadable") == 2
+    assert (tmp_path / "ref" / "small.csv").read_bytes() == (out / "small.csv").read_bytes()
+
+
+def test_resume_refuses_an_unreadable_manifest_by_name(tmp_path):
+    cfg = _cfg(eval={"chunk": 2})
+    out = tmp_path / "run"
+    _interrupted(cfg, out, 1)
+    (out / "_work" / "small" / "manifest.json").write_text("{broken")
+    with pytest.raises(ConfigError, match="manifest.json of an interrupted run is unreadable.*--restart"):
+        run_study(cfg, out, resume=True, log=_quiet)
+    assert len(list((out / "_work" / "small").glob("c*.npz"))) == 1
+
+
+def test_a_refused_second_run_leaves_the_running_ones_lock_and_manifest(tmp_path):
+    """While one run holds the lock (no piece finished yet), a second is refused and removes
+    nothing of it, so a third is refused as well."""
+    from mocomp.experiments.checkpoint import RunBusy, locked
+
+    work = tmp_path / "_work" / "small"
+    with locked(tmp_path, "small") as lock:
+        work.mkdir(parents=True)
+        (work / "manifest.json").write_text("{}")
+        for _ in range(2):
+            with pytest.raises(RunBusy, match="another run of study 'small'"):
+                run_study(_cfg(), tmp_path, log=_quiet)
+            assert lock.exists() and (work / "manifest.json").exists()
+
+
+def test_a_missing_motion_csv_is_refused_by_name(tmp_path):
+    for source in ("trace_csv", "cycle_csv"):
+        for path, what in ((tmp_path / "absent.csv", "does not exist"), (tmp_path, "is a folder")):
+            with pytest.raises(ConfigError, match=f"motion.csv = .* {what}; motion.source = '{source}'"):
+                _cfg(motion={"source": source, "csv": str(path)})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match="--out is empty"):
+        run_study(_cfg(), "", log=_quiet)
+    if not __import__("sys").platform.startswith("linux"):
+        pytest.skip("/proc is Linux's")
+    with pytest.raises(ConfigError, match="--out '/proc' is not writable"):  # root too
+        run_study(_cfg(), "/proc", log=_quiet)
+
+
 def test_float32_and_float64_agree(tmp_path):
     """Mean RMSEs of float32 and float64 runs agree within 1e-3 mm (0.1 % of the ~1 mm errors);
     the per-trial RMSEs within 5e-3 mm."""
