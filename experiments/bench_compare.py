@@ -4,7 +4,7 @@
 
 (a) ``models.predictors.FourierEKF`` (structured O(n^2) predict, rank-one update), vmapped and
 scanned, and on the CPU the same filter through its C++ kernel (``fused = true``,
-``models/predictors/ekf_cpu.py``); (b) the plain NumPy loop of the paper's equations that the tests use as reference
+``models/predictors/ekf/cpu.py``); (b) the plain NumPy loop of the paper's equations that the tests use as reference
 (``tests/reference.py::ekf_reference``: dense F P F^T, one trace at a time); (c) dynamax's
 ``extended_kalman_filter`` (Jacobians by ``jacfwd``, dense products) vmapped, started from the
 same FFT + least-squares initial state.  dynamax is a benchmark-only extra
@@ -63,7 +63,7 @@ def ours_fn(ekf, params):
 
 
 def ours_kernel_fn(ekf, params):
-    """The same EKF through the CPU kernel (``fused = true``: models/predictors/ekf_cpu.py); None
+    """The same EKF through the CPU kernel (``fused = true``: models/predictors/ekf/cpu.py); None
     off the CPU or where the kernel is unavailable (no C++ compiler)."""
     from mocomp.models.predictors import ekf_cpu
 

@@ -9,14 +9,14 @@ Systems, each timed as the batched jitted function the library / study code buil
 
 * ``mci``   -- the MCI instrument under its 1 kHz PID in MJX following a given command (the
   noiseless mitral target, random phase per trace): ``models.mci.batch_rollout`` jitted exactly as
-  ``experiments/servo.py`` jits its free-space rollout (fitted command latency, platform target);
-* ``servo`` -- the closed 3DUS loop of ``experiments/servo.py`` for one condition (configs/
+  ``experiments/servo_pipeline.py`` jits its free-space rollout (fitted command latency, platform target);
+* ``servo`` -- the closed 3DUS loop of the servo study (``experiments/servo_pipeline.py``) for one condition (configs/
   servo_3dus.toml, first sigma_R, the EKF by default; free space): 28 Hz measurements ->
   predictor (init on ``init_s`` of history, then one step per arrival) -> freshest-prediction
   Whittaker-Shannon command at 1 kHz -> PID + MJX instrument: two jitted programs run back to
-  back as servo.py runs them (``Chain``), built from ``servo.batch_predictor_command`` and
+  back as the study runs them (``servo_pipeline.ServoChain``), built from ``servo_pipeline.batch_predictor_command`` and
   ``mci.batch_rollout`` (``--fused``: the EKF's table through the fused GPU kernel).  The
-  predictive part alone (the jitted function servo.py builds for it) is timed too:
+  predictive part alone (the jitted function the pipeline builds for it) is timed too:
   ``predictor_s`` / ``predictor_frac``;
 * ``arm``   -- the 6-DOF gantry tracking a 3-D breathing-like target at 250 Hz
   (``models.arm.batch_rollout``: latency, envelope, trajectory generator, DLS IK, joint servo;
@@ -76,11 +76,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-from mujoco import mjx  # noqa: E402
 
 from mocomp.mocap.template import default_template  # noqa: E402
 from mocomp.mocap.traces import cardiac_batch, make_condition  # noqa: E402
 from mocomp.models import arm, mci, mjx_util  # noqa: E402
+from mocomp.models.mjx_util import mjx  # noqa: E402
 from mocomp.models.predictors import PREDICTORS, make_predictor  # noqa: E402
 
 from .studies import servo as servo_study  # noqa: E402  (config + chain of the servo study)
@@ -233,8 +233,8 @@ def servo_config(batch: int, seconds: float, predictor: str = "ekf", sigma_mm: f
 def servo_case(batch: int, seconds: float, dtype=jnp.float32, predictor: str = "ekf",
                sigma_mm: float | None = None, config: servo_study.ServoConfig | None = None,
                unroll: int = 1, fused: bool = False) -> Case:
-    """The closed loop of ``experiments/servo.py`` (``run_servo_config``, compensated free-space
-    row) for one condition (``servo_config``), set up as that function does."""
+    """The closed loop of the servo study (``experiments/servo_pipeline.servo_chain``, compensated
+    free-space row) for one condition (``servo_config``), set up as that function does."""
     _check_dtype(dtype)
     cfg = servo_config(batch, seconds, predictor, sigma_mm, config)
     pc, sigma = cfg.predictors[0], cfg.sensor.sigma_mm[0]
@@ -318,7 +318,7 @@ def _focus_path(model: mjx.Model, q: jax.Array, ctrl: jax.Array, us: jax.Array |
     """``mjx.step`` alone from ``q`` at rest: under ``ctrl`` fixed (``us`` None, ``n`` steps) or
     with ``us[k]`` as the control of step k; the focus positions before each step."""
     focus = arm.ids(arm.load_model(differentiable=False)).focus
-    d = mjx_util.forward(model, mjx.make_data(model, impl="jax").replace(qpos=q, ctrl=ctrl))
+    d = mjx_util.forward(model, mjx.make_data(model, impl=mjx_util.impl()).replace(qpos=q, ctrl=ctrl))
     if us is None:
         def body(dd, _):
             return mjx_util.step(model, dd), dd.site_xpos[focus]

@@ -38,10 +38,10 @@ def lower_times(mode: str) -> list[dict]:
     """Seconds to trace and lower each of ``VARIANTS`` in this process, in order."""
     import jax
     import jax.numpy as jnp
-    from mujoco import mjx
 
     from mocomp.experiments import bench_mjx
     from mocomp.models import arm, mjx_util
+    from mocomp.models.mjx_util import mjx
 
     if mode == "bare":
         mjx_util.step, mjx_util.forward = mjx.step, mjx.forward

@@ -535,9 +535,15 @@ def markdown(table: pd.DataFrame) -> str:
     lines = ["| id | paper | where | claim | kind | paper | ours | tolerance | holds |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in table.itertuples():
-        lines.append(f"| {r.id} | {r.paper} | {r.where} | {r.claim} | {r.kind} | {r.paper_value} | "
-                     f"{r.ours} | {r.tolerance} | {'yes' if r.holds else '**no**'} |")
+        cells = (r.id, r.paper, r.where, r.claim, r.kind, r.paper_value, r.ours, r.tolerance,
+                 "yes" if r.holds else "**no**")
+        lines.append("| " + " | ".join(_cell(c) for c in cells) + " |")
     return "\n".join(lines)
+
+
+def _cell(value) -> str:
+    """A table cell: a ``|`` inside it (``|ΔHR|``) escaped, so the row keeps its columns."""
+    return str(value).replace("|", r"\|")
 
 
 README_START, README_END = "<!-- claims:start -->", "<!-- claims:end -->"

@@ -82,9 +82,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from . import mjx_util, trajgen
+from .mjx_util import mjx
 
 XML_PATH = Path(__file__).resolve().parent / "mjcf" / "arm6.xml"
 MM = 1e-3
@@ -497,7 +497,7 @@ def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
     dt = model.opt.timestep * opts.substeps  # the control period (the physics step is model.opt.timestep)
     center = target[0] if center is None else center
     cmd = delay_signal(target, dt, g.latency_s)
-    data = mjx.make_data(model, impl="jax")
+    data = mjx.make_data(model, impl=mjx_util.impl())
     data = data.replace(qpos=q0.astype(data.qpos.dtype))
     data = mjx_util.forward(model, data)
     r0 = data.site_xmat[idx.focus]

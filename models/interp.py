@@ -14,7 +14,7 @@ a servo loop that keeps each new 28 Hz prediction until the next one arrives (on
 sample, 18 ms at 28 Hz, behind; an ablation of the paper's pipeline, not its formula);
 ``window="hold_centred"`` holds the nearest sample, round(u): the same staircase without the lag.
 Truncation makes the interpolation need W samples after t: a causal servo must predict that many
-further samples ahead (``experiments/servo.py``).
+further samples ahead (``experiments/servo_pipeline.py``).
 """
 from __future__ import annotations
 

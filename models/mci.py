@@ -61,9 +61,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from . import mjx_util
+from .mjx_util import mjx
 from .predictors.options import OptionSpec, param
 
 XML_PATH = Path(__file__).resolve().parent / "mjcf" / "mci.xml"

@@ -6,12 +6,41 @@ differentiable variant removes them all; the models put limits and friction back
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import sys
 from pathlib import Path
 
 import jax
 import mujoco
-from mujoco import mjx
+
+
+def impl() -> str:
+    """The MJX implementation: ``"jax"`` (pure JAX, the one with autodiff; the tested default), or
+    what ``MOCOMP_MJX_IMPL`` names, e.g. ``"warp"`` for MuJoCo Warp on an NVIDIA GPU where
+    ``warp-lang`` and ``mujoco-warp`` are installed (forward rollouts only: no gradients)."""
+    return os.environ.get("MOCOMP_MJX_IMPL", "jax")
+
+
+#: What ``mujoco.mjx`` prints on stdout when MuJoCo Warp is not installed.
+_WARP_NOTICES = ("Failed to import warp", "Failed to import mujoco_warp")
+
+
+def _import_mjx():
+    """``mujoco.mjx``, imported with its print-outs kept off stdout (the CLI's output): the notice
+    that MuJoCo Warp is absent goes to stderr only where ``impl()`` asks for Warp, anything else
+    to stderr.  The models import ``mjx`` from here."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        from mujoco import mjx
+    for line in out.getvalue().splitlines():
+        if impl() == "warp" or not line.startswith(_WARP_NOTICES):
+            print(line, file=sys.stderr)
+    return mjx
+
+
+mjx = _import_mjx()
 
 
 def load_model(xml_path: str | Path, differentiable: bool = True) -> mujoco.MjModel:
@@ -23,13 +52,6 @@ def load_model(xml_path: str | Path, differentiable: bool = True) -> mujoco.MjMo
         m.jnt_limited[:] = 0
         m.dof_frictionloss[:] = 0.0
     return m
-
-
-def impl() -> str:
-    """The MJX implementation: ``"jax"`` (pure JAX, the one with autodiff; the tested default), or
-    what ``MOCOMP_MJX_IMPL`` names, e.g. ``"warp"`` for MuJoCo Warp on an NVIDIA GPU where
-    ``warp-lang`` and ``mujoco-warp`` are installed (forward rollouts only: no gradients)."""
-    return os.environ.get("MOCOMP_MJX_IMPL", "jax")
 
 
 def put_model(m: mujoco.MjModel) -> mjx.Model:

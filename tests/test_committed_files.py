@@ -65,3 +65,17 @@ def test_every_study_kind_has_a_committed_result():
 
     kinds = {json.loads(p.read_text()).get("kind") for p in (ROOT / "results").glob("*.json")}
     assert set(STUDIES) <= kinds, sorted(set(STUDIES) - kinds)
+
+
+def test_readme_claims_table_is_generated_from_claims_csv():
+    """The README's comparison block is ``markdown(claims.csv)``, and every row keeps its nine
+    columns (a ``|`` inside a cell, as in ``|ΔHR|``, is escaped)."""
+    from mocomp.experiments import claims
+
+    table = claims.read_table(ROOT / "results" / "claims.csv")
+    text = (ROOT / "README.md").read_text()
+    block = text.split(claims.README_START, 1)[1].split(claims.README_END, 1)[0]
+    assert claims.markdown(table) in block and claims.summary(table) in block
+    rows = [line for line in block.splitlines() if line.startswith("| ")]
+    assert len(rows) == len(table) + 1
+    assert all(len(re.split(r"(?<!\\)\|", r)) == 11 for r in rows)

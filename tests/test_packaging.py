@@ -1,6 +1,7 @@
 """The distribution installs one top-level package, ``mocomp``; a user's own ``models`` folder
 neither shadows mocomp's nor is shadowed by it."""
 import importlib.metadata as md
+import os
 import subprocess
 import sys
 import tomllib
@@ -57,3 +58,15 @@ def test_a_users_models_package_does_not_shadow_mocomp(tmp_path):
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert Path(out.stdout.strip()).resolve().is_relative_to(ROOT)
+
+
+def test_mjx_notices_stay_off_the_cli_output():
+    """MuJoCo's MJX prints "Failed to import warp" on stdout where MuJoCo Warp is absent (as
+    here): a fresh ``mocomp list`` that imports the MJX models writes none of it, on stdout or
+    stderr."""
+    code = ("import mocomp.models.arm, mocomp.models.mci, sys; "
+            "from mocomp.experiments.cli import main; sys.exit(main(['list']))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**os.environ, "MOCOMP_MJX_IMPL": "jax"})
+    assert p.returncode == 0 and "studies" in p.stdout
+    assert "Failed to import" not in p.stdout + p.stderr

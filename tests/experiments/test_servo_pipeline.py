@@ -81,7 +81,7 @@ def test_every_predictor_command_is_causal():
 def test_fused_ekf_option_reaches_the_batch_stage():
     """``fused = true`` under [predictors.ekf] selects the kernel backend of the batched stage
     (``backend_for``); its 1 kHz command equals the XLA one (float32, 1e-3 mm: the kernels' own
-    numbers are tests/test_ekf_cpu.py and tests/test_ekf_kernel.py; without a compiled kernel
+    numbers are tests/models/test_ekf_cpu.py and tests/models/test_ekf_kernel.py; without a compiled kernel
     it falls back to the XLA table)."""
     from mocomp.models.predictors import backend_for
 

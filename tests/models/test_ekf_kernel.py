@@ -49,7 +49,7 @@ def test_fused_kernel_equals_xla_ekf(dtype, tol, horizon, trig):
 
 def test_batch_rmse_checked_uses_xla_unless_kernel():
     """backend="xla" (the default) is the vmapped rmse_checked, exactly; backend="kernel" takes a
-    kernel on a GPU and on a CPU with the C++ kernel (tests/test_ekf_cpu.py); the dense reference
+    kernel on a GPU and on a CPU with the C++ kernel (tests/models/test_ekf_cpu.py); the dense reference
     form has none."""
     from mocomp.models.predictors.ekf import cpu, dispatch
 
