@@ -161,6 +161,9 @@ def validate_study(cfg) -> None:
                           "(more trials: eval.trials)")
     if cfg.motion.source != "template" and not cfg.motion.csv:
         raise ConfigError(f"motion.csv must name a file when motion.source = {cfg.motion.source!r}")
+    if cfg.motion.source == "template" and cfg.motion.csv:
+        raise ConfigError(f"motion.csv = {cfg.motion.csv!r} would be ignored: it is read only when "
+                          "motion.source is 'cycle_csv' or 'trace_csv' (set one, or drop motion.csv)")
     for c in conditions(cfg):
         after = c.motion.bpm + c.motion.delta_bpm
         if not 20.0 <= after <= 240.0:

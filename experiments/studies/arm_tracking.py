@@ -442,6 +442,21 @@ def synthetic_traces(cfg: ArmTrackingConfig) -> list[RespTrace]:
     return out
 
 
+def _check_real_length(cfg: ArmTrackingConfig, name: str, treat_s: float, init_s: float, rate: float) -> None:
+    """A recording must hold an X-ray interval of treatment after its initialisation stage, and
+    more treatment than the warm-up that is not scored."""
+    where = (f"{name}: {max(treat_s, 0.0):.4g} s of treatment after the {init_s:g} s initialisation "
+             f"stage (correlation.init_xrays x init_interval_s)")
+    L = int(round(cfg.sensor.xray_interval_s * rate)) / rate
+    if treat_s < L:
+        raise ConfigError(f"{where}; at least one X-ray interval (sensor.xray_interval_s = "
+                          f"{cfg.sensor.xray_interval_s}) is needed: a longer recording, or fewer "
+                          f"correlation.init_xrays")
+    if cfg.eval.warmup_s >= treat_s:
+        raise ConfigError(f"{where}; eval.warmup_s = {cfg.eval.warmup_s} leaves none of it scored; "
+                          f"allowed [0, {treat_s:.4g}) for this recording")
+
+
 def real_traces(cfg: ArmTrackingConfig, ctx: RunContext) -> list[RespTrace]:
     """The IntERAct paired traces (internal tumour + external signal, 5 Hz); [] with a message
     when the default folder is absent (a folder named in real.folder is checked by validate)."""
@@ -462,7 +477,9 @@ def real_traces(cfg: ArmTrackingConfig, ctx: RunContext) -> list[RespTrace]:
         step = 250.0 / rate
         if abs(step - round(step)) > 1e-6:
             raise ConfigError(f"{ctx.rel(p)}: rate {rate:.4g} Hz does not divide the 250 Hz control rate")
-        n = min(pr.t.size, c.init_xrays * int(round(c.init_interval_s * rate)) + int(round(rc.treat_s * rate)))
+        n_init = c.init_xrays * int(round(c.init_interval_s * rate))
+        n = min(pr.t.size, n_init + int(round(rc.treat_s * rate)))
+        _check_real_length(cfg, ctx.rel(p), (n - n_init) / rate, n_init / rate, rate)
         ext = np.stack([pr.external, np.zeros_like(pr.external), np.zeros_like(pr.external)], 1)[:n]
         internal = np.asarray(pr.internal, float)[:n]
         out.append(RespTrace("interact", pr.name, round(rate, 6), np.asarray(pr.t[:n], float), ext,

@@ -127,6 +127,29 @@ def test_reads_the_real_pairs(shared_data, tmp_path):
         study.inputs(load_config(_raw(real={"folder": str(folder), "traces": ["nope"]}))[1])
 
 
+@pytest.mark.parametrize("lines, sets, msg", [
+    (120, ["synthetic.patients=0"], r"b_short\.txt: 4 s of treatment after the 20 s initialisation stage.*at least one X-ray interval"),
+    (200, ["synthetic.patients=0", "eval.warmup_s=25"], r"b_short\.txt: 20 s of treatment .*eval\.warmup_s = 25.0 leaves none.*\[0, 20\)"),
+], ids=["shorter_than_an_xray_interval", "warmup_beyond_the_recording"])
+def test_a_short_real_recording_is_refused_before_computing(shared_data, tmp_path, capsys, lines, sets, msg):
+    """Read with the other pairs before any piece: exit 2 naming the file, nothing written."""
+    from mocomp.experiments.cli import main
+
+    src = shared_data / "respiratory" / "interact_lark" / "1.Mean_motion_1_092"
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    for suffix in ("", "_resp"):
+        text = src.with_name(src.name + suffix + ".txt").read_text().splitlines(keepends=True)
+        (folder / f"b_short{suffix}.txt").write_text("".join(text[:lines]))
+    cfg = tmp_path / "at_tiny.toml"
+    cfg.write_text(TINY.replace("[real]\nenabled = false", f'[real]\nfolder = "{folder}"'))
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out), *(a for s in sets for a in ("--set", s))]) == 2
+    err = capsys.readouterr().err
+    assert re.search(msg, err), err
+    assert not out.exists()
+
+
 def test_interrupted_run_resumes_to_the_uninterrupted_csvs(tmp_path, stop_and_resume):
     """One synthetic patient, 10 s of treatment, the deformation model, no / wavelet / ideal
     prediction: two pieces (the trace, then one batch of arm rollouts).  Stopped after the first

@@ -191,6 +191,8 @@ def test_a_missing_motion_csv_is_refused_by_name(tmp_path):
             with pytest.raises(ConfigError, match=f"motion.csv = .* {what}; motion.source = '{source}'"):
                 _cfg(motion={"source": source, "csv": str(path)})
     assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ConfigError, match="motion.csv = 'x.csv' would be ignored"):
+        _cfg(motion={"csv": "x.csv"})
 
 
 def test_an_output_folder_that_cannot_be_written_is_refused(tmp_path):
