@@ -205,6 +205,24 @@ def _old_manifest(mpath: Path) -> dict | None:
                           "--restart discards that run's pieces and starts over") from None
 
 
+def _continues(work: Path, digest: str, resume: bool) -> bool:
+    """Whether this run continues in the existing ``work`` folder (True: ``resume`` of the same
+    digest) or may start it over (False); refuses, rather than drop, finished pieces it may not."""
+    old = _old_manifest(work / "manifest.json")
+    n = len(list(work.glob("*.npz")))
+    same = old is not None and old.get("digest") == digest
+    if resume and old is not None and not same:
+        raise ConfigError(
+            f"cannot resume: {work} holds pieces of a different configuration (digest "
+            f"{old.get('digest')} != {digest}); --restart discards them and starts over")
+    if not resume and n:
+        which = "this same configuration" if same else "another configuration"
+        hint = "--resume reuses them (the same numbers)" if same else "use another --out to keep them"
+        raise ConfigError(f"{work} holds {n} finished piece(s) of an interrupted run of {which}; "
+                          f"{hint}, --restart discards them and starts over")
+    return resume and old is not None
+
+
 @contextlib.contextmanager
 def chunk_store(out_dir: str | Path, name: str, digest: str, manifest: dict, resume: bool,
                 restart: bool = False):
@@ -217,28 +235,12 @@ def chunk_store(out_dir: str | Path, name: str, digest: str, manifest: dict, res
     with locked(out_dir, name):
         work = out_dir / "_work" / name
         mpath = work / "manifest.json"
-        if work.exists() and not restart:
-            old = _old_manifest(mpath)
-            n = len(list(work.glob("*.npz")))
-            same = old is not None and old.get("digest") == digest
-            if resume and old is not None and not same:
-                raise ConfigError(
-                    f"cannot resume: {work} holds pieces of a different configuration (digest "
-                    f"{old.get('digest')} != {digest}); --restart discards them and starts over")
-            if not resume and n:
-                which = "this same configuration" if same else "another configuration"
-                hint = ("--resume reuses them (the same numbers)" if same
-                        else "use another --out to keep them")
-                raise ConfigError(
-                    f"{work} holds {n} finished piece(s) of an interrupted run of {which}; "
-                    f"{hint}, --restart discards them and starts over")
-            if not resume or old is None:
-                shutil.rmtree(work)
-            else:
+        if work.exists():
+            if not restart and _continues(work, digest, resume):
                 for stale in work.glob(".*.tmp"):  # a write cut off by a kill: recomputed
                     stale.unlink()
-        elif work.exists():
-            shutil.rmtree(work)
+            else:
+                shutil.rmtree(work)
         if not mpath.exists():
             atomic_write(mpath, lambda p: p.write_text(json.dumps({"digest": digest, **manifest},
                                                                    indent=2, default=str)))

@@ -10,6 +10,7 @@ import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from mocomp.models.predictors import PREDICTORS, make_predictor, option_specs
@@ -159,8 +160,13 @@ def validate_study(cfg) -> None:
     if twice:
         raise ConfigError(f"sweep.values holds {twice} more than once; each value is one condition "
                           "(more trials: eval.trials)")
-    if cfg.motion.source != "template" and not cfg.motion.csv:
-        raise ConfigError(f"motion.csv must name a file when motion.source = {cfg.motion.source!r}")
+    m = cfg.motion
+    if m.source != "template" and not m.csv:
+        raise ConfigError(f"motion.csv must name a file when motion.source = {m.source!r}")
+    if m.source != "template" and not Path(m.csv).is_file():
+        what = "is a folder" if Path(m.csv).is_dir() else "does not exist"
+        raise ConfigError(f"motion.csv = {m.csv!r} {what}; motion.source = {m.source!r} needs a CSV "
+                          "file with columns t, position")
     if cfg.motion.source == "template" and cfg.motion.csv:
         raise ConfigError(f"motion.csv = {cfg.motion.csv!r} would be ignored: it is read only when "
                           "motion.source is 'cycle_csv' or 'trace_csv' (set one, or drop motion.csv)")

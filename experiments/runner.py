@@ -218,7 +218,7 @@ def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
     manifest = {"kind": study.kind, "config": config_dict, "inputs": inputs,
                 "environment": environment()}
     try:
-        return study, _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, log, restart)
+        return study, _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, restart, log)
     except RunBusy:  # another run's folder: touch nothing of it
         raise
     except (ConfigError, TraceFileError):
@@ -226,7 +226,7 @@ def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
         raise
 
 
-def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, log, restart=False) -> Results:
+def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, restart, log) -> Results:
     with chunk_store(out_dir, cfg.name, dig, manifest, resume, restart) as store:
         work = store.work
         if resume and _finish_publish(work, out_dir):

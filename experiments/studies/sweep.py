@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -239,11 +238,6 @@ def plot(files: ResultFiles) -> list:
 def _validate(cfg: SweepStudyConfig) -> None:
     if not cfg.predictors:
         raise ConfigError("predictors must hold at least one predictor table, e.g. [predictors.ekf]")
-    m = cfg.motion
-    if m.source != "template" and not Path(m.csv).is_file():
-        what = "is a folder" if Path(m.csv).is_dir() else "does not exist"
-        raise ConfigError(f"motion.csv = {m.csv!r} {what}; motion.source = {m.source!r} needs a CSV "
-                          "file with columns t, position")
     validate_study(cfg)
 
 

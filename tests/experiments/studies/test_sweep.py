@@ -191,6 +191,8 @@ def test_a_missing_motion_csv_is_refused_by_name(tmp_path):
             with pytest.raises(ConfigError, match=f"motion.csv = .* {what}; motion.source = '{source}'"):
                 _cfg(motion={"source": source, "csv": str(path)})
     assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ConfigError, match="motion.csv must name a file when motion.source = 'trace_csv'"):
+        _cfg(motion={"source": "trace_csv"})  # empty: not mistaken for the working folder
     with pytest.raises(ConfigError, match="motion.csv = 'x.csv' would be ignored"):
         _cfg(motion={"csv": "x.csv"})
 
