@@ -25,7 +25,7 @@ class MotionConfig:
     source: str = field(default="template", metadata=field_choices(
         "template", "cycle_csv", "trace_csv",
         doc="template: built-in; cycle_csv: one recorded cycle (t, position); trace_csv: a whole trace"))
-    csv: str = field(default="", metadata={"doc": "path of the CSV for cycle_csv / trace_csv"})
+    csv: str = field(default="", metadata={"doc": "path of the CSV for cycle_csv / trace_csv", "path": True})
     template: str = field(default="default", metadata=field_choices(
         "default", "nyquist9",
         doc="built-in template (source = template): default (12 harmonics) or nyquist9 (9 harmonics)"))

@@ -94,6 +94,8 @@ def plot_result_set(result: str | Path, out: str | Path | None = None) -> list[P
     Refused with a ConfigError naming the file: an ``out`` (default: the result's folder) that is
     not a writable folder, a file of the set that the study's plots read and is missing, and
     files they cannot read (not CSV, columns missing: damaged, or not what the JSON's kind says).
+    A plot that fails on files whose bytes are those the run recorded (the JSON's ``outputs``)
+    is a fault of the plot and raises as it is.
     """
     from .outputs import check_out_dir
     from .runner import result_files
@@ -107,6 +109,28 @@ def plot_result_set(result: str | Path, out: str | Path | None = None) -> list[P
         raise ConfigError(f"{e.filename}: missing from the result set {files.name!r} of {str(files.folder)!r} "
                           f"(its {study.kind!r} plots read it); rerun the study") from None
     except (KeyError, IndexError, TypeError, ValueError) as e:
-        read = ", ".join(str(p) for p in files.asked if p.is_file())
+        changed = _changed_since_the_run(files)
+        if changed == []:
+            raise  # every file as the run wrote it: a fault of the plot, not of its input
+        read = ", ".join(str(p) for p in (changed or [p for p in files.asked if p.is_file()]))
         what = f"no column or key {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
-        raise ConfigError(f"{read}: not a readable {study.kind!r} result ({what}); rerun the study") from None
+        since = " (changed since the run wrote it)" if changed else ""
+        raise ConfigError(f"{read}: not a readable {study.kind!r} result{since} ({what}); "
+                          f"rerun the study") from None
+
+
+def _changed_since_the_run(files: _ReadFiles) -> list[Path] | None:
+    """The files a plot read whose bytes differ from the digests the run recorded in the set's
+    JSON (``outputs``); None when the JSON records none (results of older runs)."""
+    import hashlib
+    import json
+
+    try:
+        recorded = json.loads((files.folder / f"{files.name}.json").read_text()).get("outputs")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if not isinstance(recorded, dict):
+        return None
+    asked = [p for p in files.asked if p.suffix != ".png" and p.name != f"{files.name}.json"]
+    return [p for p in asked if not p.is_file()
+            or recorded.get(p.name) != hashlib.sha256(p.read_bytes()).hexdigest()]

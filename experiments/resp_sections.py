@@ -100,7 +100,7 @@ EXTMARKER_INPUT_DOC = "input marker code (LAC, UAC, UCC, LAR, UAR)"
 @dataclass(frozen=True)
 class InteractConfig:
     """The IntERAct paired traces (internal tumour trajectory, 1-D external signal)."""
-    folder: str = field(default="", metadata={"doc": FOLDER_DOC})
+    folder: str = field(default="", metadata={"doc": FOLDER_DOC, "path": True})
     dedupe: bool = field(default=True, metadata={"doc": "skip byte-identical duplicate traces"})
     traces: tuple[str, ...] = field(default=(), metadata={
         "doc": "trace names to use (file stems); empty: all pairs"})
@@ -109,7 +109,7 @@ class InteractConfig:
 @dataclass(frozen=True)
 class ExtMarkerConfig:
     """The ExtMarker sessions (3-D external markers) of the training-size study."""
-    extmarker_folder: str = field(default="", metadata={"doc": EXTMARKER_FOLDER_DOC})
+    extmarker_folder: str = field(default="", metadata={"doc": EXTMARKER_FOLDER_DOC, "path": True})
     extmarker_input: str = field(default="LAC", metadata={"doc": EXTMARKER_INPUT_DOC})
 
 
@@ -118,7 +118,7 @@ class RealConfig(InteractConfig):
     """The tracking study's real data: IntERAct pairs, optionally the ExtMarker sessions."""
     extmarker: bool = field(default=False, metadata={
         "doc": "also predict chest markers from an abdominal one (ExtMarker)"})
-    extmarker_folder: str = field(default="", metadata={"doc": EXTMARKER_FOLDER_DOC})
+    extmarker_folder: str = field(default="", metadata={"doc": EXTMARKER_FOLDER_DOC, "path": True})
     extmarker_input: str = field(default="LAC", metadata={"doc": EXTMARKER_INPUT_DOC})
     extmarker_rate_hz: float = field(default=10.0, metadata=field_range(1.0, 100.0, doc="resampling rate (Hz)"))
 

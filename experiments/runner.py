@@ -87,6 +87,8 @@ def load_config(config, overrides=()) -> tuple[Study, Any]:
     else:
         raw = read_toml(config) if not isinstance(config, dict) else config
     study = study_of(raw)
+    if not isinstance(config, dict) and not dataclasses.is_dataclass(config):
+        raw = schema.resolve_paths(study.config, raw, Path(config).parent)  # against the file's folder
     raw, keys = apply_overrides(study, raw, overrides)
     cfg = schema.parse(study.config, raw)
     reserved = study.reserved(cfg)
@@ -130,6 +132,15 @@ def input_digests(paths) -> dict:
         except OSError as e:
             raise ConfigError(f"input file {str(p)!r} cannot be read ({e.strerror})") from None
     return out
+
+
+def output_digests(folder: Path) -> dict:
+    """{file name: sha256} of the result files in ``folder`` (what ``mocomp plot`` checks a
+    failing plot's inputs against: changed since the run, or as written)."""
+    import hashlib
+
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.iterdir()) if p.is_file() and not p.name.startswith(".")}
 
 
 def environment() -> dict:
@@ -304,6 +315,7 @@ def _stage(study: Study, name: str, results: Results, meta: dict, stage: Path) -
         save_npz(stage / f"{name}{suffix}.npz", arrays)
     for fname, write in results.files.items():
         write(stage / f"{name}{fname}")
+    meta = {**meta, "outputs": output_digests(stage)}
     (stage / f"{name}.json").write_text(json.dumps(meta, indent=2, default=str))
     t0 = time.perf_counter()
     study.plot(ResultFiles(stage, name))

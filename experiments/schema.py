@@ -7,7 +7,10 @@ builds the dataclass from a TOML table and refuses unknown keys, wrong types, no
 and out-of-range values with a ``ConfigError`` naming the dotted key, the value and what is
 allowed.  ``set_key`` applies one ``--set key=value`` to a raw table before it is parsed, so an
 override is validated exactly like the file.  ``to_dict`` / ``config_digest`` give the canonical
-form a result records and the digest its resumable pieces are keyed by.
+form a result records and the digest its resumable pieces are keyed by.  A field marked
+``"path": True`` names a file or folder: relative, it is read against the folder of the config
+file that gives it (``resolve_paths``); given by ``--set`` or in a table, against the working
+folder.
 
 Custom tables name a parser and a dumper in their metadata: ``{"parse": fn(raw, path),
 "dump": fn(value)}`` (``predictor_table`` for ``[predictors.<name>]``).
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -151,6 +155,26 @@ def parse(cls, data: Any, path: str = ""):
     return cls(**kwargs)
 
 
+def resolve_paths(cls, data: Any, base) -> Any:
+    """A copy of the raw table ``data`` in which every relative path of a field marked
+    ``"path": True`` is read against the folder ``base`` (the config file's own), written relative
+    to the working folder (so it stays free of machine paths). Empty and absolute values, and
+    anything that is not a string, are left as they are (``parse`` checks them)."""
+    if not isinstance(data, dict):
+        return data
+    hints = typing.get_type_hints(cls)
+    out = dict(data)
+    for f in dataclasses.fields(cls):
+        if f.name not in data or "parse" in f.metadata:
+            continue
+        value = data[f.name]
+        if _is_config_class(hints[f.name]):
+            out[f.name] = resolve_paths(hints[f.name], value, base)
+        elif f.metadata.get("path") and isinstance(value, str) and value and not os.path.isabs(value):
+            out[f.name] = os.path.relpath(os.path.join(base, value))
+    return out
+
+
 def to_dict(cfg) -> dict:
     """The canonical JSON-able form of a config (tuples as lists, custom tables dumped)."""
     out = {}
@@ -267,4 +291,4 @@ def _copy(obj):
 
 
 __all__ = ["Common", "ConfigError", "coerce", "field_choices", "field_range", "describe_range",
-           "keys_of", "known_key", "parse", "parse_value", "set_key", "split_override", "to_dict"]
+           "keys_of", "known_key", "parse", "parse_value", "resolve_paths", "set_key", "split_override", "to_dict"]

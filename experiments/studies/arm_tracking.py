@@ -95,7 +95,8 @@ class RespSyntheticConfig:
 class RespRealConfig:
     enabled: bool = True
     folder: str = field(default="", metadata={"doc": "IntERAct folder; '' = <data root>/respiratory/"
-                                                     "interact_lark (skipped with a message if absent)"})
+                                                     "interact_lark (skipped with a message if absent)",
+                                             "path": True})
     traces: tuple[str, ...] = field(default=(), metadata={"doc": "pair names; () = all"})
     dedupe: bool = True
     treat_s: float = field(default=100.0, metadata=field_range(1.0, 3600.0, doc="at most ... s of treatment"))
@@ -134,7 +135,7 @@ class ArmTrackingConfig(Common):
 
     name: str = field(default="arm_resp_tracking", metadata={"doc": NAME_DOC, "pattern": "name"})
     table1_config: str = field(default="configs/table1_robot_lag.toml", metadata={
-        "doc": "the robot_lag config whose Table 1 and [controller] calibrate the arm"})
+        "doc": "the robot_lag config whose Table 1 and [controller] calibrate the arm", "path": True})
     sensor: RespSensorConfig = RespSensorConfig()
     correlation: RespCorrelationConfig = RespCorrelationConfig()
     internal: RespInternalConfig = RespInternalConfig()

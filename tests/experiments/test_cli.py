@@ -83,6 +83,12 @@ def test_cli_run_and_plot(tmp_path):
     (out / "tiny.png").unlink()
     assert main(["plot", str(out / "tiny.csv")]) == 0
     assert (out / "tiny.png").stat().st_size > 1000
+    # the JSON records the sha256 of every result file it indexes (the plots excepted)
+    import hashlib
+    import json
+    outputs = json.loads((out / "tiny.json").read_text())["outputs"]
+    assert sorted(outputs) == ["tiny.csv", "tiny_trials.npz"]
+    assert all(hashlib.sha256((out / n).read_bytes()).hexdigest() == d for n, d in outputs.items())
 
 
 def test_shipped_configs_are_valid():
@@ -338,3 +344,25 @@ def test_plot_garbage_csv_exits_2_naming_it(tmp_path, capsys, csv_bytes):
     meta = _sweep_result_set(tmp_path / "rs", csv_bytes)
     _refused(capsys, ["plot", str(meta)], str(tmp_path / "rs" / "r.csv"), "'sweep'")
     assert not list((tmp_path / "rs").glob("*.png"))
+
+
+def test_plot_tells_a_damaged_file_from_a_fault_of_the_plot(tmp_path, capsys):
+    """The JSON records each result file's sha256 (``outputs``). A plot that fails on a file the
+    run wrote as it is raises as it is (a fault of the plot: not exit 2 "rerun the study"); on a
+    file whose bytes changed since, exit 2 names it as changed."""
+    import hashlib
+    import json
+
+    from mocomp.experiments.plots import plot_result_set
+
+    csv_bytes = b"hello,world\n1,2\n"
+    meta = _sweep_result_set(tmp_path / "rs", csv_bytes)
+    record = {"kind": "sweep", "config": {"title": "t"},
+              "outputs": {"r.csv": hashlib.sha256(csv_bytes).hexdigest()}}
+    meta.write_text(json.dumps(record))
+    with pytest.raises(KeyError):
+        plot_result_set(meta)
+    record["outputs"]["r.csv"] = hashlib.sha256(b"what the run wrote").hexdigest()
+    meta.write_text(json.dumps(record))
+    _refused(capsys, ["plot", str(meta)], str(tmp_path / "rs" / "r.csv"), "changed since the run wrote it")
+

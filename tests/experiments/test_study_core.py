@@ -268,3 +268,27 @@ def test_inputs_are_keyed_by_content_and_recorded_relative(tmp_path, monkeypatch
         assert list(recorded) == ["rec/cycle.csv"]
         digests.append(recorded)
     assert digests[0] == digests[1]
+
+
+def test_paths_in_a_config_file_are_read_against_its_folder(tmp_path, monkeypatch):
+    """A relative ``motion.csv`` in a config file names the file beside the config, from any
+    working folder; the same value given by ``--set`` is read against the working folder; a
+    table (no file) is read as given. The shipped arm-tracking config loads from elsewhere."""
+    (tmp_path / "cfgs" / "data").mkdir(parents=True)
+    (tmp_path / "cfgs" / "data" / "cycle.csv").write_text("t,position\n0,0\n0.5,1\n1,0\n")
+    (tmp_path / "elsewhere" / "data").mkdir(parents=True)
+    (tmp_path / "elsewhere" / "data" / "other.csv").write_text("t,position\n0,0\n0.5,2\n1,0\n")
+    text = TINY.replace('[eval]', '[motion]\nsource = "cycle_csv"\ncsv = "data/cycle.csv"\n[eval]')
+    (tmp_path / "cfgs" / "c.toml").write_text(text)
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    _, cfg = runner.load_config(Path("../cfgs/c.toml"))
+    assert cfg.motion.csv == os.path.join("..", "cfgs", "data", "cycle.csv")  # relative to the cwd
+    assert Path(cfg.motion.csv).resolve() == (tmp_path / "cfgs" / "data" / "cycle.csv").resolve()
+    _, cfg = runner.load_config(tmp_path / "cfgs" / "c.toml", ['motion.csv="data/other.csv"'])
+    assert cfg.motion.csv == "data/other.csv"
+    with pytest.raises(ConfigError, match="motion.csv = 'data/cycle.csv' does not exist"):
+        import tomllib
+        runner.load_config(tomllib.loads(text))  # a table: as given, against the working folder
+    root = Path(__file__).resolve().parents[2]
+    _, cfg = runner.load_config(root / "configs" / "resp_tracking.toml")
+    assert Path(cfg.table1_config).resolve() == (root / "configs" / "table1_robot_lag.toml").resolve()
