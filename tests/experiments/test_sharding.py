@@ -31,7 +31,9 @@ from pathlib import Path
 import jax, numpy as np
 from mocomp.experiments.runner import load_config, run_study
 from mocomp.experiments.sharding import shard_trials, trial_mesh
+from mocomp.experiments.xla_flags import configure_compile_cache
 
+configure_compile_cache()  # the suite's persistent cache: a second run of this test compiles nothing
 out = Path(sys.argv[1])
 for dt in ("float32", "float64"):
   cfg = load_config(sys.argv[2].replace("float32", dt), ["eval.trials=10", "eval.chunk=7", "eval.eval_s=3",
