@@ -9,6 +9,8 @@ transforms) in ``options()``; ``option_specs(name)`` reads them for a registry n
 """
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import fields
 from typing import Mapping
 
@@ -66,6 +68,18 @@ def make_predictor(name: str, rate_hz: float, **static) -> Predictor:
     unknown = set(static) - allowed
     if unknown:
         raise KeyError(f"{name}: unknown option(s) {sorted(unknown)}; allowed {sorted(allowed)}")
+    if isinstance(rate_hz, bool) or not isinstance(rate_hz, numbers.Real) or not 0 < rate_hz < math.inf:
+        raise ValueError(f"{name}: rate_hz = {rate_hz!r} must be a finite number > 0 (Hz)")
+    specs = option_specs(name)
+    for key, value in static.items():
+        spec = specs.get(key)
+        if spec is None:
+            continue
+        typed = isinstance(value, bool) if spec.kind == "flag" else (
+            isinstance(value, numbers.Integral) and not isinstance(value, bool))
+        if not typed or not spec.admits(value):
+            what = "true or false" if spec.kind == "flag" else f"an integer in {spec.describe()}"
+            raise ValueError(f"{name}: {key} = {value!r} must be {what}")
     model = cls(rate_hz=float(rate_hz), **defaults, **{k: v for k, v in static.items() if k not in run})
     if backend_for(name, static) == "kernel":  # a run flag the model cannot honour: refused here
         reason = getattr(model, "kernel_refusal", lambda: None)()

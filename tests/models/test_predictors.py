@@ -419,3 +419,26 @@ def test_option_specs_are_declared_by_each_class():
         assert pfields <= set(specs), (name, pfields - set(specs))
     with pytest.raises(KeyError, match="unknown predictor"):
         option_specs("kalman")
+
+
+def test_make_predictor_refuses_options_outside_their_specs():
+    """The Python API checks what a config would: every static option and flag against its
+    ``OptionSpec`` (the range written once, in the class), and the sample rate; values at the
+    specs' own bounds are accepted."""
+    from mocomp.models.predictors import PREDICTORS, make_predictor, option_specs
+
+    for name in PREDICTORS:
+        for key, spec in option_specs(name).items():
+            if spec.kind == "param":
+                continue
+            if spec.kind == "flag":
+                with pytest.raises(ValueError, match=f"{name}: {key} = 1 must be true or false"):
+                    make_predictor(name, 28.0, **{key: 1})
+                continue
+            for bad in (spec.lo - 1, spec.hi + 1, float(spec.lo)):
+                with pytest.raises(ValueError, match=f"{name}: {key} = .* must be an integer in"):
+                    make_predictor(name, 28.0, **{key: bad})
+    make_predictor("ar", 28.0, order=option_specs("ar")["order"].hi)
+    for rate in (0.0, -28.0, float("nan"), float("inf"), "28", True):
+        with pytest.raises(ValueError, match="rate_hz = .* must be a finite number > 0"):
+            make_predictor("ekf", rate)
