@@ -220,7 +220,11 @@ class LaggedLinearModel(RefitOnFifo):
     name: str = "lagged"
 
     def __post_init__(self):
-        if not 1 <= self.max_terms <= len(TERMS):
+        for flag in ("gated", "drift"):
+            if not isinstance(getattr(self, flag), bool):
+                raise ValueError(f"{self.name}: {flag} = {getattr(self, flag)!r} must be true or false")
+        if isinstance(self.max_terms, bool) or not isinstance(self.max_terms, int) \
+                or not 1 <= self.max_terms <= len(TERMS):
             raise ValueError(f"{self.name}: max_terms = {self.max_terms!r} must be in [1, {len(TERMS)}]")
         fade = self.fade_s
         if isinstance(fade, bool) or not isinstance(fade, (int, float)) or not fade > 0:

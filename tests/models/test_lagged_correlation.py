@@ -264,6 +264,13 @@ def test_a_cleared_table_stays_finite(x64):
 def test_max_terms_refused_with_range():
     with pytest.raises(ValueError, match=r"max_terms = 7 must be in \[1, 4\]"):
         make_correlation_model("lagged", 5, max_terms=7)
+    with pytest.raises(ValueError, match=r"max_terms = 2.0 must be in \[1, 4\]"):
+        make_correlation_model("lagged", 5, max_terms=2.0)
+    # a flag is a bool, not any truthy value
+    with pytest.raises(ValueError, match="lagged: drift = 'no' must be true or false"):
+        make_correlation_model("lagged", 5, drift="no")
+    with pytest.raises(ValueError, match="lagged: gated = 1 must be true or false"):
+        type(make_correlation_model("lagged", 5))(gated=1)
 
 
 def test_a_table_is_table():
