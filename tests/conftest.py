@@ -16,6 +16,9 @@ configure_compile_cache()
 
 from pathlib import Path  # noqa: E402
 
+# --jax-timing CSV: each test's wall time beside JAX's trace / lower / compile seconds (jax_timing.py)
+pytest_plugins = ["jax_timing"]
+
 import pytest  # noqa: E402
 
 SHARED_DATA = Path(os.environ.get("MOCOMP_SHARED_DATA",
