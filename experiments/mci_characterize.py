@@ -121,11 +121,10 @@ def characterize(out_dir: str | Path = "results", f3db_hz: float = 20.6, delay_m
     """Fit the MCI servo (gains + command latency), measure it in MJX, write the results.  The
     instrument carries the Section 3 non-idealities (quantised potentiometer reading, force-constant
     droop; ``models.mci``) unless ``pot_lsb_mm`` / ``force_droop`` are 0."""
-    from .config import ConfigError
+    from .schema import Common, check_field
     from .outputs import check_out_dir
 
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= 2 ** 32 - 1:
-        raise ConfigError(f"--seed = {seed!r} is out of range; allowed integers [0, {2 ** 32 - 1}]")
+    seed = check_field(Common, "seed", "--seed", seed)  # the range of every config's seed
     out_dir = check_out_dir(out_dir)
     servo, info = mci.make_servo(jnp.float32, f3db_hz=f3db_hz, pot_lsb_mm=pot_lsb_mm, force_droop=force_droop)
     dt, mass = info["dt_s"], info["mass_kg"]

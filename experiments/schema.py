@@ -117,6 +117,16 @@ def _check(path: str, value, meta: dict) -> None:
         check_name(path, value)
 
 
+def check_field(cls, name: str, path: str, value):
+    """``value`` coerced to the type of field ``name`` of the config class ``cls`` and checked
+    against its metadata (range, choices) as a config file's value would be; errors name
+    ``path`` (a command-line option, say).  Returns the coerced value."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    value = coerce(path, value, typing.get_type_hints(cls)[name])
+    _check(path, value, dict(f.metadata))
+    return value
+
+
 def check_name(path: str, value) -> None:
     """Refuse a name that cannot name files: letters, digits, '_' or '-' only (no '/', no '.',
     not empty), so ``<out>/<name>.csv`` stays a plain file of ``<out>``."""
@@ -291,4 +301,4 @@ def _copy(obj):
 
 
 __all__ = ["Common", "ConfigError", "coerce", "field_choices", "field_range", "describe_range",
-           "keys_of", "known_key", "parse", "parse_value", "resolve_paths", "set_key", "split_override", "to_dict"]
+           "check_field", "keys_of", "known_key", "parse", "parse_value", "resolve_paths", "set_key", "split_override", "to_dict"]

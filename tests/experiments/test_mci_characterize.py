@@ -73,7 +73,7 @@ def test_overshoot_against_the_second_order_closed_form():
 
 
 @pytest.mark.parametrize("args,needle", [(["--seed", "-1"], "--seed = -1 is out of range"),
-                                         (["--seed", str(2 ** 32)], "allowed integers [0, 4294967295]")])
+                                         (["--seed", str(2 ** 32)], "allowed [0, 4294967295]")])
 def test_bad_seed_or_out_exits_2_before_computing(tmp_path, capsys, args, needle):
     from mocomp.experiments.cli import main
 
