@@ -18,7 +18,7 @@ killed, so a ``kill -9`` leaves no stale lock).
 ``store.piece(key, compute)`` is ``load_or_compute`` for the progress line every study prints per
 piece (``reused`` or the seconds it took).  A long piece (an optimisation) may also keep its own
 state every few steps with ``save_partial`` / ``load_partial``; it is dropped when the piece is
-saved.  ``digest`` and ``file_digests`` make the configuration digest a manifest is keyed by, and
+saved.  ``digest`` and ``file_digest`` make the configuration digest a manifest is keyed by, and
 ``pack_rows`` / ``unpack_rows`` store table rows (dicts of str, bool, int, float) in a piece.
 """
 from __future__ import annotations
@@ -73,9 +73,10 @@ def digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def file_digests(paths) -> dict:
-    """{path: sha256 of its bytes} of input files whose content a study's result depends on."""
-    return {str(p): hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths}
+def file_digest(path) -> str:
+    """The sha256 of the bytes of the file ``path`` (hex): what a run's input files are keyed by
+    and what a result JSON records of its own files."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 _ROW_TYPES = {bool: bool, int: np.int64, float: np.float64, str: str}

@@ -161,15 +161,16 @@ def validate_study(cfg) -> None:
         raise ConfigError(f"sweep.values holds {twice} more than once; each value is one condition "
                           "(more trials: eval.trials)")
     m = cfg.motion
-    if m.source != "template" and not m.csv:
-        raise ConfigError(f"motion.csv must name a file when motion.source = {m.source!r}")
-    if m.source != "template" and not Path(m.csv).is_file():
-        what = "is a folder" if Path(m.csv).is_dir() else "does not exist"
-        raise ConfigError(f"motion.csv = {m.csv!r} {what}; motion.source = {m.source!r} needs a CSV "
-                          "file with columns t, position")
-    if cfg.motion.source == "template" and cfg.motion.csv:
-        raise ConfigError(f"motion.csv = {cfg.motion.csv!r} would be ignored: it is read only when "
+    if m.source == "template" and m.csv:
+        raise ConfigError(f"motion.csv = {m.csv!r} would be ignored: it is read only when "
                           "motion.source is 'cycle_csv' or 'trace_csv' (set one, or drop motion.csv)")
+    if m.source != "template":
+        if not m.csv:
+            raise ConfigError(f"motion.csv must name a file when motion.source = {m.source!r}")
+        if not Path(m.csv).is_file():
+            what = "is a folder" if Path(m.csv).is_dir() else "does not exist"
+            raise ConfigError(f"motion.csv = {m.csv!r} {what}; motion.source = {m.source!r} needs a "
+                              "CSV file with columns t, position")
     for c in conditions(cfg):
         after = c.motion.bpm + c.motion.delta_bpm
         if not 20.0 <= after <= 240.0:

@@ -122,8 +122,9 @@ def plot_result_set(result: str | Path, out: str | Path | None = None) -> list[P
 def _changed_since_the_run(files: _ReadFiles) -> list[Path] | None:
     """The files a plot read whose bytes differ from the digests the run recorded in the set's
     JSON (``outputs``); None when the JSON records none (results of older runs)."""
-    import hashlib
     import json
+
+    from .checkpoint import file_digest
 
     try:
         recorded = json.loads((files.folder / f"{files.name}.json").read_text()).get("outputs")
@@ -132,5 +133,4 @@ def _changed_since_the_run(files: _ReadFiles) -> list[Path] | None:
     if not isinstance(recorded, dict):
         return None
     asked = [p for p in files.asked if p.suffix != ".png" and p.name != f"{files.name}.json"]
-    return [p for p in asked if not p.is_file()
-            or recorded.get(p.name) != hashlib.sha256(p.read_bytes()).hexdigest()]
+    return [p for p in asked if not p.is_file() or recorded.get(p.name) != file_digest(p)]

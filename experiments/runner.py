@@ -31,7 +31,8 @@ import numpy as np
 import pandas as pd
 
 from . import schema
-from .checkpoint import ChunkStore, RunBusy, atomic_write, chunk_store, digest, locked, save_npz
+from .checkpoint import (ChunkStore, RunBusy, atomic_write, chunk_store, digest, file_digest, locked,
+                         save_npz)
 from mocomp.mocap.io import TraceFileError
 
 from .config import ConfigError
@@ -123,12 +124,10 @@ def rel(path) -> str:
 
 def input_digests(paths) -> dict:
     """{recorded path: sha256 of the file's bytes}: inputs are keyed by content."""
-    import hashlib
-
     out = {}
     for p in paths:
         try:
-            out[rel(p)] = hashlib.sha256(Path(p).read_bytes()).hexdigest()
+            out[rel(p)] = file_digest(p)
         except OSError as e:
             raise ConfigError(f"input file {str(p)!r} cannot be read ({e.strerror})") from None
     return out
@@ -137,9 +136,7 @@ def input_digests(paths) -> dict:
 def output_digests(folder: Path) -> dict:
     """{file name: sha256} of the result files in ``folder`` (what ``mocomp plot`` checks a
     failing plot's inputs against: changed since the run, or as written)."""
-    import hashlib
-
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+    return {p.name: file_digest(p)
             for p in sorted(folder.iterdir()) if p.is_file() and not p.name.startswith(".")}
 
 
