@@ -16,7 +16,10 @@ what is measured):
    ``eval.chunk`` = 10 x trials; ``studies.sweep.run``) on a cache of their own; then cold with
    ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other) and cold with
    ``MOCOMP_XLA_AUTOTUNE=xla`` (XLA's own autotuning, which ``experiments.compile_pool`` switches
-   off by default on a GPU), for the A/Bs.
+   off by default on a GPU), and cold and warm with ``MOCOMP_PLOT_PREWARM=0`` (the plots not
+   warmed up beside the study, ``runner.plotting_warmed``), for the A/Bs.  Every cold run starts
+   as on a fresh machine, with an empty compilation cache and an empty matplotlib cache
+   (``MPLCONFIGDIR``: its font list is built on first use); a warm run reuses its cold run's.
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
    (``mocomp bench mjx --systems arm arm_step arm_replay``), default and ``--arm-fast``, with the IK at
    every period and at the 12 ms cycle, on the 4 ms model and with 4 physics substeps, every
@@ -74,7 +77,8 @@ def main(argv=None) -> int:
         env = {**os.environ, **env_over}
         wall, rc = _run(cmd, out / log, env)
         rows.append({"what": what, "wall_s": round(wall, 2), "rc": rc, "log": log, "command": shlex.join(cmd),
-                     "env": " ".join(f"{k}={v}" for k, v in env_over.items() if k != "JAX_COMPILATION_CACHE_DIR")})
+                     "env": " ".join(f"{k}={v}" for k, v in env_over.items()
+                                        if k not in ("JAX_COMPILATION_CACHE_DIR", "MPLCONFIGDIR"))})
         print(f"{what}: {wall:.1f} s (exit {rc})", flush=True)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -97,20 +101,25 @@ def main(argv=None) -> int:
             # the default (one condition per call): cold, warm on the cache it filled, warm with
             # JAX's memory reservation; then packed, cold and warm on a cache of its own (its
             # programs have other shapes); then the compile A/Bs, each on an empty cache
-            cache = str(Path(tmp) / "cache_parallel")
-            step("fig9a cold (parallel compile)", run_f9, "suite_fig9a_cold.log", JAX_COMPILATION_CACHE_DIR=cache)
-            step("fig9a warm (persistent cache)", run_f9, "suite_fig9a_warm.log", JAX_COMPILATION_CACHE_DIR=cache)
+            # every cold run as on a fresh machine: an empty compilation cache and an empty
+            # matplotlib cache (its font list is built on first use); a warm run reuses its cold run's
+            def fresh(name: str) -> dict:
+                return {"JAX_COMPILATION_CACHE_DIR": str(Path(tmp) / f"cache_{name}"),
+                        "MPLCONFIGDIR": str(Path(tmp) / f"mpl_{name}")}
+            step("fig9a cold (parallel compile)", run_f9, "suite_fig9a_cold.log", **fresh("parallel"))
+            step("fig9a warm (persistent cache)", run_f9, "suite_fig9a_warm.log", **fresh("parallel"))
             step("fig9a warm, GPU memory preallocated (JAX's default)", run_f9, "suite_fig9a_warm_prealloc.log",
-                 JAX_COMPILATION_CACHE_DIR=cache, XLA_PYTHON_CLIENT_PREALLOCATE="true")
-            cache_packed = str(Path(tmp) / "cache_packed")
-            step("fig9a cold, packed (sweep.pack = true)", packed, "suite_fig9a_cold_packed.log",
-                 JAX_COMPILATION_CACHE_DIR=cache_packed)
-            step("fig9a warm, packed (sweep.pack = true)", packed, "suite_fig9a_warm_packed.log",
-                 JAX_COMPILATION_CACHE_DIR=cache_packed)
+                 **fresh("parallel"), XLA_PYTHON_CLIENT_PREALLOCATE="true")
+            step("fig9a cold, plots not warmed up beside the study", run_f9, "suite_fig9a_cold_no_plot_warm_up.log",
+                 **fresh("no_plot_warm_up"), MOCOMP_PLOT_PREWARM="0")
+            step("fig9a warm, plots not warmed up beside the study", run_f9, "suite_fig9a_warm_no_plot_warm_up.log",
+                 **fresh("no_plot_warm_up"), MOCOMP_PLOT_PREWARM="0")
+            step("fig9a cold, packed (sweep.pack = true)", packed, "suite_fig9a_cold_packed.log", **fresh("packed"))
+            step("fig9a warm, packed (sweep.pack = true)", packed, "suite_fig9a_warm_packed.log", **fresh("packed"))
             step("fig9a cold (serial compile)", run_f9, "suite_fig9a_cold_serial.log",
-                 JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_serial"), MOCOMP_PARALLEL_COMPILE="0")
+                 **fresh("serial"), MOCOMP_PARALLEL_COMPILE="0")
             step("fig9a cold (XLA's default autotuning)", run_f9, "suite_fig9a_cold_xla_autotune.log",
-                 JAX_COMPILATION_CACHE_DIR=str(Path(tmp) / "cache_xla_autotune"), MOCOMP_XLA_AUTOTUNE="xla")
+                 **fresh("xla_autotune"), MOCOMP_XLA_AUTOTUNE="xla")
         if "arm" not in args.skip:
             arm = [*mocomp, "bench", "mjx", "--systems", "arm", "arm_step", "arm_replay", "--batch", str(args.arm_batch),
                    "--seconds", "1", "--repeat", "2", "--arm-ik-every", "1", "3", "--arm-substeps", "1", "4",

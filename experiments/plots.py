@@ -53,6 +53,24 @@ def plot_sweep(table: pd.DataFrame, out: str | Path, title: str = "") -> Path:
     return save_figure(fig, out)
 
 
+def warm_up() -> None:
+    """Pay, once per process, what the first plot costs besides its own drawing: matplotlib's
+    Agg canvas, the font list (built on a machine's first use), the default font's glyphs, the
+    mathtext parser and the PNG writer, by drawing a tiny figure of the same elements as
+    ``plot_sweep`` into memory.  The run skeleton calls it in a thread while a study computes
+    (``runner.plotting_warmed``), so that the result set's plots are not the first."""
+    import io
+
+    fig, ax = plt.subplots(figsize=(1.0, 1.0))
+    ax.plot([0.0, 1.0], [0.0, 1.0], marker="o", ms=2, label=r"$\sigma_R$ (mm)")
+    ax.fill_between([0.0, 1.0], [0.0, 0.0], [1.0, 1.0], alpha=0.15, lw=0)
+    ax.set_title("RMSE\n±1 s.d.", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(io.BytesIO(), format="png", dpi=20)
+    plt.close(fig)
+
+
 def save_figure(fig, out: str | Path, dpi: int = 120) -> Path:
     """Save ``fig`` to ``out`` through a temporary file (never a half-written PNG); close it."""
     out = Path(out)

@@ -22,6 +22,7 @@ import os
 import platform
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -234,8 +235,36 @@ def run_study(config, out_dir: str | Path = DEFAULT_OUT, resume: bool = False,
         raise
 
 
+def _warm_plotting() -> None:
+    try:
+        from . import plots
+        plots.warm_up()
+    except Exception:  # only a head start: the result set's own plots raise what is wrong
+        pass
+
+
+@contextlib.contextmanager
+def plotting_warmed():
+    """Warm matplotlib up (``plots.warm_up``) in a thread while the block runs; yields a function
+    that waits for it (call it before drawing: pyplot is not thread-safe), and waits on exit.
+
+    A process's first plot pays for importing matplotlib, its font list (built on a machine's
+    first use), glyphs and the mathtext parser: 0.8-2.4 s of a Fig. 9A run on one H100
+    (BENCHMARKS.md), while the study leaves the interpreter idle in XLA's compilation and in the
+    device's computation.  ``MOCOMP_PLOT_PREWARM=0`` turns it off (for measurements)."""
+    if os.environ.get("MOCOMP_PLOT_PREWARM", "1") == "0":
+        yield lambda: None
+        return
+    thread = threading.Thread(target=_warm_plotting, name="mocomp-plot-warm-up", daemon=True)
+    thread.start()
+    try:
+        yield thread.join
+    finally:
+        thread.join()
+
+
 def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, restart, log) -> Results:
-    with chunk_store(out_dir, cfg.name, dig, manifest, resume, restart) as store:
+    with chunk_store(out_dir, cfg.name, dig, manifest, resume, restart) as store, plotting_warmed() as warmed:
         work = store.work
         if resume and _finish_publish(work, out_dir):
             log(f"[{cfg.name}] completed the publication of an interrupted run")
@@ -248,6 +277,7 @@ def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, restart, log)
             t1 = time.perf_counter()
             meta = {"kind": study.kind, "config": manifest["config"], "digest": dig,
                     "inputs": manifest["inputs"], "environment": manifest["environment"], **results.meta}
+            warmed()
             plot_s = _stage(study, cfg.name, results, meta, work / "publish")
             _publish(work, out_dir)
             log(f"[{cfg.name}] computed in {t1 - t0:.1f} s; written in {time.perf_counter() - t1:.1f} s "

@@ -53,20 +53,27 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     its command land in the suite table.  The steps are recorded, not run."""
     from mocomp.experiments import bench_suite
 
-    seen = []
-    monkeypatch.setattr(bench_suite, "_run", lambda cmd, log, env=None: (seen.append(cmd), (0.0, 0))[1])
+    seen, envs = [], []
+    monkeypatch.setattr(bench_suite, "_run",
+                        lambda cmd, log, env=None: (seen.append(cmd), envs.append(env), (0.0, 0))[2])
     monkeypatch.chdir(tmp_path)
     assert bench_suite.main(["--out", str(tmp_path / "b"), "--trials", "10"]) == 0
     assert seen[0][-4:-2] == ["bench", "startup"]
-    seen = seen[1:]
+    seen, envs = seen[1:], envs[1:]
     config = seen[0][seen[0].index("run") + 1]
     assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
     table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
-    assert len(table) == len(seen) + 1 == 12 and (table.rc == 0).all()
-    # the default first (one condition per call: chunk = trials), cold, warm, warm preallocated
-    assert all("eval.chunk=10" in c and "eval.chunk=100" not in c and "sweep.pack=true" not in c for c in seen[:3])
+    assert len(table) == len(seen) + 1 == 14 and (table.rc == 0).all()
+    # the default first (one condition per call: chunk = trials), cold, warm, warm preallocated,
+    # then cold and warm without the plots' warm-up
+    assert all("eval.chunk=10" in c and "eval.chunk=100" not in c and "sweep.pack=true" not in c for c in seen[:5])
+    assert [e.get("MOCOMP_PLOT_PREWARM") for e in envs[:5]] == [None, None, None, "0", "0"]
     # then packed, cold and warm on a cache of their own: 10 noise levels x 10 trials per piece
-    assert all("eval.chunk=100" in c and "sweep.pack=true" in c for c in seen[3:5])
+    assert all("eval.chunk=100" in c and "sweep.pack=true" in c for c in seen[5:7])
+    # each cold run on empty caches (compilation and matplotlib), each warm one on its cold run's
+    fig9a = [(e["JAX_COMPILATION_CACHE_DIR"], e["MPLCONFIGDIR"]) for e in envs[:9]]
+    assert fig9a[0] == fig9a[1] == fig9a[2] and fig9a[3] == fig9a[4] and fig9a[5] == fig9a[6]
+    assert len({fig9a[i] for i in (0, 3, 5, 7, 8)}) == 5
     # the arm's two runs: programs compiled side by side, each run's CSV in a folder of its own
     arm = [c for c in seen if "mjx" in c]
     assert len(arm) == 2 and all("--compile-first" in c for c in arm)

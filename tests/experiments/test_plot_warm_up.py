@@ -1,0 +1,68 @@
+"""The plots' warm-up thread of the run skeleton (``runner.plotting_warmed``): it runs
+``plots.warm_up`` beside the study, leaves the result set's plots as they are without it, and
+never raises into the run."""
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from mocomp.experiments import plots, runner
+
+REFERENCE = Path(__file__).resolve().parents[2] / "results" / "fig9a_noise.csv"
+
+
+def _table() -> pd.DataFrame:
+    return pd.read_csv(REFERENCE)
+
+
+def test_warm_up_runs_in_a_thread_and_leaves_the_plot_unchanged(tmp_path, monkeypatch):
+    table = _table()
+    plots.plot_sweep(table, tmp_path / "plain.png")
+    seen = []
+    original = plots.warm_up
+
+    def recording():
+        seen.append(threading.current_thread().name)
+        original()
+    monkeypatch.setattr(plots, "warm_up", recording)
+    monkeypatch.delenv("MOCOMP_PLOT_PREWARM", raising=False)
+    with runner.plotting_warmed() as warmed:
+        warmed()
+        plots.plot_sweep(table, tmp_path / "warmed.png")
+    assert seen == ["mocomp-plot-warm-up"]
+    assert (tmp_path / "warmed.png").read_bytes() == (tmp_path / "plain.png").read_bytes()
+
+
+def test_warm_up_off_and_its_failure_kept_out_of_the_run(monkeypatch):
+    calls = []
+    monkeypatch.setattr(plots, "warm_up", lambda: calls.append(1))
+    monkeypatch.setenv("MOCOMP_PLOT_PREWARM", "0")
+    with runner.plotting_warmed() as warmed:
+        warmed()
+    assert calls == []
+
+    def broken():
+        calls.append(2)
+        raise RuntimeError("no fonts")
+    monkeypatch.setattr(plots, "warm_up", broken)
+    monkeypatch.setenv("MOCOMP_PLOT_PREWARM", "1")
+    with runner.plotting_warmed() as warmed:
+        warmed()
+    assert calls == [2]
+
+
+def test_a_study_that_fails_waits_for_the_warm_up(monkeypatch):
+    done = threading.Event()
+
+    def slow():
+        done.wait(0.2)
+        done.set()
+    monkeypatch.setattr(plots, "warm_up", slow)
+    monkeypatch.delenv("MOCOMP_PLOT_PREWARM", raising=False)
+    with pytest.raises(ValueError):
+        with runner.plotting_warmed():
+            raise ValueError("study failed")
+    assert done.is_set()  # joined before the error left the block: no thread outlives the run
