@@ -61,12 +61,17 @@ def shift_detected(method: str = "deformation", shift: float = 5.0, at_least: fl
 def margin_reduced(method: str = "deformation", factor: float = 0.5):
     """Paper (Conclusion): the margin for respiratory motion 'can be reduced by a very substantial
     amount': the median beam-on error with the model is below ``factor`` x the error without
-    compensation (the motion a margin must cover)."""
+    compensation (the motion a margin must cover), over the IntERAct pairs (internal targets) of
+    the table; its ExtMarker traces (a chest marker predicted from another) are left out."""
+    from mocomp.mocap.resp_data import EXTMARKER_PREFIX
+
     def f(files):
         t = files.table()
+        t = t[~t.trace.astype(str).str.startswith(EXTMARKER_PREFIX)]
         med = t.groupby("method").rmse_mm.median()
         r = float(med[method] / med["none"])
-        return f"{med[method]:.2f} vs {med['none']:.2f} mm uncompensated (x{r:.2f})", bool(r < factor)
+        return (f"{med[method]:.2f} vs {med['none']:.2f} mm uncompensated (x{r:.2f}) on "
+                f"{t.trace.nunique()} pairs"), bool(r < factor)
     return f
 
 

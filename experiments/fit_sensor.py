@@ -12,8 +12,8 @@ What is fitted, to what (``python -m mocomp.experiments.fit_sensor``):
   time 1/28 s, the correlation time, the smear, skew and velocity bias (``configs/servo_3dus.toml``).
 
 Model evaluated: the servo study's chain up to the prediction (``experiments.servo_pipeline``:
-the study's measurements, the EKF of ``[predictors.ekf]``, the W-S command at the arrival
-instants), on the same trial keys as the study, ``FIT_TRIALS`` trials.  The objective is the sum
+the study's measurements, the EKF of ``[predictors.ekf]``, the W-S command at the first 1 kHz tick at or
+after each arrival, ``servo_pipeline.scored_arrivals``), on the same trial keys as the study, ``FIT_TRIALS`` trials.  The objective is the sum
 of squared relative errors; it is minimised by a coarse grid over the two parameters followed by
 Nelder-Mead (scipy) from the best grid point.  Writes ``results/sensor_fit.json``: the fitted
 values, the data fitted, the held-out level and the model's value at every level.
@@ -39,8 +39,8 @@ FIT_TRIALS = 10
 
 def prediction_model(cfg, trials: int):
     """f(sensor, sigma) -> mean EKF prediction RMSE (mm) over ``trials`` trials of the servo
-    study's chain (measurements -> EKF -> W-S command at the arrival instants, scored against the
-    target at arrival + lag, as the study's ``pred_rmse_mm``)."""
+    study's chain (measurements -> EKF -> W-S command at the first tick at or after each arrival,
+    scored against the target at that tick + lag, as the study's ``pred_rmse_mm``)."""
     import jax
     import jax.numpy as jnp
 
@@ -49,7 +49,10 @@ def prediction_model(cfg, trials: int):
     from mocomp.mocap.traces import cardiac_batch, make_condition
     from mocomp.models.predictors import make_predictor
 
-    from .servo_pipeline import _max_bpm, _timing, batch_predictor_command, measurements, predictor_params
+    from mocomp.models import mci
+
+    from .servo_pipeline import (_max_bpm, _timing, batch_predictor_command, measurements, predictor_params,
+                                 scored_arrivals)
 
     dtype = jnp.float32
     tm = _timing(cfg)
@@ -58,9 +61,10 @@ def prediction_model(cfg, trials: int):
     t_samp = sample_times(tm["t_end"] + 1.0, fs, dtype)
     duration, max_bpm = float(t_samp.shape[0]) / fs, _max_bpm(cfg)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), trials)
-    arr = np.arange(t_samp.shape[0]) / fs + d_img
-    sel = (arr >= tm["t_eval0"]) & (arr < tm["t_end"])
-    t_arr = jnp.asarray(arr[sel], dtype)
+    dt = float(mci.load_model().opt.timestep)  # the instrument's 1 kHz ticks, as the study scores
+    n_sim = int(round((tm["t_end"] - tm["t_sim0"]) / dt))
+    _, _, idx = scored_arrivals(tm, t_samp.shape[0], dt, n_sim)
+    t_arr = jnp.asarray(tm["t_sim0"] + dt * idx, dtype)  # the first tick at or after each arrival
     (pc,) = [p for p in cfg.predictors if p.name == "ekf"]
     pred = make_predictor("ekf", fs, **dict(pc.static))
     cond = make_condition(cfg.motion.bpm, sigma_hr_bpm=0.0, sigma_mm=0.0, dtype=dtype)

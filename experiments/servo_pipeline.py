@@ -87,14 +87,22 @@ def _max_bpm(cfg) -> float:
 
 # ---- the chain ----------------------------------------------------------------------------------
 
+#: A measurement counts as arrived at a tick this close before its arrival instant, in sample
+#: periods (36 us at 28 Hz): above float32's rounding of (t - d_img) fs for t below about 250 s, so a
+#: tick that falls exactly on an arrival (every 7th measurement at 28 Hz, 68 ms, 1 kHz) sees it,
+#: and below the spacing of ticks and arrivals otherwise (a multiple of 0.028 samples there).
+ARRIVAL_TOL = 1e-3
+
+
 def command(table: jax.Array, t: jax.Array, fs: float, d_img: float, lag: float, n0: int,
             half_width: int, window: str) -> jax.Array:
     """1 kHz command: W-S interpolation at t + lag of the freshest prediction of each sample.
 
-    At tick t the newest measurement is j = floor((t - d_img) fs).  Sample i > j is taken from
-    the prediction made after j (k = i - j); sample i <= j from the one made after i - 1 (k = 1).
+    At tick t the newest measurement is j = floor((t - d_img) fs) (``ARRIVAL_TOL``).  Sample i > j
+    is taken from the prediction made after j (k = i - j); sample i <= j from the one made after
+    i - 1 (k = 1).
     """
-    j = jnp.floor((t - d_img) * fs + 1e-6).astype(jnp.int32)
+    j = jnp.floor((t - d_img) * fs + ARRIVAL_TOL).astype(jnp.int32)
     base, offs, w = interp.kernel_weights((t + lag) * fs, half_width, window)
     i = base[:, None] + offs[None, :]
     k_max = table.shape[1]
@@ -102,6 +110,20 @@ def command(table: jax.Array, t: jax.Array, fs: float, d_img: float, lag: float,
     old = table[jnp.clip(i - 1 - (n0 - 1), 0, table.shape[0] - 1), 0]
     vals = jnp.where(i > j[:, None], fresh, old)
     return jnp.sum(w * vals, axis=-1)
+
+
+def scored_arrivals(tm: dict, n_samples: int, dt: float, n_sim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the 82 ms-ahead predictions are scored (Yuen et al. 2009, Section 6): (sel, arr, idx).
+
+    ``arr`` (n_samples,) are the arrival instants t_j + d_img of the measurements, ``sel`` those
+    arriving in the evaluated span, and ``idx`` for each of them the first 1 kHz tick at or after
+    its arrival: the first command built from measurement j (an earlier tick still holds the
+    prediction made after j - 1, 36 ms older).  The command at tick t aims at t + lag, so the
+    score compares ``cmd[:, idx]`` with the target at ``t_sim[idx] + lag``."""
+    arr = np.arange(n_samples) / tm["fs"] + tm["d_img"]
+    tick = np.ceil((arr - tm["t_sim0"]) / dt - 1e-9).astype(int)
+    sel = (arr >= tm["t_eval0"]) & (arr < tm["t_end"]) & (tick < n_sim)
+    return sel, arr, tick[sel]
 
 
 def predictor_command(pred, params, z: jax.Array, t: jax.Array, tm: dict, half_width: int,
@@ -216,7 +238,7 @@ class ServoChain(NamedTuple):
     predict: dict            # predictor name -> (predictor, jitted (params, z) -> 1 kHz command mm)
     sel: np.ndarray          # which measurements arrive in the evaluated span
     arr: np.ndarray          # arrival instants t_j + d_img of every measurement (s)
-    idx: np.ndarray          # 1 kHz tick of each selected arrival
+    idx: np.ndarray          # first 1 kHz tick at or after each selected arrival
     n_lag: int               # instrument lag in 1 kHz ticks
     lock: dict               # predictor name -> jitted (params, z, w) -> lost-lock flags (trials,),
                              # for the rate-estimating predictors (the EKF's ``rate_track``)
@@ -224,8 +246,8 @@ class ServoChain(NamedTuple):
 
 def servo_chain(cfg, su: ServoSetup) -> ServoChain:
     """The jitted predictive stage of every predictor, the free and the pad-pressed MCI rollouts,
-    and where the 82 ms-ahead predictions are scored (the command at each arrival instant
-    t_j + d_img aims at t_j + d_img + lag)."""
+    and where the 82 ms-ahead predictions are scored (``scored_arrivals``: the first tick at or
+    after each arrival instant t_j + d_img, whose command aims at that tick + lag)."""
     tm, servo, latency, contact, t_sim = su.tm, su.servo, su.latency, su.contact, su.t_sim
     eval_mask, pot, t_samp = su.eval_mask, su.pot, su.t_samp
     fs, d_img, lag, dt = tm["fs"], tm["d_img"], tm["lag"], su.info["dt_s"]
@@ -233,9 +255,7 @@ def servo_chain(cfg, su: ServoSetup) -> ServoChain:
     free = jax.jit(lambda s, r, n, q0, y: mci.batch_rollout(s, r, n, q0, latency, y))
     pressed = jax.jit(lambda s, c, r, n, q0, y: mci.batch_rollout(s, r, n, q0, latency, y, contact=c))
     hw, win = cfg.interp.half_width, cfg.interp.window
-    arr = (np.arange(t_samp.shape[0]) / fs) + d_img
-    sel = (arr >= tm["t_eval0"]) & (arr < tm["t_end"])
-    idx = np.rint((arr[sel] - tm["t_sim0"]) / dt).astype(int)
+    sel, arr, idx = scored_arrivals(tm, t_samp.shape[0], dt, t_sim.shape[0])
     n_lag = int(round(lag / dt))
     predict, lock = {}, {}
     # the rate estimate after each measurement that arrives in the evaluated span (j0 <= j < j1)
@@ -315,11 +335,10 @@ def servo_pieces(cfg, su: ServoSetup, chain: ServoChain, piece: Callable, log: C
         memo: dict = {}
 
         def targets(truth=truth, memo=memo):
-            """(y_sim, y_lead, y_at), made once per sigma_HR and only if a piece is computed."""
+            """(y_sim, y_lead), made once per sigma_HR and only if a piece is computed."""
             if not memo:
                 memo["y"] = (truth(t_sim),  # (trials, n_sim) mm
-                             truth(t_sim + lag),  # what the command aims at
-                             truth(jnp.asarray(arr[sel] + lag, dtype)))  # ... at the arrival instants
+                             truth(t_sim + lag))  # what the command aims at
             return memo["y"]
 
         # Baselines (Fig. 8): the noiseless target delayed, no prediction.
@@ -372,7 +391,7 @@ def servo_pieces(cfg, su: ServoSetup, chain: ServoChain, piece: Callable, log: C
 
             for pc in cfg.predictors:
                 def compensated(pc=pc, sigma=sigma, targets=targets, measured=measured):
-                    y_sim, y_lead, y_at = targets()
+                    y_sim, y_lead = targets()
                     y_s, z_s = measured()
                     meas_rmse = np.asarray(_rms(z_s - y_s))
                     pred, run_cmd = predict[pc.name]
@@ -380,7 +399,7 @@ def servo_pieces(cfg, su: ServoSetup, chain: ServoChain, piece: Callable, log: C
                     cmd = run_cmd(params, z_s)
                     q, _ = free(servo, cmd * mci.MM, pot, cmd[:, 0] * mci.MM, y_sim * mci.MM)
                     q = q / mci.MM
-                    pred_rmse = np.asarray(_rms(cmd[:, idx] - y_at))
+                    pred_rmse = np.asarray(_rms(cmd[:, idx] - y_lead[:, idx]))  # at the arrivals' ticks
                     cmd_rmse = np.asarray(_rms((cmd - y_lead)[:, eval_mask]))
                     mci_rmse = np.asarray(_rms((q - y_sim)[:, eval_mask]))
                     added = mci_rmse - pred_rmse

@@ -16,6 +16,11 @@ from .io import TraceFileError
 from .resp_io import extmarker_sessions, interact_pairs, read_extmarker
 
 
+
+#: Name prefix of the ExtMarker traces (one external marker predicted from another; no internal
+#: target), which tell them from the IntERAct pairs in a study's tables.
+EXTMARKER_PREFIX = "extmarker_"
+
 def extmarker_pairs(folder: str | Path, input_marker: str, rate_hz: float):
     """(name, t, target (N, 3), input (N, 3)) per session and non-input marker of ``folder``.
 
@@ -35,7 +40,7 @@ def extmarker_pairs(folder: str | Path, input_marker: str, rate_hz: float):
 
         for m in sorted(tr):
             if m != input_marker:
-                out.append((f"extmarker_{session}_{m}_from_{input_marker}", t, grid(m), grid(input_marker)))
+                out.append((f"{EXTMARKER_PREFIX}{session}_{m}_from_{input_marker}", t, grid(m), grid(input_marker)))
     return out
 
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mocomp.experiments.servo_pipeline import (_timing, batch_predictor_command, command, predictor_command,
-                                               predictor_params)
+                                               predictor_params, scored_arrivals)
 from mocomp.experiments.studies.servo import parse_servo_config
 from mocomp.models import interp
 from mocomp.models.predictors import make_predictor
@@ -29,6 +29,33 @@ def test_command_is_ws_interpolation_when_predictions_are_exact():
     got = command(jnp.asarray(table), jnp.asarray(t), fs, d_img, lag, n0, w, "lanczos")
     want = interp.interpolate(jnp.asarray(s), fs, jnp.asarray(t + lag), half_width=w, window="lanczos")
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
+
+
+def test_predictions_are_scored_where_the_arriving_measurement_is_used():
+    """``scored_arrivals``: at each scored tick the command (float32 times, as the study runs it)
+    is built from the measurement that has just arrived, never the one before it and never a
+    measurement before its arrival (a plain float64 count of ticks and arrivals as reference);
+    the tick is the first at or after the arrival.  A table entry encodes the measurement j it
+    was made after and its horizon k (100 j + k), read back through a zero-order hold."""
+    cfg = parse_servo_config({"name": "t"})
+    tm = _timing(cfg)
+    fs, d, lag, n0, w, dt = tm["fs"], tm["d_img"], tm["lag"], tm["n0"], cfg.interp.half_width, 1e-3
+    n_samp = int((tm["t_end"] + 1.0) * fs)
+    k_max = tm["k_max"]
+    table = (100.0 * (n0 - 1 + np.arange(n_samp - n0 + 1))[:, None] + np.arange(1, k_max + 1)[None, :])
+    n_sim = int(round((tm["t_end"] - tm["t_sim0"]) / dt))
+    t64 = tm["t_sim0"] + dt * np.arange(n_sim)
+    out = np.asarray(command(jnp.asarray(table, jnp.float32), jnp.asarray(t64, jnp.float32), fs, d, lag, n0, w,
+                             "hold"), np.float64)
+    j_used = np.floor(out / 100.0 + 1e-9).astype(int)
+    arrived = np.floor((t64 - d) * fs + 1e-9).astype(int)  # newest measurement at each tick (float64)
+    i = np.floor((t64 + lag) * fs + 1e-9).astype(int)     # the sample the hold reads
+    fresh = i > arrived
+    assert np.array_equal(j_used[fresh], arrived[fresh])  # the freshest, and nothing not yet arrived
+    sel, arr, idx = scored_arrivals(tm, n_samp, dt, n_sim)
+    js = np.nonzero(sel)[0]
+    assert len(js) > 500 and np.all(t64[idx] >= arr[sel] - 1e-9) and np.all(t64[idx] - arr[sel] < dt - 1e-9)
+    assert np.array_equal(j_used[idx], js)
 
 
 def test_command_uses_only_available_measurements():

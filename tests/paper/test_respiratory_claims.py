@@ -17,7 +17,8 @@ NAMES = {"resp_train": "resp_training_size", "resp_corr": "resp_correlation",
          "resp_pm": "resp_patient_motion", "resp_real": "resp_real", "table1": "table1_robot_lag"}
 
 OPEN = {
-    "S-margin": "the paper's deformation model halves the uncompensated error only just not (x0.52)",
+    "S-margin": "the paper's deformation model does not halve the uncompensated error on the IntERAct "
+                "pairs (x0.56)",
     "S-pm": "the deformation model's own deviation before a shift (p95) is as large as a 5 mm shift's, "
             "so the calibrated δ lets a third of the shifts through",
     "S-breathing_lag_error": "the lag error at 2-4 mm/s comes out below the paper's 1-2 mm",
@@ -43,6 +44,19 @@ def _cases():
 def test_prediction_holds_on_the_committed_results(claim):
     ours, holds = claim.evaluate(_files(claim.source))
     assert holds, f"{claim.id}: {claim.text}: paper {claim.paper_value}, ours {ours}"
+
+
+def test_margin_claim_counts_the_internal_targets_only():
+    """S-margin is about internal targets: its medians are over the IntERAct pairs of the table,
+    not its ExtMarker traces (a chest marker predicted from another), computed here by hand."""
+    files = _files("resp_real")
+    t = files.table()
+    pairs = t[~t.trace.str.startswith("extmarker")]
+    assert pairs.trace.nunique() < t.trace.nunique()  # the table holds both kinds
+    med = pairs.groupby("method").rmse_mm.median()
+    ours, _ = claims_resp.margin_reduced()(files)
+    assert ours == (f"{med['deformation']:.2f} vs {med['none']:.2f} mm uncompensated "
+                    f"(x{med['deformation'] / med['none']:.2f}) on {pairs.trace.nunique()} pairs")
 
 
 def test_registered_with_the_cardiac_claims():
