@@ -67,7 +67,7 @@ def markdown(df, trials: int) -> str:
     lines += ["", "Mean added error over the three noise levels: "
               + ", ".join(f"{w} {v:+.3f} mm" for w, v in mean.items()) + f" (paper +{paper}).", "",
               "With W-S interpolation the MCI (20.6 Hz, 14 ms, compensated by the 82 ms horizon) "
-              "follows the command so closely that it adds nothing; a plain hold adds the error of its "
+              "follows the command so closely that it adds a few hundredths of a mm; a plain hold adds the error of its "
               "half-sample lag; a centred hold's staircase is smoothed by the MCI, which then removes "
               "some of the prediction noise. The paper's value lies between these readings of an "
               "unstated detail, so it is not a prediction of this model."]

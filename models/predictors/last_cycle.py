@@ -8,8 +8,15 @@ no ECG here we re-estimate P after every measurement, as the lag minimising the 
 difference between the last ``window`` samples and the same samples one lag earlier (an
 average-magnitude-difference search over whole lags, refined by a parabola through the minimum).
 The lag is searched within [0.6, 1.5] times the cycle length found at initialisation by the FFT
-peak (so it cannot jump to a multiple or a fraction of the period).  No smoothing is attempted,
-so at a fixed rate the error equals the measurement noise sigma_R.
+peak (so it cannot jump to a multiple or a fraction of the period).  The paper's version takes the
+cycle from the ECG and "attempts no smoothing", so its error equals sigma_R (Section 4.2).  Here the
+period is estimated from the noisy measurements and wanders by about half a sample at sigma_R =
+3 mm, and the interpolation between the two samples around one cycle back then averages their
+noise: at 60 bpm (a cycle of exactly 28 samples) the error is 0.93 sigma_R at sigma_R = 3 mm
+(results/fig9a_noise.csv) and about sigma_R at 0.3 mm, where the motion's own change dominates.
+Taking the nearest sample instead (no averaging) measured 1.18 sigma_R at 3 mm and 0.60 mm on a
+noiseless trace (against 0.5 mm allowed by tests/models/test_predictors.py): the period estimate's
+half-sample wander then becomes a timing error.
 
 The search's costs are window sums, so a step updates them instead of recomputing them: for each
 lag L the sum of (z[i] - z[i - L])^2 over the window gains the newest sample's term and loses the

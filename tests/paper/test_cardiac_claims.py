@@ -16,7 +16,9 @@ OPEN = {  # prediction claims that do not hold today, with the measured reason (
     "Y-9A-fading": "fading AR at 0.77 σR at σR = 3 mm, below the 0.8 σR band",
     "Y-11-ar": "the subjects' beat-to-beat variability is above the AR's crossing of σR (fig11_ablation A)",
     "Y-9B-wflc": "the WFLC is 1.28x the EKF at ΔHR = 0 (100 trials), above the 1.2x band",
-    "Y-6-added": "the simulated instrument adds ~0 mm (paper 0.14 mm)",
+    "Y-6-added": "the simulated instrument adds 0.013-0.037 mm (paper 0.14 mm)",
+    "Y-6-mci-3.3": "the MCI's error at σR = 3.3 mm (held out of the sensor fit) is 1.04 mm, 15.8 % below "
+                   "the paper's 1.23 mm",
     "Y-54-ekf": "the EKF's rate estimation: 1.6x at σHR 2 bpm, 2.6x at 4 with re-locking; 1.3x with the rate known (fig11_ablation B)",
     "Y-9A-fading-below": "fading AR at 1.10 σR at σR = 0.3 mm (the paper lists it among the filters below σR)",
     "Y-9A-fading-lc": "fading AR (f = 0.985) above the last cycle at σR = 0.3 mm",
