@@ -243,41 +243,59 @@ def _warm_plotting() -> None:
         pass
 
 
-@contextlib.contextmanager
-def plotting_warmed():
-    """Warm matplotlib up (``plots.warm_up``) in a thread while the block runs; yields a function
-    that waits for it (call it before drawing: pyplot is not thread-safe), and waits on exit.
+class PlotWarmUp:
+    """``plots.warm_up`` in a thread of its own, started by ``start`` (once), waited for by
+    ``wait`` (before drawing: pyplot is not thread-safe).
 
     A process's first plot pays for importing matplotlib, its font list (built on a machine's
     first use), glyphs and the mathtext parser: 0.8-2.4 s of a Fig. 9A run on one H100
-    (BENCHMARKS.md), while the study leaves the interpreter idle in XLA's compilation and in the
-    device's computation.  ``MOCOMP_PLOT_PREWARM=0`` turns it off (for measurements)."""
-    if os.environ.get("MOCOMP_PLOT_PREWARM", "1") == "0":
-        yield lambda: None
-        return
-    thread = threading.Thread(target=_warm_plotting, name="mocomp-plot-warm-up", daemon=True)
-    thread.start()
+    (BENCHMARKS.md).  The run skeleton starts it after a study's first piece, so that it overlaps
+    the later pieces, whose time goes to XLA and the device with the interpreter free, and not the
+    study's set-up, tracing and lowering, which hold the interpreter and would be slowed (measured
+    on one H200, started with the study: a warm Fig. 9A took 0.4-1.0 s longer).
+    ``MOCOMP_PLOT_PREWARM=0`` turns it off (for measurements)."""
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+        self.enabled = os.environ.get("MOCOMP_PLOT_PREWARM", "1") != "0"
+
+    def start(self) -> None:
+        if self.enabled and self._thread is None:
+            self._thread = threading.Thread(target=_warm_plotting, name="mocomp-plot-warm-up", daemon=True)
+            self._thread.start()
+
+    def wait(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+
+@contextlib.contextmanager
+def plotting_warmed():
+    """A ``PlotWarmUp`` for the block, waited for when the block ends (also on an error: no thread
+    outlives the run)."""
+    warm = PlotWarmUp()
     try:
-        yield thread.join
+        yield warm
     finally:
-        thread.join()
+        warm.wait()
 
 
 def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, restart, log) -> Results:
-    with chunk_store(out_dir, cfg.name, dig, manifest, resume, restart) as store, plotting_warmed() as warmed:
+    with chunk_store(out_dir, cfg.name, dig, manifest, resume, restart) as store, plotting_warmed() as warm:
         work = store.work
         if resume and _finish_publish(work, out_dir):
             log(f"[{cfg.name}] completed the publication of an interrupted run")
             results = Results(tables={"": pd.read_csv(out_dir / f"{cfg.name}.csv")})
         else:
             ctx.store = store
+            ctx.first_piece = warm.start
             t0 = time.perf_counter()
             with precision(cfg.dtype):
                 results = study.run(cfg, ctx)
             t1 = time.perf_counter()
             meta = {"kind": study.kind, "config": manifest["config"], "digest": dig,
                     "inputs": manifest["inputs"], "environment": manifest["environment"], **results.meta}
-            warmed()
+            warm.wait()
             plot_s = _stage(study, cfg.name, results, meta, work / "publish")
             _publish(work, out_dir)
             log(f"[{cfg.name}] computed in {t1 - t0:.1f} s; written in {time.perf_counter() - t1:.1f} s "

@@ -87,7 +87,8 @@ class RunContext:
 
     ``store``: the resumable piece store (``experiments.checkpoint.ChunkStore``); ``piece`` wraps
     it with a progress line (elapsed time and an estimate of what is left once ``expect`` has
-    told how many pieces there are).  ``dtype``: the jnp dtype of the run.  ``rel``: a path as it
+    told how many pieces there are; ``first_piece`` is called after the first one's line: the
+    run skeleton starts the plots' warm-up there).  ``dtype``: the jnp dtype of the run.  ``rel``: a path as it
     is recorded in results (relative to the data root or the working folder).
     """
 
@@ -98,6 +99,7 @@ class RunContext:
     log: Callable[[str], None] = _stderr
     n_devices: int | None = None
     rel: Callable[[Any], str] = str
+    first_piece: Callable[[], None] = lambda: None  # called once, after the first piece's line
     _total: int = 0
     _done: int = 0
     _computed: int = 0
@@ -123,6 +125,8 @@ class RunContext:
         if self._total and self._computed and left > 0:
             parts.append(f"about {left * self._compute_s / self._computed:.0f} s left")
         self.log(parts[0] + " (" + ", ".join(parts[1:]) + ")")
+        if self._done == 1:
+            self.first_piece()
 
     def piece(self, key: str, compute: Callable[[], dict], label: str | None = None) -> dict:
         """The saved piece ``key`` or ``compute()`` saved; logs one progress line."""
