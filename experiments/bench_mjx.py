@@ -316,15 +316,20 @@ def arm_case(batch: int, seconds: float, dtype=jnp.float32, seed: int = 0, ampli
 def _focus_path(model: mjx.Model, q: jax.Array, ctrl: jax.Array, us: jax.Array | None, n: int | None,
                 unroll: int) -> jax.Array:
     """``mjx.step`` alone from ``q`` at rest: under ``ctrl`` fixed (``us`` None, ``n`` steps) or
-    with ``us[k]`` as the control of step k; the focus positions before each step."""
+    with ``us[k]`` as the control of step k; the focus positions FK(q_k) of the joint angles
+    before each step, as ``arm.rollout`` returns them: read from the stepped Data, whose
+    ``forward`` computed the kinematics at q_k before integrating (the Data before the step holds
+    those of the step before)."""
     focus = arm.ids(arm.load_model(differentiable=False)).focus
     d = mjx_util.forward(model, mjx.make_data(model, impl=mjx_util.impl()).replace(qpos=q, ctrl=ctrl))
     if us is None:
         def body(dd, _):
-            return mjx_util.step(model, dd), dd.site_xpos[focus]
+            dd = mjx_util.step(model, dd)
+            return dd, dd.site_xpos[focus]
     else:
         def body(dd, u):
-            return mjx_util.step(model, dd.replace(ctrl=u)), dd.site_xpos[focus]
+            dd = mjx_util.step(model, dd.replace(ctrl=u))
+            return dd, dd.site_xpos[focus]
     return jax.lax.scan(body, d, us, length=n, unroll=unroll)[1]
 
 

@@ -33,13 +33,17 @@ goes through -- the robot's lag comes from these stages, not from a fitted lag m
    T (``TrackGains.tau_s``), the ONE parameter fitted to Table 1 (``fit_generator_tau``);
 4. differential inverse kinematics: damped least squares on the focus site's 6 x 6 Jacobian J
    (``mjx.jac``) of the generator's velocity, plus a drift correction of the joint reference's own
-   pose -- the measured focus pose plus J (q_ref - q), the servo's following error mapped to the
-   task (exact to second order): the IK closes no loop around the servo, as a robot's IK does not;
-   the LINAC orientation is held --, integrated into a joint reference;
+   pose -- the focus pose FK(q_kin) plus J(q_kin) (q_ref - q_kin), the first-order Taylor
+   expansion of FK(q_ref) about the configuration q_kin at which the ``mjx.Data``'s kinematics
+   were computed (``kinematics_qpos``; error second order in q_ref - q_kin): the IK closes no
+   loop around the servo, as a robot's IK does not; the LINAC orientation is held --, integrated
+   into a joint reference;
 5. joint servo: cascaded position loop Kv and velocity loop w_v through computed torque,
-   tau = M(q) w_v (Kv (q_ref - q) + k_ff qd_ref - qd) + bias + joint damping, clipped to the joint
-   torque limits; with k_ff = 0 a ramp is followed with the error V / Kv.  Kinematics and dynamics
-   terms come from the previous step's ``mjx.Data`` (one control period stale: 4 ms).
+   tau = M w_v (Kv (q_ref - q) + k_ff qd_ref - qd) + bias + joint damping, clipped to the joint
+   torque limits; with k_ff = 0 a ramp is followed with the error V / Kv.  The joint state (q, qd)
+   is the current one; the kinematics and dynamics terms (J, the focus pose, M, bias) come from the
+   last physics step's ``mjx.Data``, i.e. were computed at that step's start, one physics step h
+   before (4 ms; 4 ms / S with ``substeps`` S): at q_kin = q - h qd (``kinematics_qpos``).
 
 Parameters (``KR240``; every one an input except T):
 
@@ -339,19 +343,51 @@ def initial_state(x0: jax.Array, q0: jax.Array) -> TrackState:
     return TrackState(gen=trajgen.TrajGenState(p=x0, v=z, a=z), q_ref=q0, qd_ref=jnp.zeros_like(q0))
 
 
+def _check_kinematics_model(model) -> None:
+    """``kinematics_qpos``'s assumptions, static fields of the model: hinge / slide joints only
+    (qpos and qvel alike, nq = nv) and the Euler integrator (qpos_new = qpos + h qvel_new)."""
+    jnt = np.asarray(model.jnt_type)
+    ok_jnt = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+    if not np.all(np.isin(jnt, ok_jnt)):
+        raise ValueError(f"kinematics_qpos needs hinge / slide joints only (no free / ball joints: "
+                         f"quaternion qpos), not joint types {jnt.tolist()}")
+    if int(model.opt.integrator) != int(mujoco.mjtIntegrator.mjINT_EULER):
+        raise ValueError(f"kinematics_qpos needs the Euler integrator, not {model.opt.integrator!r}")
+
+
+def kinematics_qpos(model: mjx.Model, d: mjx.Data) -> jax.Array:
+    """The joint angles at which the position-dependent terms of ``d`` (site_xpos / xmat, the
+    frames ``mjx.jac`` reads, M, bias) were computed.  ``mjx.step`` runs ``forward`` at the input
+    qpos and then integrates: with the Euler integrator and hinge joints qpos_new = qpos + h
+    qvel_new, so after a step they belong to q_kin = d.qpos - h d.qvel (h = ``model.opt.timestep``,
+    the physics step: with substeps, the last substep's), exact up to round-off
+    (``tests/test_arm_kinematics_point.py``).  For data straight from ``forward`` at zero
+    velocity (a rollout's start) it is d.qpos; data from ``forward`` at a nonzero velocity does
+    not satisfy it.  Raises for models with free / ball joints (quaternion qpos: the identity
+    does not hold; the arm has hinges only) or another integrator."""
+    _check_kinematics_model(model)
+    return d.qpos - model.opt.timestep * d.qvel
+
+
 def ik_velocity(model: mjx.Model, d: mjx.Data, st: TrackState, gen: trajgen.TrajGenState, r0: jax.Array,
                 g: TrackGains, idx: Ids, opts: ArmOptions | None = None) -> jax.Array:
     """Differential IK (module docstring, step 4): the joint velocity reference (6,) that moves the
     joint reference's focus pose with the generator's velocity ``gen.v`` (``gen``: the generator
     after this period's step, ``st.gen`` before it) plus the drift correction toward the
-    generator's previous position and the held orientation ``r0``; DLS on ``mjx.jac`` of ``d``."""
+    generator's previous position and the held orientation ``r0``; DLS on ``mjx.jac`` of ``d``.
+
+    ``d`` is the Data after the last physics step (or from ``forward`` at rest): its focus pose
+    and Jacobian are those of q_kin = ``kinematics_qpos(model, d)``, one physics step before
+    d.qpos, and the joint reference's pose is linearised about that same point,
+    FK(q_ref) ~ FK(q_kin) + J(q_kin) (q_ref - q_kin)."""
     opts = ArmOptions() if opts is None else opts
     x, r = d.site_xpos[idx.focus], d.site_xmat[idx.focus]
     jp, jr = mjx.jac(model, d, x, idx.linac)
     jac = jnp.concatenate([jp.T, jr.T], axis=0)  # (6, nv)
-    # pose of the joint reference: the measured pose plus the servo's following error mapped by
-    # the Jacobian (exact to second order in q_ref - q; no loop around the servo, no drift)
-    lag = jac @ (st.q_ref - d.qpos)
+    # pose of the joint reference: the pose at q_kin (where d's kinematics were computed) plus the
+    # Jacobian there times q_ref - q_kin (first order, error O(|q_ref - q_kin|^2); the servo's
+    # following error mapped to the task: no loop around the servo, no drift)
+    lag = jac @ (st.q_ref - kinematics_qpos(model, d))
     # (the previous reference against the previous generator position: both one period old)
     v = jnp.concatenate([gen.v + g.k_task * (st.gen.p - x - lag[:3]),
                          g.k_task * (orientation_error(r, r0) - lag[3:])])
@@ -438,9 +474,14 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
     """Closed-loop tracking of ``target`` (T, 3) world positions (m, one per control period):
     ``lax.scan`` of ``control`` + ``mjx.step``; starts at rest at ``q0`` with the filter at the
     current focus.  ``center`` is the nominal target (default ``target[0]``) of the 5 cm envelope.
-    Returns (focus position (T, 3), joint angles (T, 6), joint torques (T, 6)) at the start of
-    every period.  vmap over trials; differentiable (no constraint rows).  ``unroll`` control
-    periods per scan iteration (``lax.scan(unroll=...)``) change the schedule, not the result.
+    Returns (focus position (T, 3), joint angles (T, 6), joint torques (T, 6)): q[k] the joint
+    angles at the start of period k, x[k] the focus position FK(q[k]) of those angles, tau[k] the
+    torque applied over period k.  x[k] is read from the first physics step of period k, whose
+    ``forward`` computes the kinematics at q[k] before integrating (no extra kinematics pass); the
+    controller of period k works on the ``mjx.Data`` of the last step before it (kinematics at
+    q_kin, one physics step before q[k]: ``ik_velocity``).  vmap over trials; differentiable (no
+    constraint rows).  ``unroll`` control periods per scan iteration (``lax.scan(unroll=...)``)
+    change the schedule, not the result.
 
     Interpolation cycle (``arm.opts.ik_every`` = K > 1, ``make_arm(ik_every=K)``).  An industrial
     controller does not solve the inverse kinematics at its servo rate: the KR C's interpolator
@@ -478,10 +519,11 @@ def rollout(arm: Arm, target: jax.Array, q0: jax.Array, g: TrackGains, center: j
     time step is 4 ms / S and each control period runs S ``mjx.step`` (an inner ``lax.scan``, one
     step per iteration) under the period's torque; the smooth end stops (``limit_torque``) are
     re-evaluated at every step as the spring they stand for is continuous.  The controller sees
-    the state at the start of each period, as before, and the outputs stay one per period.  The
+    the state at the start of each period, as before, and the outputs stay one per period (x[k]
+    from the period's first substep).  The
     result changes by the integration error of the 4 ms Euler step and converges with S, first
     order: on the benchmark's 10 mm breathing motion S = 1 -> 2 -> 4 -> 8 moves the focus path by
-    7.3, 3.6, 1.8 um and the RMS tracking error from 2.638 to 2.633 mm (``tests/test_arm_fast.py``);
+    1.7, 0.85, 0.43 um and the RMS tracking error from 2.6311 to 2.6319 mm (``tests/test_arm_fast.py``);
     the controller's cost per physics step falls to 1 / S.  The default stays S = 1, with which
     the committed results were computed."""
     k = arm.opts.ik_every
@@ -509,18 +551,31 @@ def _rollout(arm: Arm, target, q0, g, center, unroll: int, cycle: int | None):
         d = d.replace(ctrl=tau, qfrc_applied=limit_torque(d.qpos, d.qvel, phys))
         return mjx_util.step(model, d)
 
-    def physics(d, tau):  # one control period: opts.substeps physics steps under the held torque
+    def physics(d, tau):
+        """One control period: opts.substeps physics steps under the held torque.  Returns (the
+        Data after the period, the focus position FK(d.qpos) at its start): the first step's
+        ``forward`` computes the kinematics at d.qpos before it integrates (Euler), so its
+        site_xpos is that position -- no extra kinematics pass.  With substeps the inner scan
+        returns every substep's focus and keeps the first: one ``mjx.step`` in the program (a
+        first step outside the scan would compile it twice: +45 % compile time of the S = 2
+        gradient test) for a 3-number output per substep."""
         if opts.substeps == 1:
-            return step(d, tau)
-        return jax.lax.scan(lambda dd, _: (step(dd, tau), None), d, None, length=opts.substeps)[0]
+            d = step(d, tau)
+            return d, d.site_xpos[idx.focus]
+
+        def sub(dd, _):
+            dd = step(dd, tau)
+            return dd, dd.site_xpos[idx.focus]
+
+        d, xs = jax.lax.scan(sub, d, None, length=opts.substeps)
+        return d, xs[0]
 
     def body(carry, p_k):
         d, s = carry
         p_k = clip_envelope(p_k, center, g.envelope_m)
         tau, s, _ = control(model, d, s, p_k, r0, g, phys, idx, dt, opts)
-        x = d.site_xpos[idx.focus]
         q = d.qpos
-        d = physics(d, tau)
+        d, x = physics(d, tau)  # x = FK(q)
         return (d, s), (x, q, tau)
 
     if cycle is None:
@@ -546,8 +601,9 @@ def _cycle_scan(model, phys, opts, k_ipo: int, physics, data, st, cmd, r0, g, ce
             d, q_ref, _ = c
             q_ref, qd_ref = advance_reference(q_ref, qd_ik, g, phys, dt)
             tau = servo_torque(model, d, q_ref, qd_ref, g, phys, opts)
-            out = (d.site_xpos[idx.focus], d.qpos, tau)
-            return (physics(d, tau), q_ref, qd_ref), out
+            q = d.qpos
+            d, x = physics(d, tau)  # x = FK(q), from the period's first physics step
+            return (d, q_ref, qd_ref), (x, q, tau)
 
         (d, q_ref, qd_ref), out = jax.lax.scan(period, (d, s.q_ref, s.qd_ref), None, length=k_ipo,
                                                unroll=min(unroll, k_ipo))

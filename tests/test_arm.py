@@ -147,6 +147,21 @@ def test_ramp_lag_is_the_chain_of_latency_generator_and_servo(rollouts):
     assert np.max(np.abs(x[keep][:, [0, 2]] - tg[keep][:, [0, 2]])) < 5e-5
 
 
+def test_rollout_focus_is_the_forward_kinematics_of_its_joint_angles(rollouts, plain):
+    """x[k] = FK(q[k]) (plain MuJoCo C ``mj_kinematics``) at every period of both float32
+    rollouts: float32 rounding, tolerance 2e-6 m (a focus one 4 ms period stale would be off by
+    v dt = 24 um on the ramp; every arm variant is checked in test_arm_fast.py)."""
+    d = mujoco.MjData(plain)
+    focus = arm.ids(plain).focus
+    q, x = rollouts["q"].reshape(-1, 6), rollouts["x"].reshape(-1, 3)
+    fk = np.empty_like(x)
+    for k in range(q.shape[0]):
+        d.qpos[:] = q[k]
+        mujoco.mj_kinematics(plain, d)
+        fk[k] = d.site_xpos[focus]
+    assert np.max(np.linalg.norm(x - fk, axis=1)) < 2e-6
+
+
 # ---- offline kinematic check ------------------------------------------------------------------
 
 def test_envelope_check_passes_at_treatment_pose_and_flags_bad_targets(plain):

@@ -128,9 +128,9 @@ def test_interpolation_cycle_of_one_period_is_the_default(runs):
 def test_ik_at_the_interpolation_cycle_tracks_as_the_default(runs):
     """IK every 3 periods (12 ms), servo every period, on the benchmark's 10 mm breathing motion
     (1 s, 250 periods: the last cycle is padded): the focus path differs from the default's by
-    micrometres (measured 1.3e-2 mm), the RMS tracking error by less than 0.01 mm (measured
-    +5.2e-3 mm of 2.64 mm: the joint velocity held over the cycle); joints by 1.5e-5 rad, torques
-    by 1.2 N m of 4.6e3.  Float32 with ``fast`` (the GPU benchmark's variant) gives the float64
+    micrometres (measured 1.25e-2 mm), the RMS tracking error by less than 0.01 mm (measured
+    +5.1e-3 mm of 2.63 mm: the joint velocity held over the cycle); joints by 1.5e-5 rad, torques
+    by 1.1 N m of 4.6e3.  Float32 with ``fast`` (the GPU benchmark's variant) gives the float64
     path to float32 rounding (measured 5e-5 mm)."""
     x0, q0, tau0 = runs[jnp.float64, "default"]
     x, q, tau = runs[jnp.float64, "ik3"]
@@ -293,8 +293,10 @@ def test_physics_substeps_converge_and_track_as_the_default(runs):
     torque.  The integration error of the 4 ms step is first order in the step h, so the focus
     path's change from S = 2 to 4 is about half that from 1 to 2 (asserted <= 0.7 of it); the
     tracking error (RMS over the 10 mm breathing motion) moves by far less than it is.  Measured
-    (float64, 1 s): S 1 -> 2 -> 4 -> 8 moves the path by 7.3, 3.6, 1.8 um, the RMS from 2.638 to
-    2.636, 2.634, 2.633 mm (the 4 ms step's own error ~15 um, extrapolated)."""
+    (float64, 1 s): S 1 -> 2 -> 4 -> 8 moves the path by 1.7, 0.85, 0.43 um, the RMS from 2.6311
+    to 2.6316, 2.6318, 2.6319 mm (the 4 ms step's own error ~3.4 um, extrapolated).  (Before x[k]
+    was made FK(q[k]) the returned focus lagged by one physics step, 4 ms / S, which the
+    differences between S included: 7.3, 3.6, 1.8 um.)"""
     x1, _, _ = runs[jnp.float64, "default"]
     x2, _, _ = runs[jnp.float64, "s2"]
     x4, q4, tau4 = runs[jnp.float64, "s4"]
@@ -307,3 +309,47 @@ def test_physics_substeps_converge_and_track_as_the_default(runs):
     a = arm.make_arm(substeps=4)
     assert a.opts.substeps == 4 and float(a.model.opt.timestep) == pytest.approx(DT / 4)
     assert float(arm.make_arm().model.opt.timestep) == pytest.approx(DT)
+
+
+# ---- the returned state: x[k] is the focus of q[k] ------------------------------------------------
+
+@pytest.fixture(scope="module")
+def plain_fk():
+    """Focus positions by plain MuJoCo C forward kinematics (float64) of joint angles (..., 6)."""
+    import mujoco
+
+    m = arm.load_model(differentiable=False)
+    d = mujoco.MjData(m)
+    focus = arm.ids(m).focus
+
+    def fk(q):
+        q = np.asarray(q, float)
+        out = np.empty(q.shape[:-1] + (3,))
+        for i in np.ndindex(q.shape[:-1]):
+            d.qpos[:] = q[i]
+            mujoco.mj_kinematics(m, d)
+            out[i] = d.site_xpos[focus]
+        return out
+
+    return fk
+
+
+# float64: MJX's and MuJoCo's FK of the same angles agree to round-off (measured 7e-16 m);
+# float32: float32 kinematics of positions ~1.7 m from the base (eps 1.2e-7 relative), measured
+# 5.5e-7 m.  A focus one physics step stale is off by |v| h: up to 50 um per 4 ms on this 10 mm
+# breathing motion (measured before the fix: 50 / 25 / 12.5 um at S = 1 / 2 / 4).
+FK_TOL = {jnp.float64: 1e-9, jnp.float32: 2e-6}  # m
+
+
+@pytest.mark.parametrize("key", list(VARIANTS), ids=lambda k: f"{jnp.dtype(k[0]).name}-{k[1]}")
+def test_returned_focus_is_the_forward_kinematics_of_the_returned_angles(runs, plain_fk, key):
+    """Every variant's rollout (default, fast, unrolled, the interpolation-cycle scan at K = 1 and
+    3, physics substeps 2 and 4; float64 and float32): x[b, k] equals the focus position of
+    q[b, k] by plain MuJoCo C (``mj_kinematics``) for every trial b and period k, not that of the
+    configuration one physics step earlier."""
+    x, q, _ = runs[key]
+    assert x.shape == (2, N_STEPS, 3) and q.shape == (2, N_STEPS, 6)
+    err = np.max(np.linalg.norm(x - plain_fk(q), axis=-1))
+    assert err < FK_TOL[key[0]], err
+    # the check can tell: the arm moves by more than the tolerance per period
+    assert np.max(np.linalg.norm(np.diff(x, axis=1), axis=-1)) > 10 * FK_TOL[key[0]]

@@ -103,6 +103,7 @@ def test_arm_step_bench_equals_mujoco_c_loop(fast):
         mujoco.mj_forward(mj, d)
         ref = []
         for _ in range(50):
+            mujoco.mj_kinematics(mj, d)  # FK of the joint angles before the step
             ref.append(d.site_xpos[focus].copy())
             mujoco.mj_step(mj, d)
         ref = np.asarray(ref)
