@@ -51,13 +51,30 @@ from pathlib import Path
 import pandas as pd
 
 
-def _run(cmd: list[str], log: Path, env: dict | None = None) -> tuple[float, int]:
+ROOT = Path(__file__).resolve().parents[1]  # the source tree (configs/ is under it)
+
+
+def shown(cmd: list[str], tmp: str | None = None) -> str:
+    """``cmd`` as the logs and the suite table record it: no machine paths (the interpreter as
+    ``python3``, paths in the source tree relative to it, the run's temporary folder as ``<tmp>``)."""
+    out = []
+    for a in cmd:
+        a = "python3" if a == sys.executable else a
+        a = a.replace(f"{ROOT}{os.sep}", "")
+        out.append(a.replace(tmp, "<tmp>") if tmp else a)
+    return shlex.join(out)
+
+
+def _run(cmd: list[str], log: Path, env: dict | None = None, tmp: str | None = None) -> tuple[float, int]:
     t0 = time.perf_counter()
     with log.open("w") as fh:
-        fh.write(f"# {shlex.join(cmd)}\n")
+        fh.write(f"# {shown(cmd, tmp)}\n")
         fh.flush()
         rc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env).returncode
-    return time.perf_counter() - t0, rc
+    wall = time.perf_counter() - t0
+    text = log.read_text(errors="replace").replace(f"{ROOT}{os.sep}", "")  # the runs' own lines too
+    log.write_text(text.replace(tmp, "<tmp>") if tmp else text)
+    return wall, rc
 
 
 def main(argv=None) -> int:
@@ -75,14 +92,14 @@ def main(argv=None) -> int:
 
     def step(what: str, cmd: list[str], log: str, **env_over):
         env = {**os.environ, **env_over}
-        wall, rc = _run(cmd, out / log, env)
-        rows.append({"what": what, "wall_s": round(wall, 2), "rc": rc, "log": log, "command": shlex.join(cmd),
+        wall, rc = _run(cmd, out / log, env, tmp)
+        rows.append({"what": what, "wall_s": round(wall, 2), "rc": rc, "log": log, "command": shown(cmd, tmp),
                      "env": " ".join(f"{k}={v}" for k, v in env_over.items()
                                         if k not in ("JAX_COMPILATION_CACHE_DIR", "MPLCONFIGDIR"))})
         print(f"{what}: {wall:.1f} s (exit {rc})", flush=True)
 
     with tempfile.TemporaryDirectory() as tmp:
-        config = Path(__file__).resolve().parents[1] / "configs" / "fig9a_noise.toml"  # from any folder
+        config = ROOT / "configs" / "fig9a_noise.toml"  # from any folder
         import tomllib
 
         n_values = len(tomllib.loads(config.read_text())["sweep"]["values"])

@@ -55,7 +55,7 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
 
     seen, envs = [], []
     monkeypatch.setattr(bench_suite, "_run",
-                        lambda cmd, log, env=None: (seen.append(cmd), envs.append(env), (0.0, 0))[2])
+                        lambda cmd, log, env=None, tmp=None: (seen.append(cmd), envs.append(env), (0.0, 0))[2])
     monkeypatch.chdir(tmp_path)
     assert bench_suite.main(["--out", str(tmp_path / "b"), "--trials", "10"]) == 0
     assert seen[0][-4:-2] == ["bench", "startup"]
@@ -64,6 +64,10 @@ def test_bench_suite_runs_from_any_folder(tmp_path, monkeypatch):
     assert Path(config).is_absolute() and Path(config).is_file() and Path(config).name == "fig9a_noise.toml"
     table = pd.read_csv(next((tmp_path / "b").glob("suite_*.csv")))
     assert len(table) == len(seen) + 1 == 14 and (table.rc == 0).all()
+    # the recorded commands hold no machine path: python3, configs/..., <tmp>/...
+    assert all(c.startswith("python3 -m mocomp") and str(bench_suite.ROOT) not in c for c in table.command)
+    assert all("run configs/fig9a_noise.toml" in c and "<tmp>/f9" in c
+               for c in table[table.what.str.startswith("fig9a")].command)
     # the default first (one condition per call: chunk = trials), cold, warm, warm preallocated,
     # then cold and warm without the plots' warm-up
     assert all("eval.chunk=10" in c and "eval.chunk=100" not in c and "sweep.pack=true" not in c for c in seen[:5])
