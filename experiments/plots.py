@@ -57,8 +57,8 @@ def warm_up() -> None:
     """Pay, once per process, what the first plot costs besides its own drawing: matplotlib's
     Agg canvas, the font list (built on a machine's first use), the default font's glyphs, the
     mathtext parser and the PNG writer, by drawing a tiny figure of the same elements as
-    ``plot_sweep`` into memory.  The run skeleton calls it in a thread while a study computes
-    (``runner.plotting_warmed``), so that the result set's plots are not the first."""
+    ``plot_sweep`` into memory.  The run skeleton calls it in a thread after a study's first piece
+    (``runner.PlotWarmUp``), so that the result set's plots are not the process's first."""
     import io
 
     fig, ax = plt.subplots(figsize=(1.0, 1.0))

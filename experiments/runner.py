@@ -248,12 +248,13 @@ class PlotWarmUp:
     ``wait`` (before drawing: pyplot is not thread-safe).
 
     A process's first plot pays for importing matplotlib, its font list (built on a machine's
-    first use), glyphs and the mathtext parser: 0.8-2.4 s of a Fig. 9A run on one H100
-    (BENCHMARKS.md).  The run skeleton starts it after a study's first piece, so that it overlaps
-    the later pieces, whose time goes to XLA and the device with the interpreter free, and not the
-    study's set-up, tracing and lowering, which hold the interpreter and would be slowed (measured
-    on one H200, started with the study: a warm Fig. 9A took 0.4-1.0 s longer).
-    ``MOCOMP_PLOT_PREWARM=0`` turns it off (for measurements)."""
+    first use), glyphs and the mathtext parser: 0.8-2.4 s of a Fig. 9A run on one H100.  The run
+    skeleton starts it after a study's first piece: not during the study's set-up, tracing and
+    lowering, which hold the interpreter as the warm-up does (started with the study, a warm
+    Fig. 9A on one H200 took 0.4-1.0 s longer).  Where the later pieces leave the interpreter free
+    (XLA on a CPU) it is a head start: a cold Fig. 9A on the 2-core CPU took 23.2 s against 26.9 s;
+    on one H200, whose later pieces are host-bound too, a wash (BENCHMARKS.md, eighth and ninth
+    H200 leases).  ``MOCOMP_PLOT_PREWARM=0`` turns it off (for measurements)."""
 
     def __init__(self) -> None:
         self._thread: threading.Thread | None = None
