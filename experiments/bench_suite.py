@@ -17,7 +17,7 @@ what is measured):
    ``MOCOMP_PARALLEL_COMPILE=0`` (one program after the other) and cold with
    ``MOCOMP_XLA_AUTOTUNE=xla`` (XLA's own autotuning, which ``experiments.compile_pool`` switches
    off by default on a GPU), and cold and warm with ``MOCOMP_PLOT_PREWARM=0`` (the plots not
-   warmed up beside the study, ``runner.plotting_warmed``), for the A/Bs.  Every cold run starts
+   warmed up beside the study, ``runner.PlotWarmUp``), for the A/Bs.  Every cold run starts
    as on a fresh machine, with an empty compilation cache and an empty matplotlib cache
    (``MPLCONFIGDIR``: its font list is built on first use); a warm run reuses its cold run's.
 2. **The arm's closed loop against ``mjx.step`` alone**, same model and batch, in one process
@@ -54,26 +54,22 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]  # the source tree (configs/ is under it)
 
 
-def shown(cmd: list[str], tmp: str | None = None) -> str:
-    """``cmd`` as the logs and the suite table record it: no machine paths (the interpreter as
-    ``python3``, paths in the source tree relative to it, the run's temporary folder as ``<tmp>``)."""
-    out = []
-    for a in cmd:
-        a = "python3" if a == sys.executable else a
-        a = a.replace(f"{ROOT}{os.sep}", "")
-        out.append(a.replace(tmp, "<tmp>") if tmp else a)
-    return shlex.join(out)
+def scrub(text: str, tmp: str | None = None) -> str:
+    """``text`` (a command, a log) without machine paths, as the logs and the suite table record
+    it: the interpreter as ``python3``, paths in the source tree relative to it, the run's
+    temporary folder as ``<tmp>``."""
+    text = text.replace(sys.executable, "python3").replace(f"{ROOT}{os.sep}", "")
+    return text.replace(tmp, "<tmp>") if tmp else text
 
 
 def _run(cmd: list[str], log: Path, env: dict | None = None, tmp: str | None = None) -> tuple[float, int]:
     t0 = time.perf_counter()
     with log.open("w") as fh:
-        fh.write(f"# {shown(cmd, tmp)}\n")
+        fh.write(f"# {shlex.join(cmd)}\n")
         fh.flush()
         rc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env).returncode
     wall = time.perf_counter() - t0
-    text = log.read_text(errors="replace").replace(f"{ROOT}{os.sep}", "")  # the runs' own lines too
-    log.write_text(text.replace(tmp, "<tmp>") if tmp else text)
+    log.write_text(scrub(log.read_text(errors="replace"), tmp))  # the command line and the run's own lines
     return wall, rc
 
 
@@ -93,7 +89,7 @@ def main(argv=None) -> int:
     def step(what: str, cmd: list[str], log: str, **env_over):
         env = {**os.environ, **env_over}
         wall, rc = _run(cmd, out / log, env, tmp)
-        rows.append({"what": what, "wall_s": round(wall, 2), "rc": rc, "log": log, "command": shown(cmd, tmp),
+        rows.append({"what": what, "wall_s": round(wall, 2), "rc": rc, "log": log, "command": scrub(shlex.join(cmd), tmp),
                      "env": " ".join(f"{k}={v}" for k, v in env_over.items()
                                         if k not in ("JAX_COMPILATION_CACHE_DIR", "MPLCONFIGDIR"))})
         print(f"{what}: {wall:.1f} s (exit {rc})", flush=True)

@@ -56,14 +56,13 @@ def prediction_model(cfg, trials: int):
 
     dtype = jnp.float32
     tm = _timing(cfg)
-    fs, d_img, lag = tm["fs"], tm["d_img"], tm["lag"]
+    fs, lag = tm["fs"], tm["lag"]
     tpl = default_template(dtype)
     t_samp = sample_times(tm["t_end"] + 1.0, fs, dtype)
     duration, max_bpm = float(t_samp.shape[0]) / fs, _max_bpm(cfg)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), trials)
     dt = float(mci.load_model().opt.timestep)  # the instrument's 1 kHz ticks, as the study scores
-    n_sim = int(round((tm["t_end"] - tm["t_sim0"]) / dt))
-    _, _, idx = scored_arrivals(tm, t_samp.shape[0], dt, n_sim)
+    _, _, idx = scored_arrivals(tm, t_samp.shape[0], dt)
     t_arr = jnp.asarray(tm["t_sim0"] + dt * idx, dtype)  # the first tick at or after each arrival
     (pc,) = [p for p in cfg.predictors if p.name == "ekf"]
     pred = make_predictor("ekf", fs, **dict(pc.static))

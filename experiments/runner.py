@@ -245,7 +245,7 @@ def _warm_plotting() -> None:
 
 class PlotWarmUp:
     """``plots.warm_up`` in a thread of its own, started by ``start`` (once), waited for by
-    ``wait`` (before drawing: pyplot is not thread-safe).
+    ``wait`` (before drawing: pyplot is not thread-safe) and when the ``with`` block ends.
 
     A process's first plot pays for importing matplotlib, its font list (built on a machine's
     first use), glyphs and the mathtext parser: 0.8-2.4 s of a Fig. 9A run on one H100.  The run
@@ -269,20 +269,15 @@ class PlotWarmUp:
         if self._thread is not None:
             self._thread.join()
 
+    def __enter__(self) -> "PlotWarmUp":
+        return self
 
-@contextlib.contextmanager
-def plotting_warmed():
-    """A ``PlotWarmUp`` for the block, waited for when the block ends (also on an error: no thread
-    outlives the run)."""
-    warm = PlotWarmUp()
-    try:
-        yield warm
-    finally:
-        warm.wait()
+    def __exit__(self, *exc) -> None:
+        self.wait()  # also on an error: no thread outlives the run
 
 
 def _run_in_store(study, cfg, ctx, out_dir, dig, manifest, resume, restart, log) -> Results:
-    with chunk_store(out_dir, cfg.name, dig, manifest, resume, restart) as store, plotting_warmed() as warm:
+    with chunk_store(out_dir, cfg.name, dig, manifest, resume, restart) as store, PlotWarmUp() as warm:
         work = store.work
         if resume and _finish_publish(work, out_dir):
             log(f"[{cfg.name}] completed the publication of an interrupted run")

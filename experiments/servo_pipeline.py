@@ -112,7 +112,12 @@ def command(table: jax.Array, t: jax.Array, fs: float, d_img: float, lag: float,
     return jnp.sum(w * vals, axis=-1)
 
 
-def scored_arrivals(tm: dict, n_samples: int, dt: float, n_sim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sim_ticks(tm: dict, dt: float) -> int:
+    """Number of instrument ticks (``dt``) simulated, from ``t_sim0`` to ``t_end``."""
+    return int(round((tm["t_end"] - tm["t_sim0"]) / dt))
+
+
+def scored_arrivals(tm: dict, n_samples: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the 82 ms-ahead predictions are scored (Yuen et al. 2009, Section 6): (sel, arr, idx).
 
     ``arr`` (n_samples,) are the arrival instants t_j + d_img of the measurements, ``sel`` those
@@ -122,7 +127,7 @@ def scored_arrivals(tm: dict, n_samples: int, dt: float, n_sim: int) -> tuple[np
     score compares ``cmd[:, idx]`` with the target at ``t_sim[idx] + lag``."""
     arr = np.arange(n_samples) / tm["fs"] + tm["d_img"]
     tick = np.ceil((arr - tm["t_sim0"]) / dt - 1e-9).astype(int)
-    sel = (arr >= tm["t_eval0"]) & (arr < tm["t_end"]) & (tick < n_sim)
+    sel = (arr >= tm["t_eval0"]) & (arr < tm["t_end"]) & (tick < sim_ticks(tm, dt))
     return sel, arr, tick[sel]
 
 
@@ -217,7 +222,7 @@ def servo_setup(cfg, dtype=jnp.float32) -> ServoSetup:
     contact = (mci.make_contact(cc.stiffness_n_per_mm, cc.preload_n, cc.smoothing_mm, dtype=dtype)
                if cc.enabled else None)
     dt = info["dt_s"]
-    n_sim = int(round((tm["t_end"] - tm["t_sim0"]) / dt))
+    n_sim = sim_ticks(tm, dt)
     t_sim = jnp.asarray(tm["t_sim0"] + dt * np.arange(n_sim), dtype)
     eval_mask = np.asarray(t_sim) >= tm["t_eval0"]
     t_samp = sample_times(tm["t_end"] + 1.0, tm["fs"], dtype)
@@ -236,9 +241,7 @@ class ServoChain(NamedTuple):
     free: Callable           # (servo, cmd m, pot, q0, target m) -> (q m, ...) in free space
     force_metrics: Callable  # (cmd, y_sim, q_free) mm -> (force columns, forces (trials, n_eval) | None)
     predict: dict            # predictor name -> (predictor, jitted (params, z) -> 1 kHz command mm)
-    sel: np.ndarray          # which measurements arrive in the evaluated span
-    arr: np.ndarray          # arrival instants t_j + d_img of every measurement (s)
-    idx: np.ndarray          # first 1 kHz tick at or after each selected arrival
+    idx: np.ndarray          # first 1 kHz tick at or after each arrival in the evaluated span
     n_lag: int               # instrument lag in 1 kHz ticks
     lock: dict               # predictor name -> jitted (params, z, w) -> lost-lock flags (trials,),
                              # for the rate-estimating predictors (the EKF's ``rate_track``)
@@ -250,12 +253,12 @@ def servo_chain(cfg, su: ServoSetup) -> ServoChain:
     after each arrival instant t_j + d_img, whose command aims at that tick + lag)."""
     tm, servo, latency, contact, t_sim = su.tm, su.servo, su.latency, su.contact, su.t_sim
     eval_mask, pot, t_samp = su.eval_mask, su.pot, su.t_samp
-    fs, d_img, lag, dt = tm["fs"], tm["d_img"], tm["lag"], su.info["dt_s"]
+    fs, lag, dt = tm["fs"], tm["lag"], su.info["dt_s"]
     cc = cfg.contact
     free = jax.jit(lambda s, r, n, q0, y: mci.batch_rollout(s, r, n, q0, latency, y))
     pressed = jax.jit(lambda s, c, r, n, q0, y: mci.batch_rollout(s, r, n, q0, latency, y, contact=c))
     hw, win = cfg.interp.half_width, cfg.interp.window
-    sel, arr, idx = scored_arrivals(tm, t_samp.shape[0], dt, t_sim.shape[0])
+    sel, arr, idx = scored_arrivals(tm, t_samp.shape[0], dt)
     n_lag = int(round(lag / dt))
     predict, lock = {}, {}
     # the rate estimate after each measurement that arrives in the evaluated span (j0 <= j < j1)
@@ -291,7 +294,7 @@ def servo_chain(cfg, su: ServoSetup) -> ServoChain:
                "force_rigid_peak_n": float(rigid.max(axis=1).mean())}
         return out, fe
 
-    return ServoChain(free, force_metrics, predict, sel, arr, idx, n_lag, lock)
+    return ServoChain(free, force_metrics, predict, idx, n_lag, lock)
 
 
 def n_pieces(cfg) -> int:
@@ -318,7 +321,7 @@ def servo_pieces(cfg, su: ServoSetup, chain: ServoChain, piece: Callable, log: C
     tm, keys, tpl, dtype, duration, max_bpm = su.tm, su.keys, su.tpl, su.dtype, su.duration, su.max_bpm
     t_sim, t_samp, eval_mask, servo, pot = su.t_sim, su.t_samp, su.eval_mask, su.servo, su.pot
     free, force_metrics, predict = chain.free, chain.force_metrics, chain.predict
-    arr, sel, idx, n_lag = chain.arr, chain.sel, chain.idx, chain.n_lag
+    idx, n_lag = chain.idx, chain.n_lag
     rp = cfg.motion.random_phase
     d_img, lag = tm["d_img"], tm["lag"]
     cc = cfg.contact

@@ -3,7 +3,8 @@
 Each function returns the horizon-h predictions of samples n_init .. T-1 of one trace, with the
 same alignment as ``models.predictors.rollout``: the predictor starts on z[:n_init - h + 1] and
 the prediction of sample s uses measurements up to s - h only.  They are written for clarity,
-straight from Yuen et al. (2009) Section 4.1 and Riviere et al. (1998), not for speed.
+straight from Yuen et al. (2009) Section 4.1 and Riviere et al. (1998), not for speed.  At the
+end, the arm's forward kinematics by MuJoCo's C library (the reference of the MJX rollouts' focus).
 """
 from __future__ import annotations
 
@@ -175,3 +176,20 @@ def last_cycle_reference(z, n_init, h, rate, n_fft=280, min_p=0.4, max_p=2.0, wi
         frac = pos - i0
         preds.append((1 - frac) * z[i0] + frac * z[min(i0 + 1, newest)])
     return np.array(preds)
+
+
+# ---- Arm: forward kinematics by MuJoCo's C library -------------------------------------------
+
+def site_positions(m, site: int, q):
+    """World position (..., 3) of site ``site`` of the MjModel ``m`` at the joint angles ``q``
+    (..., nq), by ``mujoco.mj_kinematics`` in float64."""
+    import mujoco
+
+    d = mujoco.MjData(m)
+    q = np.asarray(q, float)
+    out = np.empty(q.shape[:-1] + (3,))
+    for i in np.ndindex(q.shape[:-1]):
+        d.qpos[:] = q[i]
+        mujoco.mj_kinematics(m, d)
+        out[i] = d.site_xpos[site]
+    return out

@@ -9,6 +9,8 @@ from mujoco import mjx
 
 from mocomp.models import arm, trajgen
 
+import reference as ref
+
 
 @pytest.fixture(scope="module")
 def plain():
@@ -151,15 +153,8 @@ def test_rollout_focus_is_the_forward_kinematics_of_its_joint_angles(rollouts, p
     """x[k] = FK(q[k]) (plain MuJoCo C ``mj_kinematics``) at every period of both float32
     rollouts: float32 rounding, tolerance 2e-6 m (a focus one 4 ms period stale would be off by
     v dt = 24 um on the ramp; every arm variant is checked in test_arm_fast.py)."""
-    d = mujoco.MjData(plain)
-    focus = arm.ids(plain).focus
-    q, x = rollouts["q"].reshape(-1, 6), rollouts["x"].reshape(-1, 3)
-    fk = np.empty_like(x)
-    for k in range(q.shape[0]):
-        d.qpos[:] = q[k]
-        mujoco.mj_kinematics(plain, d)
-        fk[k] = d.site_xpos[focus]
-    assert np.max(np.linalg.norm(x - fk, axis=1)) < 2e-6
+    fk = ref.site_positions(plain, arm.ids(plain).focus, rollouts["q"])
+    assert np.max(np.linalg.norm(rollouts["x"] - fk, axis=-1)) < 2e-6
 
 
 # ---- offline kinematic check ------------------------------------------------------------------

@@ -16,6 +16,8 @@ from mujoco import mjx
 from mocomp.experiments import bench_mjx
 from mocomp.models import arm
 
+import reference as ref
+
 DT = 0.004
 N_STEPS = 250  # 1 s at 250 Hz
 
@@ -316,22 +318,8 @@ def test_physics_substeps_converge_and_track_as_the_default(runs):
 @pytest.fixture(scope="module")
 def plain_fk():
     """Focus positions by plain MuJoCo C forward kinematics (float64) of joint angles (..., 6)."""
-    import mujoco
-
     m = arm.load_model(differentiable=False)
-    d = mujoco.MjData(m)
-    focus = arm.ids(m).focus
-
-    def fk(q):
-        q = np.asarray(q, float)
-        out = np.empty(q.shape[:-1] + (3,))
-        for i in np.ndindex(q.shape[:-1]):
-            d.qpos[:] = q[i]
-            mujoco.mj_kinematics(m, d)
-            out[i] = d.site_xpos[focus]
-        return out
-
-    return fk
+    return functools.partial(ref.site_positions, m, arm.ids(m).focus)
 
 
 # float64: MJX's and MuJoCo's FK of the same angles agree to round-off (measured 7e-16 m);

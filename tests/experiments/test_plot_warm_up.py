@@ -27,7 +27,7 @@ def test_warm_up_runs_in_a_thread_and_leaves_the_plot_unchanged(tmp_path, monkey
         original()
     monkeypatch.setattr(plots, "warm_up", recording)
     monkeypatch.delenv("MOCOMP_PLOT_PREWARM", raising=False)
-    with runner.plotting_warmed() as warm:
+    with runner.PlotWarmUp() as warm:
         warm.start()
         warm.start()  # once
         warm.wait()
@@ -51,7 +51,7 @@ def test_warm_up_off_and_its_failure_kept_out_of_the_run(monkeypatch):
     calls = []
     monkeypatch.setattr(plots, "warm_up", lambda: calls.append(1))
     monkeypatch.setenv("MOCOMP_PLOT_PREWARM", "0")
-    with runner.plotting_warmed() as warm:
+    with runner.PlotWarmUp() as warm:
         warm.start()
     assert calls == []
 
@@ -60,7 +60,7 @@ def test_warm_up_off_and_its_failure_kept_out_of_the_run(monkeypatch):
         raise RuntimeError("no fonts")
     monkeypatch.setattr(plots, "warm_up", broken)
     monkeypatch.setenv("MOCOMP_PLOT_PREWARM", "1")
-    with runner.plotting_warmed() as warm:
+    with runner.PlotWarmUp() as warm:
         warm.start()
         warm.wait()
     assert calls == [2]
@@ -75,7 +75,7 @@ def test_a_study_that_fails_waits_for_the_warm_up(monkeypatch):
     monkeypatch.setattr(plots, "warm_up", slow)
     monkeypatch.delenv("MOCOMP_PLOT_PREWARM", raising=False)
     with pytest.raises(ValueError):
-        with runner.plotting_warmed() as warm:
+        with runner.PlotWarmUp() as warm:
             warm.start()
             raise ValueError("study failed")
     assert done.is_set()  # joined before the error left the block: no thread outlives the run

@@ -52,7 +52,7 @@ def test_predictions_are_scored_where_the_arriving_measurement_is_used():
     i = np.floor((t64 + lag) * fs + 1e-9).astype(int)     # the sample the hold reads
     fresh = i > arrived
     assert np.array_equal(j_used[fresh], arrived[fresh])  # the freshest, and nothing not yet arrived
-    sel, arr, idx = scored_arrivals(tm, n_samp, dt, n_sim)
+    sel, arr, idx = scored_arrivals(tm, n_samp, dt)
     js = np.nonzero(sel)[0]
     assert len(js) > 500 and np.all(t64[idx] >= arr[sel] - 1e-9) and np.all(t64[idx] - arr[sel] < dt - 1e-9)
     assert np.array_equal(j_used[idx], js)
