@@ -37,8 +37,8 @@ fundamental).  On the five Fig. 11 synthetic subjects (40 trials each, ``fig11_a
 all 47 lost trials sit at or below omega/2 over the evaluated span (median ratio: 23 in 0.4-0.6,
 24 below 0.4) and every one first left the 10 % band within 0.4 s of the filter's start.  So the
 check needs a tolerance above the in-band FFT's own error on a 3-5 s window of a variable rate and
-below the nearest subharmonic (50 %): ``relock_tol_pct = 30`` with ``relock_every = 14``,
-``relock_window = 140``, chosen on synthetic subjects + nsr2db (300 trials each, the lowest
+below the nearest subharmonic (50 %): ``relock_tol_pct = 30`` (the default) with ``relock_every = 14``,
+``relock_window = 140`` (the default), chosen on synthetic subjects + nsr2db (300 trials each, the lowest
 worst-subject lost-lock rate) and checked on nsrdb_nn (``experiments/fig11_ablation.py`` part C;
 10 % re-starts the filter on ordinary FFT errors: synthetic subject 2's RMSE 1.41 -> 2.92 mm).
 What still loses lock on the real records is a window with an irregular beat or a fast rate
@@ -95,7 +95,7 @@ class FourierEKF:
     structured: bool = True  # O(n^2) predict exploiting F = I + dt e_theta e_omega^T (else dense)
     relock_every: int = 0  # K: rate check every K samples (0: off, the paper's filter)
     relock_window: int = 140  # W: samples of the rate check and of the re-initialisation (5 s)
-    relock_tol_pct: int = 10  # re-initialise where |omega - w_dft| > tol_pct / 100 * w_dft
+    relock_tol_pct: int = 30  # re-initialise where |omega - w_dft| > tol_pct / 100 * w_dft
     name: str = "ekf"
 
     backends: ClassVar[tuple[str, ...]] = ("xla", "kernel")
