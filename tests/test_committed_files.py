@@ -79,3 +79,17 @@ def test_readme_claims_table_is_generated_from_claims_csv():
     rows = [line for line in block.splitlines() if line.startswith("| ")]
     assert len(rows) == len(table) + 1
     assert all(len(re.split(r"(?<!\\)\|", r)) == 11 for r in rows)
+
+
+@pytest.mark.parametrize("meta", [p for p in _result_sets() if p.values[0].parent == ROOT / "results"])
+def test_committed_result_config_is_canonical_under_the_current_schema(meta):
+    """Every committed result set of ``results/`` (not its sub-folders: GPU runs kept as they were
+    measured, under the schema of their day) was made by a config the current schema reads back unchanged:
+    a field added, renamed or re-defaulted since the run (its recorded config then lacks or
+    differs from the canonical form, and its digest no longer keys it) fails here until the set
+    is re-run.  Options a predictor does not record (its own defaults) are not covered."""
+    from mocomp.experiments import runner, schema
+
+    recorded = json.loads(meta.read_text())["config"]
+    _, cfg = runner.load_config(recorded)
+    assert schema.to_dict(cfg) == recorded
