@@ -9,6 +9,13 @@ exceedance of delta IS the first detection (``models.correlation.track``).  Per 
 size and delta (each fixed value, and "calibrated": the paper's rule, delta_scale x largest
 deviation of the initialisation interval, floor delta_floor_mm) the table gives the detection
 rate at the next X-ray and within ``eval.detect_window_s``, and the false alarms before the shift.
+
+What the false-alarm columns count: ``patients_with_false_alarm`` is exact (a patient's first
+exceedance before the shift is the run-with-detection's first, false, alarm).  After it the real
+system rebuilds its model, which the run without detection does not, so ``false_alarm_per_check``
+and ``false_alarms_per_min`` count every pre-shift check that exceeds delta in the run without
+detection: the rate of a model that is never rebuilt, each check taken as a trial of its own.
+``tpr_next_xray_no_prior_alarm`` counts only patients without such an alarm before the shift.
 """
 from __future__ import annotations
 
