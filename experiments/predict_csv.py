@@ -96,8 +96,9 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
                           f"samples for {predictor} on this trace of {len(z)} samples "
                           f"({predictor} needs {pred.min_history()} samples of history)")
     if n_init < need or n_init >= len(z):
-        raise ConfigError(f"--init-s = {init_s}: {predictor} needs at least {need} samples "
-                          f"({need / rate:.2f} s at {rate:.3g} Hz) and the trace has {len(z)}")
+        raise ConfigError(f"--init-s = {init_s}: allowed {need / rate:.2f} to {(len(z) - 1) / rate:.2f} s "
+                          f"({n_init} samples at {rate:.3g} Hz; {predictor} needs at least {need} samples "
+                          f"and the trace has {len(z)}, one at least left to predict)")
     with precision(dtype):
         dt = jnp_dtype(dtype)
         p = pred.default_params()

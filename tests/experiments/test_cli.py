@@ -149,13 +149,17 @@ def test_predict_bad_trace_exits_2(tmp_path, capsys, content, needle):
     assert not out.exists()
 
 
-def test_predict_init_too_short_exits_2(tmp_path, capsys):
+@pytest.mark.parametrize("init_s", ["5", "100"])
+def test_predict_init_too_short_or_too_long_exits_2(tmp_path, capsys, init_s):
+    """The EKF needs 280 samples (10 s at 28 Hz); 400 samples leave at most 399 to start on: the
+    message names the allowed seconds."""
     trace = tmp_path / "trace.csv"
     _write_trace(trace, n=400)
     out = tmp_path / "p.csv"
-    assert main(["predict", str(trace), "--predictor", "ekf", "--init-s", "5", "--set", "sigma_r=1",
+    assert main(["predict", str(trace), "--predictor", "ekf", "--init-s", init_s, "--set", "sigma_r=1",
                  "--out", str(out)]) == 2
-    assert "--init-s = 5.0" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"--init-s = {float(init_s)}: allowed 10.00 to 14.25 s" in err
     assert not out.exists()
 
 
