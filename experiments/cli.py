@@ -14,6 +14,7 @@ configure()
 
 import argparse  # noqa: E402
 import sys  # noqa: E402
+import warnings  # noqa: E402
 
 
 def _cmd_run(args) -> int:
@@ -287,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+
 def main(argv: list[str] | None = None) -> int:
     from mocomp.mocap.io import TraceFileError
 
@@ -310,5 +312,25 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+_PYTHON_SHOWWARNING = warnings.showwarning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """mocomp's notices about its inputs (``TraceWarning``: samples dropped, trimmed or resampled)
+    as one line, ``mocomp: warning: ...``; any other warning as Python shows it."""
+    from mocomp.mocap.io import TraceWarning
+
+    if issubclass(category, TraceWarning):
+        print(f"mocomp: warning: {message}", file=sys.stderr if file is None else file)
+    else:
+        _PYTHON_SHOWWARNING(message, category, filename, lineno, file, line)
+
+
+def console() -> int:
+    """The ``mocomp`` command: ``main`` with mocomp's own notices shown without a source path."""
+    warnings.showwarning = _show_warning
+    return main()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console())

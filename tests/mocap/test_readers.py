@@ -356,13 +356,39 @@ def test_out_of_range_rr_intervals_are_counted_and_said(shared_data, tmp_path):
 
 def test_validate_rr_says_what_it_dropped(tmp_path):
     """``mocomp validate-rr`` reads through the loaders: a record with out-of-range intervals
-    gives a TraceWarning naming the file and the count (shown on stderr by Python)."""
+    gives a TraceWarning naming the file and the count (the `mocomp` command prints it as one line)."""
     rng = np.random.default_rng(2)
     rr = 0.8 + 0.05 * rng.standard_normal(1000)
     rr[[10, 990]] = [0.1, 5.0]
     (tmp_path / "rec.txt").write_text("\n".join(f"{v:.4f}" for v in rr) + "\n")
     with pytest.warns(TraceWarning, match=r"rec\.txt: dropped 2 of 1000 interval"):
         assert main(["validate-rr", str(tmp_path / "rec.txt"), "--out", str(tmp_path / "res")]) == 0
+
+
+def test_the_mocomp_command_shows_its_notices_as_one_line(tmp_path, capsys, monkeypatch):
+    """The ``mocomp`` console entry (``cli.console``) prints a TraceWarning as ``mocomp: warning:
+    <message>``, without Python's source path and line; other warnings keep Python's form."""
+    import warnings
+
+    from mocomp.experiments import cli
+
+    rr = 0.8 + 0.05 * np.random.default_rng(2).standard_normal(1000)
+    rr[[10, 990]] = [0.1, 5.0]
+    (tmp_path / "rec.txt").write_text("\n".join(f"{v:.4f}" for v in rr) + "\n")
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)  # restored after the test
+    monkeypatch.setattr("sys.argv", ["mocomp", "validate-rr", str(tmp_path / "rec.txt"), "--out", str(tmp_path / "res")])
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        assert cli.console() == 0
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if "dropped 2 of 1000" in x]
+    assert len(lines) == 1 and lines[0].startswith("mocomp: warning: ") and "rec.txt" in lines[0]
+    assert "rr.py" not in err and "TraceWarning" not in err
+    passed_on = []  # any other warning goes to Python's own showwarning, unchanged
+    monkeypatch.setattr(cli, "_PYTHON_SHOWWARNING", lambda *a: passed_on.append(a))
+    cli._show_warning(RuntimeWarning("another kind"), RuntimeWarning, "x.py", 7)
+    assert passed_on and passed_on[0][1:4] == (RuntimeWarning, "x.py", 7)
+    assert "another kind" not in capsys.readouterr().err
 
 
 # ---- non-finite results ------------------------------------------------------------------------------
