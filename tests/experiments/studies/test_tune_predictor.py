@@ -110,7 +110,7 @@ def test_resumes_mid_optimisation_from_the_saved_state(monkeypatch, tmp_path, ca
 def test_sigkill_mid_optimisation_then_resume_gives_the_uninterrupted_csvs(tmp_path):
     """A run killed (SIGKILL) as soon as the first optimisation saved an optimizer state, before
     it finished, and resumed: it continues from the saved state and writes the same CSVs."""
-    steps = ["optim.steps=400", "optim.save_every=5", "optim.log_every=50"]
+    steps = ["optim.steps=100", "optim.save_every=5", "optim.log_every=50"]  # 95 steps (~2 s) left after the first save
     cfg = tmp_path / "tune.toml"
     cfg.write_text(TINY)
     run_study(cfg, tmp_path / "ref", overrides=steps, log=lambda m: None)
