@@ -288,7 +288,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-
 def main(argv: list[str] | None = None) -> int:
     from mocomp.mocap.io import TraceFileError
 

@@ -98,7 +98,7 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
     if n_init < need or n_init >= len(z):
         raise ConfigError(f"--init-s = {init_s}: allowed {need / rate:.2f} to {(len(z) - 1) / rate:.2f} s "
                           f"({n_init} samples at {rate:.3g} Hz; {predictor} needs at least {need} samples "
-                          f"and the trace has {len(z)}, one at least left to predict)")
+                          f"and the trace has {len(z)}, leaving at least one to predict)")
     with precision(dtype):
         dt = jnp_dtype(dtype)
         p = pred.default_params()
