@@ -20,12 +20,14 @@ from mocomp.models.predictors import batch_rmse_checked, make_predictor, rmse_ch
 from mocomp.models.predictors.ekf.gpu import rmse_checked_batch
 
 RATE = 28.0
+# the traces as one program per shape (called eagerly, the generator compiles some 80 small ones)
+_cardiac_batch = jax.jit(cardiac_batch, static_argnums=(4, 5))
 
 
 def _batch(dtype, n=5, steps=380):
     t = sample_times(steps / RATE, RATE, dtype)
     tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
-    return cardiac_batch(jax.random.split(jax.random.PRNGKey(3), n), t, tpl,
+    return _cardiac_batch(jax.random.split(jax.random.PRNGKey(3), n), t, tpl,
                          make_condition(bpm=75.0, sigma_mm=0.9, dtype=dtype), steps / RATE, 90.0)
 
 

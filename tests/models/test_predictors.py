@@ -19,6 +19,8 @@ from mocomp.models.predictors import (make_predictor, rmse_checked, rollout, rol
 import reference as ref
 
 RATE = 28.0
+# the traces as one program per shape (called eagerly, the generator compiles some 80 small ones)
+_cardiac_batch = jax.jit(cardiac_batch, static_argnums=(4, 5))
 
 
 def _trace(seconds=22.0, sigma=1.3, delta_bpm=0.0, seed=0, dtype=jnp.float64):
@@ -26,7 +28,7 @@ def _trace(seconds=22.0, sigma=1.3, delta_bpm=0.0, seed=0, dtype=jnp.float64):
         t = sample_times(seconds, RATE, dtype)
         tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
         cond = make_condition(sigma_mm=sigma, delta_bpm=delta_bpm, step_time_s=seconds / 2, dtype=dtype)
-        y, z = cardiac_batch(jax.random.split(jax.random.PRNGKey(seed), 1), t, tpl, cond, seconds, 80.0)
+        y, z = _cardiac_batch(jax.random.split(jax.random.PRNGKey(seed), 1), t, tpl, cond, seconds, 80.0)
         return np.asarray(y[0]), np.asarray(z[0])
 
 
@@ -161,7 +163,7 @@ def test_ekf_float32_stays_sound_over_10k_traces():
     n = 10_000
     t = sample_times(40.0, RATE)
     cond = make_condition(sigma_mm=3.0, delta_bpm=8.0)
-    _, z = cardiac_batch(jax.random.split(jax.random.PRNGKey(1), n), t, default_template(), cond, 40.0, 80.0)
+    _, z = _cardiac_batch(jax.random.split(jax.random.PRNGKey(1), n), t, default_template(), cond, 40.0, 80.0)
     pred = make_predictor("ekf", RATE)
     p = pred.default_params()._replace(sigma_r=jnp.asarray(3.0))
 
@@ -240,7 +242,7 @@ def _noiseless(seconds, dtype, n=1, sigma=0.0, seed=5, delta_bpm=4.0):
     t = sample_times(seconds, RATE, dtype)
     tpl = jax.tree.map(lambda a: jnp.asarray(a, dtype), default_template())
     cond = make_condition(sigma_mm=sigma, delta_bpm=delta_bpm, step_time_s=seconds / 2, dtype=dtype)
-    return cardiac_batch(jax.random.split(jax.random.PRNGKey(seed), n), t, tpl, cond, seconds, 80.0)
+    return _cardiac_batch(jax.random.split(jax.random.PRNGKey(seed), n), t, tpl, cond, seconds, 80.0)
 
 
 @pytest.mark.parametrize("x64", [False, True])
