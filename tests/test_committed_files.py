@@ -42,8 +42,8 @@ def test_no_machine_paths_in_tracked_files():
     assert not hits, "\n".join(hits)
 
 
-def _result_sets():
-    for meta in sorted((ROOT / "results").rglob("*.json")):
+def _result_sets(pattern: str = "**/*.json"):
+    for meta in sorted((ROOT / "results").glob(pattern)):
         if "_work" in meta.parts:  # pieces of a run in progress (git-ignored)
             continue
         try:
@@ -81,7 +81,7 @@ def test_readme_claims_table_is_generated_from_claims_csv():
     assert all(len(re.split(r"(?<!\\)\|", r)) == 11 for r in rows)
 
 
-@pytest.mark.parametrize("meta", [p for p in _result_sets() if p.values[0].parent == ROOT / "results"])
+@pytest.mark.parametrize("meta", list(_result_sets("*.json")))
 def test_committed_result_config_is_canonical_under_the_current_schema(meta):
     """Every committed result set of ``results/`` (not its sub-folders: GPU runs kept as they were
     measured, under the schema of their day) was made by a config the current schema reads back unchanged:
