@@ -28,8 +28,11 @@ target from the true one), ``beam`` (1 on / 0 off: off during an initialisation 
 ``fifo`` snapshots -- a gated model: until its own check passes, a fading one: until its memory
 is filled, ``first_beam_snapshots``; with a stage, at most its X-rays, as in the studies -- and
 after a detected patient motion until it is rebuilt),
-``snapshot`` (1 where an X-ray was taken) and ``n_snapshots`` (table fill).  The summary's ``rmse_3d_mm`` is over the
-beam-on samples; the summary is also written beside ``out`` as JSON (``<out>.json``).
+``snapshot`` (1 where an X-ray was taken), ``n_snapshots`` (table fill) and ``measured`` (0 where
+a dropped internal sample was filled in, ``mocap.io.fill_dropouts``: no X-ray is taken there --
+one due moves to the next recorded sample -- and no error is scored).  The summary's
+``rmse_3d_mm`` is over the beam-on recorded samples; the summary is also written beside ``out``
+as JSON (``<out>.json``).
 
 Real pairs need not share their time stamps: an IntERAct pair is aligned by time
 (``mocap.resp_io.align_pair``: the internal stream is the reference grid, both are cut to their
@@ -149,7 +152,8 @@ def default_fifo(model: str, path: str | Path = RECOMMENDATION_JSON) -> int:
 
 def load_recording(internal: str | Path, external: str | Path | None = None):
     """(t (N,), ext columns (N, E), ext (N, 3), int (N, M, 3), ext_names, int_names, source,
-    alignment dict or None)."""
+    alignment dict or None, measured (N,) bool: False where a dropped internal sample was filled
+    in)."""
     ip = Path(internal)
     if ip.suffix.lower() == ".csv":
         if external is not None:
@@ -158,11 +162,31 @@ def load_recording(internal: str | Path, external: str | Path | None = None):
         rec = read_paired_csv(ip)
         ext = _points(rec.external, rec.path, "ext_*").mean(axis=1)
         intl = _points(rec.internal, rec.path, "int_*")
-        return rec.t, rec.external, ext, intl, rec.ext_names, rec.int_names, "csv", None
+        return (rec.t, rec.external, ext, intl, rec.ext_names, rec.int_names, "csv", None,
+                _all_if_none(rec.measured, rec.t))
     tr = read_interact(ip, external)
     ext = np.stack([tr.external, np.zeros_like(tr.external), np.zeros_like(tr.external)], 1)
     return (tr.t, tr.external[:, None], ext, tr.internal[:, None, :], ("ext_disp",),
-            ("int_lr", "int_si", "int_ap"), "interact", tr.alignment.as_dict())
+            ("int_lr", "int_si", "int_ap"), "interact", tr.alignment.as_dict(),
+            _all_if_none(tr.measured, tr.t))
+
+
+def _all_if_none(measured, t) -> np.ndarray:
+    return np.ones(len(t), bool) if measured is None else np.asarray(measured, bool)
+
+
+def on_measured(mask: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """The X-ray snapshot mask with each snapshot that falls on a filled-in internal sample (a
+    dropped frame: there is no recorded position to image) moved to the next recorded sample;
+    one past the last recorded sample is dropped."""
+    mask, measured = np.asarray(mask, bool), np.asarray(measured, bool)
+    if measured.all():
+        return mask
+    rec = np.flatnonzero(measured)
+    at = np.searchsorted(rec, np.flatnonzero(mask))
+    out = np.zeros_like(mask)
+    out[rec[at[at < rec.size]]] = True
+    return out
 
 
 def _load_reporting(internal, external):
@@ -241,7 +265,7 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
         check_targets([Path(out), summary_path(out)])
     if not (isinstance(vel_window_s, (int, float)) and 0 < vel_window_s <= 10):
         raise ConfigError(f"vel_window_s = {vel_window_s!r} is out of range; allowed (0, 10] s")
-    (t, ext_raw, ext, intl, ext_names, int_names, source, alignment), said = \
+    (t, ext_raw, ext, intl, ext_names, int_names, source, alignment, measured), said = \
         _load_reporting(internal, external)
     dt = float(np.median(np.diff(t)))
     duration = float(t[-1] - t[0])
@@ -262,6 +286,7 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
                           f"({t.size} samples, {dt:g} s apart, {duration:g} s) and fifo = {fifo} "
                           f"(the beam needs {need} snapshots); allowed [{dt:g}, {max_every:g}] s")
     mask, treat_s = init_then_treat_mask(t, float(xray_every_s), int(init_xrays), float(init_interval_s))
+    mask = on_measured(mask, measured)
     vel = backward_velocity_np(t, ext, vel_window_s)
     jdt = jnp_dtype(dtype)
     model_based = model not in ("gating", "none")
@@ -278,8 +303,8 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     check_finite(pred, "predictions", f"{internal}, {model}")
     target = intl.mean(axis=1)
     err = np.linalg.norm(pred.mean(axis=1) - target, axis=-1)
-    df = _frame(t, ext_raw, intl, pred, err, beam, mask, count, ext_names, int_names)
-    on = beam.astype(bool)
+    df = _frame(t, ext_raw, intl, pred, err, beam, mask, count, ext_names, int_names, measured)
+    on = beam.astype(bool) & measured  # scored where the target position was recorded
     summary = {
         "internal": str(internal), "external": None if external is None else str(external),
         "format": source, "model": model, "fifo": int(fifo), "xray_every_s": float(xray_every_s),
@@ -287,9 +312,10 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
         "sample_interval_s": dt, "n_snapshots": int(mask.sum()),
         "init_xrays": int(init_xrays), "init_interval_s": float(init_interval_s) if init_xrays else None,
         "treatment_start_s": treat_s,
-        "beam_on_fraction": float(on.mean()),
+        "beam_on_fraction": float(beam.astype(bool).mean()),
         "rmse_3d_mm": float(np.sqrt(np.mean(err[on] ** 2))) if on.any() else float("nan"),
-        "rmse_3d_all_mm": float(np.sqrt(np.mean(err[count >= 1] ** 2))),
+        "rmse_3d_all_mm": float(np.sqrt(np.mean(err[(count >= 1) & measured] ** 2))),
+        "filled_samples": int((~measured).sum()),
         "max_err_mm": float(err[on].max()) if on.any() else float("nan"),
         "detections": int(det.sum()), "dtype": dtype, "out": None if out is None else str(out),
         "alignment": alignment, "warnings": said,
@@ -342,7 +368,7 @@ def _stream_jit(est, min_snapshots: int, freeze: bool):
         est, p, m, tt, e, v, y, delta, min_snapshots, freeze_when_full=freeze))
 
 
-def _frame(t, ext_raw, intl, pred, err, beam, mask, count, ext_names, int_names) -> pd.DataFrame:
+def _frame(t, ext_raw, intl, pred, err, beam, mask, count, ext_names, int_names, measured) -> pd.DataFrame:
     n = len(t)
     true_cols = intl.reshape(n, -1)[:, :len(int_names)]
     pred_cols = pred.reshape(n, -1)[:, :len(int_names)]
@@ -357,6 +383,7 @@ def _frame(t, ext_raw, intl, pred, err, beam, mask, count, ext_names, int_names)
     out["beam"] = beam.astype(np.int8)
     out["snapshot"] = mask.astype(np.int8)
     out["n_snapshots"] = count.astype(np.int32)
+    out["measured"] = measured.astype(np.int8)
     return out
 
 

@@ -2,13 +2,17 @@
 
 The trace is read by ``mocap.io`` (byte-order mark, ``#`` comments, quoted header names and a
 trailing comma accepted; binary data, rows of only commas, non-numeric/non-finite fields and
-positions beyond ±1000 mm refused by file and line).  If any prediction is not finite, nothing is
+positions beyond ±1000 mm refused by file and line).  A dropped sample or two (at most
+``mocap.io.MAX_MISSING`` in a row) is filled in by linear interpolation on the trace's clock
+(``mocap.io.fill_dropouts``, said in a ``TraceWarning``): the predictor runs on the clock, and
+each row of the file gets the prediction for its own time.  If any prediction is not finite, nothing is
 written and ``NonFiniteOutput`` says how many ("N of M predictions are not finite"); the CLI
 exits with status 3 for it.
 """
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import jax
@@ -16,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from mocomp.mocap.io import TraceFileError, read_table, table_columns
+from mocomp.mocap.io import (MAX_MISSING, TraceFileError, TraceWarning, fill_dropouts, read_table,
+                             table_columns)
 from mocomp.models.predictors import make_predictor, option_specs, rollout
 
 from .config import ConfigError, check_value
@@ -71,14 +76,18 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
                   dtype: str = "float32") -> pd.DataFrame:
     """Write ``out``: the rows of ``trace`` plus ``prediction``.
 
-    Row s holds the position predicted for t_s from the measurements up to t_(s-horizon) only;
-    it is empty for the rows used to initialise the predictor (the first ``init_s`` seconds).
+    Row s holds the position predicted for t_s from the measurements up to ``horizon`` samples
+    of the trace's clock earlier only (a filled-in dropped sample counts as one); it is empty for
+    the rows used to initialise the predictor (the first ``init_s`` seconds).
     """
     check_out_dir(Path(out).parent)  # before anything is read or computed
     check_targets([Path(out)])
     table = read_table(trace)
-    cols = table_columns(table, ("t", "z"), min_rows=8, uniform=True)
-    t, z = cols["t"], cols["z"]
+    cols = table_columns(table, ("t", "z"), min_rows=8)
+    reg = fill_dropouts(table.path, cols["t"], cols["z"], table.lines, MAX_MISSING)
+    if reg.filled:
+        warnings.warn(f"{table.path}: {reg.reason}", TraceWarning, stacklevel=2)
+    t, z = reg.t, reg.values[:, 0]
     rate = 1.0 / float(np.median(np.diff(t)))
     if not 1.0 <= rate <= 10000.0:
         raise TraceFileError(f"{trace}: column 't' gives a sample rate of {rate:.6g} Hz; allowed "
@@ -113,9 +122,9 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
             df[c] = pd.to_numeric(df[c])
         except (ValueError, TypeError):
             pass  # a text column of the user's, written back as it was
-    df["t"], df["z"] = t, z
+    df["t"], df["z"] = cols["t"], cols["z"]
     col = np.full(len(z), np.nan)
     col[n_init:] = preds
-    df["prediction"] = col
+    df["prediction"] = col[reg.index]   # each recorded row's own time on the clock
     atomic_write(Path(out), lambda path: df.to_csv(path, index=False, float_format="%.6g"))
     return df

@@ -107,7 +107,9 @@ def interact_paths(real) -> list[Path]:
 def read_pairs(paths) -> list:
     """The IntERAct pairs of ``paths`` (``mocap.resp_io.read_interact``), all read before a study
     computes anything: a bad file is refused (``TraceFileError``: file and line) with no piece
-    done."""
+    done.  A dropped sample or two that a reader filled in (``mocap.io.fill_dropouts``, said in a
+    ``TraceWarning``) is used by the studies like a recorded one -- imaged if an X-ray falls on
+    it and scored; ``mocomp correlate`` does neither (``InteractTrace.measured``)."""
     from mocomp.mocap.resp_io import read_interact
 
     return [read_interact(p) for p in paths]

@@ -11,6 +11,11 @@ what real exports contain and refuse the same nonsense the same way:
   do not increase or span more than ``MAX_SPAN_S``, and physically impossible values: a position
   beyond ``POSITION.bound`` = 1000 mm (1 m) from the origin of its axis, which no breathing or
   heart motion reaches.
+
+Dropped frames: a time series is sampled on a fixed clock, and a real export may miss a sample
+or two.  ``fill_dropouts`` bridges runs of at most ``MAX_MISSING`` missing samples (a spacing of
+a whole number of sample intervals) by linear interpolation, marks them (``Regular.measured``)
+and says so; any other irregular spacing, or a longer gap, is refused with the line.
 """
 from __future__ import annotations
 
@@ -205,15 +210,68 @@ def table_columns(table: Table, columns: tuple[str, ...], min_rows: int = 2, uni
     data = np.asarray(rows, float)
     check_span(path, data[:, 0], table.lines)
     if uniform:
-        dt = np.diff(data[:, 0])
-        med = np.median(dt)
-        bad = np.nonzero(np.abs(dt - med) > 0.01 * med)[0]
-        if bad.size:
-            k = int(bad[0])
-            raise TraceFileError(f"{path}, line {table.lines[k + 1]}: sample spacing {dt[k]:.6g} s "
-                                 f"differs from the median {med:.6g} s by more than 1 %; the file must "
-                                 f"be uniformly sampled")
+        fill_dropouts(path, data[:, 0], data[:, 1:], table.lines, max_missing=0)
     return {c: data[:, j] for j, c in enumerate(columns)}
+
+
+#: The longest run of consecutive missing samples (dropped frames) ``fill_dropouts`` bridges.
+MAX_MISSING = 2
+
+
+class Regular(NamedTuple):
+    """A time series on its uniform sample clock (``fill_dropouts``)."""
+
+    t: np.ndarray         # (M,) s: the recorded times, interpolated at the missing samples
+    values: np.ndarray    # (M, C) the recorded values, linearly interpolated at the missing ones
+    measured: np.ndarray  # (M,) bool: True at a recorded sample
+    index: np.ndarray     # (N,) position on the clock of each recorded sample
+    filled: int           # samples filled in
+    reason: str           # one line: what was filled and where ("" if nothing)
+
+
+def fill_dropouts(path, t: np.ndarray, values: np.ndarray, lines: Sequence[int],
+                  max_missing: int = MAX_MISSING, tol: float = 0.01) -> Regular:
+    """Put a uniformly clocked series with dropped samples back on its clock.
+
+    The clock is the median spacing dt of ``t`` (strictly increasing).  Every spacing must be a
+    whole number k >= 1 of dt to within ``tol`` dt; a spacing of k dt is k - 1 missing samples,
+    at most ``max_missing`` in a row, which are filled by linear interpolation between their
+    recorded neighbours (time and values alike) and marked ``measured = False``.  Otherwise a
+    ``TraceFileError`` names the file line after the spacing: the file must be uniformly sampled."""
+    t = np.asarray(t, float)
+    values = np.asarray(values, float).reshape(t.size, -1)
+    dt = np.diff(t)
+    med = float(np.median(dt))
+    k = np.rint(dt / med).astype(np.int64)
+    bad = np.flatnonzero((k < 1) | (np.abs(dt - k * med) > tol * med))
+    if bad.size:
+        j = int(bad[0])
+        raise TraceFileError(f"{path}, line {lines[j + 1]}: sample spacing {dt[j]:.6g} s differs from "
+                             f"the median {med:.6g} s by more than {tol:.0%} and is not a whole number "
+                             f"of samples; the file must be uniformly sampled")
+    if k.max(initial=1) - 1 > max_missing:
+        j = int(np.argmax(k))
+        bridged = (f"at most {max_missing} in a row are bridged by interpolation" if max_missing
+                   else "this reader bridges none")
+        raise TraceFileError(f"{path}, line {lines[j + 1]}: sample spacing {dt[j]:.6g} s is "
+                             f"{int(k[j])} times the median {med:.6g} s: {int(k[j]) - 1} samples "
+                             f"missing in a row, {bridged}; the file must be uniformly sampled")
+    index = np.concatenate([[0], np.cumsum(k)])
+    if index[-1] == t.size - 1:
+        return Regular(t, values, np.ones(t.size, bool), index, 0, "")
+    grid = np.arange(index[-1] + 1)
+    measured = np.zeros(grid.size, bool)
+    measured[index] = True
+    t_grid = np.interp(grid, index, t)
+    t_grid[index] = t
+    filled_vals = np.stack([np.interp(grid, index, values[:, c]) for c in range(values.shape[1])], 1)
+    filled_vals[index] = values
+    gaps = np.flatnonzero(k > 1)
+    n = int(grid.size - t.size)
+    reason = (f"{n} missing sample(s) of the {med:.6g} s clock in {gaps.size} gap(s) (at most "
+              f"{int(k.max()) - 1} in a row; the first before line {lines[int(gaps[0]) + 1]}) filled "
+              f"by linear interpolation")
+    return Regular(t_grid, filled_vals, measured, index, n, reason)
 
 
 def read_columns(path: str | Path, columns: tuple[str, ...], min_rows: int = 2,

@@ -14,7 +14,10 @@ Two public formats (see ../shared/data/README.md; data are never copied into the
 * IntERAct / LARK liver SABR (Image-X Institute): PAIRED internal tumour trajectories
   ``<name>.txt`` (``t LR SI AP rot1 rot2 rot3``; s, mm, deg) and simultaneous external
   respiratory signal ``<name>_resp.txt`` (``t displacement_mm``), whitespace text, no header
-  (one leading line of column names is accepted), uniformly sampled at 5 Hz.  These are the real
+  (one leading line of column names is accepted), uniformly sampled at 5 Hz.  An internal file
+  of 4 columns (``t LR SI AP``, no rotations) is accepted too; a dropped sample or two is filled
+  in (``mocap.io.fill_dropouts``: at most ``MAX_MISSING`` in a row, marked in
+  ``InteractTrace.measured``, said in a ``TraceWarning``).  These are the real
   internal/external pairs on which the deformation model of Schweikard et al. (2000) is
   validated.  The two streams are aligned by their time stamps (``align_pair``): the internal
   stream is the reference grid, both are cut to their common span, and the external one is
@@ -36,8 +39,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .io import (ANGLE, CAMERA, POSITION, TraceFileError, TraceWarning, check_span, is_comment,
-                 number_row, read_lines, read_table, split_fields, table_columns)
+from .io import (ANGLE, CAMERA, MAX_MISSING, POSITION, Regular, TraceFileError, TraceWarning,
+                 check_span, fill_dropouts, is_comment, number_row, read_lines, read_table,
+                 split_fields, table_columns)
 
 EXTMARKER_HEADER = ("Frame", "Timestamp", "x", "y", "z")
 
@@ -76,9 +80,11 @@ class InteractTrace(NamedTuple):
     name: str
     t: np.ndarray         # (N,) s, the internal stream's time stamps inside the common span
     internal: np.ndarray  # (N, 3) tumour LR, SI, AP (mm)
-    rotation: np.ndarray  # (N, 3) deg
+    rotation: np.ndarray  # (N, 3) deg; NaN when the internal file has no rotation columns
     external: np.ndarray  # (N,) external respiratory displacement (mm), on the internal grid
     alignment: PairAlignment | None = None
+    measured: np.ndarray | None = None  # (N,) bool: False at an internal sample filled in
+    #                                     (a dropped frame, ``fill_dropouts``); None: all recorded
 
 
 def _decimal_comma(path: Path, lineno: int, name: str, text: str, limit=None) -> float:
@@ -195,13 +201,15 @@ def _is_float(text: str) -> bool:
     return True
 
 
-def _read_table(path: Path, limits: tuple, what: str,
-                rate_tol: float = 0.01) -> tuple[np.ndarray, list[int]]:
-    """(data (N, C), file line of each row) of a whitespace table of ``len(limits)`` columns.
+def _read_table(path: Path, limits: tuple, what: str, n_optional: int = 0,
+                max_missing: int = MAX_MISSING) -> tuple[Regular, list[int]]:
+    """(the table on its sample clock, file line of each recorded row) of a whitespace table of
+    ``len(limits)`` columns, of which the last ``n_optional`` may be absent (NaN then).
 
-    One leading line of names (no field a number, quotes allowed) is taken as a header."""
+    One leading line of names (no field a number, quotes allowed) is taken as a header.  Dropped
+    samples (at most ``max_missing`` in a row) are filled in (``mocap.io.fill_dropouts``)."""
     n_cols = len(limits)
-    rows, lines, header_seen = [], [], False
+    rows, lines, header_seen, width = [], [], False, None
     for lineno, line in enumerate(read_lines(path), start=1):
         if is_comment(line):
             continue
@@ -211,27 +219,32 @@ def _read_table(path: Path, limits: tuple, what: str,
         if not rows and not header_seen and not any(_is_float(f) for f in fields):
             header_seen = True  # one line of column names before the data
             continue
-        if len(fields) != n_cols:
+        allowed = (n_cols - n_optional, n_cols) if n_optional else (n_cols,)
+        if len(fields) not in allowed or (width is not None and len(fields) != width):
             hint = " (this format is whitespace-separated)" if ("," in line or ";" in line) else ""
+            need = " or ".join(str(a) for a in allowed) if width is None else f"{width}, as line {lines[0]}"
             raise TraceFileError(f"{path}, line {lineno}: {len(fields)} fields, {what} needs "
-                                 f"{n_cols}{hint}")
-        vals = number_row(path, lineno, fields, [f"field {j + 1}" for j in range(n_cols)],
-                          rows[-1] if rows else None, limits)
-        rows.append(vals)
+                                 f"{need}{hint}")
+        width = len(fields)
+        vals = number_row(path, lineno, fields, [f"field {j + 1}" for j in range(width)],
+                          rows[-1] if rows else None, limits[:width])
+        rows.append(vals + [math.nan] * (n_cols - width))
         lines.append(lineno)
     if len(rows) < 4:
         raise TraceFileError(f"{path}: {len(rows)} data rows, at least 4 needed")
     data = np.asarray(rows, float)
     check_span(path, data[:, 0], lines)
-    dt = np.diff(data[:, 0])
-    med = float(np.median(dt))
-    bad = np.nonzero(np.abs(dt - med) > rate_tol * med)[0]
-    if bad.size:
-        k = int(bad[0])
-        raise TraceFileError(f"{path}, line {lines[k + 1]}: sample spacing {dt[k]:.6g} s differs from "
-                             f"the median {med:.6g} s by more than {rate_tol:.0%}; the file must be "
-                             f"uniformly sampled")
-    return data, lines
+    med = float(np.median(np.diff(data[:, 0])))
+    if not MIN_RATE_HZ <= 1.0 / med <= MAX_RATE_HZ:
+        raise TraceFileError(f"{path}: time stamps {med:.6g} s apart (median) give a sample rate of "
+                             f"{1.0 / med:.6g} Hz; allowed {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz to "
+                             f"resolve breathing -- is the time column in seconds?")
+    return fill_dropouts(path, data[:, 0], data[:, 1:], lines, max_missing), lines
+
+
+#: Sample rates of a respiratory trace (Hz): at least one sample a second to resolve breathing
+#: (~0.2-0.5 Hz); above 10 kHz no tracker records (a time column in other units shows up so).
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 10000.0
 
 
 #: How much sparser than the internal stream the external one may be and still be interpolated
@@ -298,21 +311,30 @@ def align_pair(t_int: np.ndarray, t_ext: np.ndarray, ext: np.ndarray, internal_p
 def read_interact(internal_path: str | Path, external_path: str | Path | None = None) -> InteractTrace:
     """One IntERAct pair: ``<name>.txt`` (internal) and ``<name>_resp.txt`` (external).
 
-    Each file is checked on its own (field count, finite numbers, increasing uniform time,
-    positions within ±1000 mm and rotations within ±360 deg); the pair is then aligned by time
+    Each file is checked on its own (field count, finite numbers, increasing time on a uniform
+    clock from 1 Hz to 10 kHz, dropped samples at most ``MAX_MISSING`` in a row -- filled in and,
+    for the internal stream, marked ``measured = False`` --, positions within ±1000 mm and
+    rotations within ±360 deg); the pair is then aligned by time
     stamp (``align_pair``: internal = reference grid, common span, external linearly
     interpolated where the grids differ).  What was trimmed or resampled is in ``alignment`` and
     in a ``TraceWarning`` naming both files; streams that do not overlap are refused."""
     ip = Path(internal_path)
     ep = Path(external_path) if external_path is not None else ip.with_name(ip.stem + "_resp.txt")
     internal, li = _read_table(ip, (None, POSITION, POSITION, POSITION, ANGLE, ANGLE, ANGLE),
-                               "an internal trace (t LR SI AP rot1 rot2 rot3)")
+                               "an internal trace (t LR SI AP [rot1 rot2 rot3])", n_optional=3)
     external, le = _read_table(ep, (None, POSITION), "an external trace (t displacement_mm)")
-    keep, ext, al = align_pair(internal[:, 0], external[:, 0], external[:, 1], ip, ep, li, le)
+    for p, reg in ((ip, internal), (ep, external)):
+        if reg.filled:
+            warnings.warn(f"{p}: {reg.reason}", TraceWarning, stacklevel=2)
+    # lines of the clock's samples (a filled one takes the line after its gap)
+    li = [li[min(int(j), len(li) - 1)] for j in np.searchsorted(internal.index, np.arange(internal.t.size))]
+    le = [le[min(int(j), len(le) - 1)] for j in np.searchsorted(external.index, np.arange(external.t.size))]
+    keep, ext, al = align_pair(internal.t, external.t, external.values[:, 0], ip, ep, li, le)
     if al.changed:
         warnings.warn(f"{ep} with {ip}: {al.reason}", TraceWarning, stacklevel=2)
-    internal = internal[keep]
-    return InteractTrace(ip.stem, internal[:, 0], internal[:, 1:4], internal[:, 4:7], ext, al)
+    vals = internal.values[keep]
+    return InteractTrace(ip.stem, internal.t[keep], vals[:, 0:3], vals[:, 3:6], ext, al,
+                         internal.measured[keep])
 
 
 def interact_pairs(folder: str | Path, dedupe: bool = True) -> list[Path]:
@@ -344,14 +366,17 @@ class PairedRecording(NamedTuple):
     internal: np.ndarray       # (N, I) internal columns ``int_*``
     ext_names: tuple[str, ...]
     int_names: tuple[str, ...]
+    measured: np.ndarray | None = None  # (N,) bool: False at a sample filled in (a dropped frame)
 
 
-def read_paired_csv(path: str | Path, min_rows: int = 4) -> PairedRecording:
+def read_paired_csv(path: str | Path, min_rows: int = 4, max_missing: int = MAX_MISSING) -> PairedRecording:
     """A CSV with a header: ``t``, external columns named ``ext_*`` and internal ones ``int_*``
     (other columns are ignored).  Refuses, naming file and line, a missing ``t``/``ext_*``/
     ``int_*`` column, a row with the wrong field count, NaN/inf/non-numeric fields, positions
-    beyond ±1000 mm, non-increasing or non-uniform time (``mocap.io.table_columns``: the models
-    count the IR samples in seconds, so a gap would stretch them); accepts what
+    beyond ±1000 mm, non-increasing or non-uniform time (the models count the IR samples in
+    seconds, so a gap would stretch them; ``mocap.io.fill_dropouts`` fills in at most
+    ``max_missing`` dropped samples in a row, marked in ``measured`` and said in a
+    ``TraceWarning``); accepts what
     ``mocap.io.read_table`` accepts (byte-order mark, comments, quoted names, trailing comma)."""
     table = read_table(path)
     header = list(table.header)
@@ -364,6 +389,10 @@ def read_paired_csv(path: str | Path, min_rows: int = 4) -> PairedRecording:
     dup = sorted({h for h in header if header.count(h) > 1})
     if dup:
         raise TraceFileError(f"{table.path}, line {table.header_line}: duplicated column(s) {dup}")
-    cols = table_columns(table, ("t", *ext, *intl), min_rows=min_rows, uniform=True)
-    return PairedRecording(table.path, cols["t"], np.stack([cols[c] for c in ext], 1),
-                           np.stack([cols[c] for c in intl], 1), ext, intl)
+    cols = table_columns(table, ("t", *ext, *intl), min_rows=min_rows)
+    reg = fill_dropouts(table.path, cols["t"], np.stack([cols[c] for c in (*ext, *intl)], 1),
+                        table.lines, max_missing)
+    if reg.filled:
+        warnings.warn(f"{table.path}: {reg.reason}", TraceWarning, stacklevel=2)
+    return PairedRecording(table.path, reg.t, reg.values[:, :len(ext)], reg.values[:, len(ext):],
+                           ext, intl, reg.measured)

@@ -56,7 +56,8 @@ def test_output_columns_and_summary_csv(tmp_path):
     df, s = correlate_recording(_csv(tmp_path / "r.csv", t, e, y), model="linear", xray_every_s=2.0,
                                 fifo=5, out=out)
     assert list(df.columns) == ["t", "ext_ap", "int_lr", "int_si", "int_ap", "pred_int_lr", "pred_int_si",
-                                "pred_int_ap", "err_mm", "beam", "snapshot", "n_snapshots"]
+                                "pred_int_ap", "err_mm", "beam", "snapshot", "n_snapshots",
+                                "measured"]
     assert len(df) == len(t) and out.exists()
     back = pd.read_csv(out)
     assert list(back.columns) == list(df.columns) and len(back) == len(df)

@@ -114,14 +114,26 @@ def test_non_overlapping_pair_refused_exit_2(shared_data, tmp_path, capsys):
 
 
 def test_external_times_in_milliseconds_refused_exit_2(shared_data, tmp_path, capsys):
-    """External time stamps 1000x too large leave one external sample in the common span: the
-    pair is refused (naming both streams' spacing and the unit), not interpolated into nonsense."""
+    """External time stamps 1000x too large (200 s apart) are refused by the file's own rate check
+    (1 Hz to 10 kHz), naming the file and the unit, not interpolated into nonsense."""
     internal, external = _real_pair(shared_data)
     ms = [f"{float(x.split()[0]) * 1000:g} {x.split()[1]}" for x in external]
     src = _write_pair(tmp_path, internal, ms)
     code, out = _correlate(tmp_path, src)
     err = capsys.readouterr().err
-    assert code == 2 and "rec_resp.txt, lines 1-200: 1 external sample(s)" in err
+    assert code == 2 and "rec_resp.txt: time stamps 200 s apart" in err
+    assert "allowed 1 to 10000 Hz" in err and "in seconds?" in err
+    assert not out.exists() and not out.with_suffix(".json").exists()
+
+
+def test_external_much_sparser_than_internal_refused_exit_2(shared_data, tmp_path, capsys):
+    """An external stream at 1.25 Hz (every 4th sample) against the 5 Hz internal one: within the
+    rate range, but more than 2x sparser, so the pair is refused naming both spacings."""
+    internal, external = _real_pair(shared_data)
+    src = _write_pair(tmp_path, internal, external[::4])
+    code, out = _correlate(tmp_path, src)
+    err = capsys.readouterr().err
+    assert code == 2 and "rec_resp.txt, lines 1-50: 50 external sample(s)" in err
     assert "at most 2x sparser" in err and "in seconds?" in err
     assert not out.exists() and not out.with_suffix(".json").exists()
 
