@@ -257,7 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--delta", type=float, default=None, help="patient-motion threshold (mm); off if absent")
     k.add_argument("--vel-window", type=float, default=0.4, help="velocity window for dual models (s)")
     k.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    k.add_argument("--out", required=True)
+    k.add_argument("--out", required=True,
+                   help="CSV of the per-sample series (t, signals, predictions, err_mm, beam, snapshot, "
+                        "n_snapshots, measured); the summary goes beside it as JSON (o.csv -> o.json)")
     k.set_defaults(func=_cmd_correlate)
     c = sub.add_parser("mci-characterize", help="fit the MCI's PID and measure its closed loop in MJX")
     c.add_argument("--out", default="results")
@@ -276,10 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="folder for the PNGs (default: beside the result)")
     p.set_defaults(func=_cmd_plot)
     q = sub.add_parser("predict", help="run one predictor over a recorded trace CSV (columns t, z)")
-    q.add_argument("trace")
+    q.add_argument("trace", help="CSV with a header t,z (t in s on a uniform clock, z in mm)")
     q.add_argument("--predictor", required=True, choices=sorted(PREDICTORS))
     q.add_argument("--horizon", type=int, default=1, help="samples ahead (default 1)")
-    q.add_argument("--out", required=True)
+    q.add_argument("--out", required=True, help="CSV: the trace's rows and their prediction")
     q.add_argument("--init-s", type=float, default=30.0, help="seconds used to initialise (default 30)")
     q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a predictor parameter, e.g. --set sigma_r=1.3")
