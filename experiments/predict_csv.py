@@ -2,10 +2,11 @@
 
 The trace is read by ``mocap.io`` (byte-order mark, ``#`` comments, quoted header names and a
 trailing comma accepted; binary data, rows of only commas, non-numeric/non-finite fields and
-positions beyond ±1000 mm refused by file and line).  A dropped sample or two (at most
-``mocap.io.MAX_MISSING`` in a row) is filled in by linear interpolation on the trace's clock
-(``mocap.io.fill_dropouts``, said in a ``TraceWarning``): the predictor runs on the clock, and
-each row of the file gets the prediction for its own time.  If any prediction is not finite, nothing is
+positions beyond ±1000 mm refused by file and line).  The samples are taken on the trace's
+clock (``mocap.io.fill_dropouts``): time-stamp jitter up to 25 % of its interval is accepted and a
+dropped sample or two (at most ``mocap.io.MAX_MISSING`` in a row) is filled in by linear
+interpolation, both said in a ``TraceWarning``; the predictor runs on the clock, and each row of
+the file gets the prediction made for it.  If any prediction is not finite, nothing is
 written and ``NonFiniteOutput`` says how many ("N of M predictions are not finite"); the CLI
 exits with status 3 for it.
 """
@@ -85,7 +86,7 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
     table = read_table(trace)
     cols = table_columns(table, ("t", "z"), min_rows=8)
     reg = fill_dropouts(table.path, cols["t"], cols["z"], table.lines, MAX_MISSING)
-    if reg.filled:
+    if reg.reason:
         warnings.warn(f"{table.path}: {reg.reason}", TraceWarning, stacklevel=2)
     t, z = reg.t, reg.values[:, 0]
     rate = 1.0 / float(np.median(np.diff(t)))
@@ -126,5 +127,9 @@ def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Pa
     col = np.full(len(z), np.nan)
     col[n_init:] = preds
     df["prediction"] = col[reg.index]   # each recorded row's own time on the clock
-    atomic_write(Path(out), lambda path: df.to_csv(path, index=False, float_format="%.6g"))
+    # the file's own fields written back as they were (a time stamp keeps every digit it had),
+    # the prediction to 6 significant digits
+    text = pd.DataFrame(table.rows, columns=list(table.header))
+    text["prediction"] = ["" if not math.isfinite(v) else f"{v:.6g}" for v in df["prediction"]]
+    atomic_write(Path(out), lambda path: text.to_csv(path, index=False))
     return df

@@ -12,10 +12,12 @@ what real exports contain and refuse the same nonsense the same way:
   beyond ``POSITION.bound`` = 1000 mm (1 m) from the origin of its axis, which no breathing or
   heart motion reaches.
 
-Dropped frames: a time series is sampled on a fixed clock, and a real export may miss a sample
-or two.  ``fill_dropouts`` bridges runs of at most ``MAX_MISSING`` missing samples (a spacing of
-a whole number of sample intervals) by linear interpolation, marks them (``Regular.measured``)
-and says so; any other irregular spacing, or a longer gap, is refused with the line.
+Dropped frames and jitter: a time series is sampled on a fixed clock, and a real export may miss
+a sample or two and stamp the others a little off the clock.  ``fill_dropouts`` takes spacings
+within ``JITTER_TOL`` (25 %) of a whole number of clock intervals as on the clock, bridges runs of
+at most ``MAX_MISSING`` missing samples by linear interpolation, marks them
+(``Regular.measured``) and says both; any other irregular spacing, or a longer gap, is refused
+with the line.
 """
 from __future__ import annotations
 
@@ -210,12 +212,16 @@ def table_columns(table: Table, columns: tuple[str, ...], min_rows: int = 2, uni
     data = np.asarray(rows, float)
     check_span(path, data[:, 0], table.lines)
     if uniform:
-        fill_dropouts(path, data[:, 0], data[:, 1:], table.lines, max_missing=0)
+        fill_dropouts(path, data[:, 0], data[:, 1:], table.lines, max_missing=0, tol=QUIET_JITTER)
     return {c: data[:, j] for j, c in enumerate(columns)}
 
 
 #: The longest run of consecutive missing samples (dropped frames) ``fill_dropouts`` bridges.
 MAX_MISSING = 2
+#: Time-stamp jitter ``fill_dropouts`` accepts, as a fraction of the clock's interval: up to it a
+#: spacing is assigned to a whole number of clock ticks unambiguously (an error of 1/2 would not
+#: be); above ``QUIET_JITTER`` it is said.
+JITTER_TOL, QUIET_JITTER = 0.25, 0.01
 
 
 class Regular(NamedTuple):
@@ -226,18 +232,23 @@ class Regular(NamedTuple):
     measured: np.ndarray  # (M,) bool: True at a recorded sample
     index: np.ndarray     # (N,) position on the clock of each recorded sample
     filled: int           # samples filled in
-    reason: str           # one line: what was filled and where ("" if nothing)
+    jitter: float         # largest |spacing - k dt| / dt of the recorded samples
+    reason: str           # one line: what was filled and where, and jitter above QUIET_JITTER
+    #                       ("" if neither)
 
 
 def fill_dropouts(path, t: np.ndarray, values: np.ndarray, lines: Sequence[int],
-                  max_missing: int = MAX_MISSING, tol: float = 0.01) -> Regular:
+                  max_missing: int = MAX_MISSING, tol: float = JITTER_TOL) -> Regular:
     """Put a uniformly clocked series with dropped samples back on its clock.
 
     The clock is the median spacing dt of ``t`` (strictly increasing).  Every spacing must be a
-    whole number k >= 1 of dt to within ``tol`` dt; a spacing of k dt is k - 1 missing samples,
-    at most ``max_missing`` in a row, which are filled by linear interpolation between their
-    recorded neighbours (time and values alike) and marked ``measured = False``.  Otherwise a
-    ``TraceFileError`` names the file line after the spacing: the file must be uniformly sampled."""
+    whole number k >= 1 of dt to within ``tol`` dt (time-stamp jitter: the samples are taken on
+    the clock, as a sample-indexed predictor takes them; the recorded times are kept); a spacing
+    of k dt is k - 1 missing samples, at most ``max_missing`` in a row, which are filled by linear
+    interpolation between their recorded neighbours (time and values alike) and marked
+    ``measured = False``.  Otherwise a ``TraceFileError`` names the file line after the spacing:
+    the file must be uniformly sampled.  ``reason`` says what was filled, and the jitter when
+    it exceeds ``QUIET_JITTER``."""
     t = np.asarray(t, float)
     values = np.asarray(values, float).reshape(t.size, -1)
     dt = np.diff(t)
@@ -257,8 +268,11 @@ def fill_dropouts(path, t: np.ndarray, values: np.ndarray, lines: Sequence[int],
                              f"{int(k[j])} times the median {med:.6g} s: {int(k[j]) - 1} samples "
                              f"missing in a row, {bridged}; the file must be uniformly sampled")
     index = np.concatenate([[0], np.cumsum(k)])
+    jitter = float(np.max(np.abs(dt - k * med)) / med) if dt.size else 0.0
+    said = (f"time stamps off the {med:.6g} s clock by up to {jitter:.1%} of its interval (jitter; "
+            f"the samples are taken on the clock)") if jitter > QUIET_JITTER else ""
     if index[-1] == t.size - 1:
-        return Regular(t, values, np.ones(t.size, bool), index, 0, "")
+        return Regular(t, values, np.ones(t.size, bool), index, 0, jitter, said)
     grid = np.arange(index[-1] + 1)
     measured = np.zeros(grid.size, bool)
     measured[index] = True
@@ -271,7 +285,7 @@ def fill_dropouts(path, t: np.ndarray, values: np.ndarray, lines: Sequence[int],
     reason = (f"{n} missing sample(s) of the {med:.6g} s clock in {gaps.size} gap(s) (at most "
               f"{int(k.max()) - 1} in a row; the first before line {lines[int(gaps[0]) + 1]}) filled "
               f"by linear interpolation")
-    return Regular(t_grid, filled_vals, measured, index, n, reason)
+    return Regular(t_grid, filled_vals, measured, index, n, jitter, "; ".join(filter(None, (reason, said))))
 
 
 def read_columns(path: str | Path, columns: tuple[str, ...], min_rows: int = 2,

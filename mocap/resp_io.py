@@ -324,7 +324,7 @@ def read_interact(internal_path: str | Path, external_path: str | Path | None = 
                                "an internal trace (t LR SI AP [rot1 rot2 rot3])", n_optional=3)
     external, le = _read_table(ep, (None, POSITION), "an external trace (t displacement_mm)")
     for p, reg in ((ip, internal), (ep, external)):
-        if reg.filled:
+        if reg.reason:
             warnings.warn(f"{p}: {reg.reason}", TraceWarning, stacklevel=2)
     # lines of the clock's samples (a filled one takes the line after its gap)
     li = [li[min(int(j), len(li) - 1)] for j in np.searchsorted(internal.index, np.arange(internal.t.size))]
@@ -392,7 +392,7 @@ def read_paired_csv(path: str | Path, min_rows: int = 4, max_missing: int = MAX_
     cols = table_columns(table, ("t", *ext, *intl), min_rows=min_rows)
     reg = fill_dropouts(table.path, cols["t"], np.stack([cols[c] for c in (*ext, *intl)], 1),
                         table.lines, max_missing)
-    if reg.filled:
+    if reg.reason:
         warnings.warn(f"{table.path}: {reg.reason}", TraceWarning, stacklevel=2)
     return PairedRecording(table.path, reg.t, reg.values[:, :len(ext)], reg.values[:, len(ext):],
                            ext, intl, reg.measured)

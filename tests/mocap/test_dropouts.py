@@ -13,7 +13,7 @@ import pytest
 
 from mocomp.experiments.cli import main
 from mocomp.experiments.correlate import on_measured
-from mocomp.mocap.io import MAX_MISSING, TraceFileError, TraceWarning, fill_dropouts
+from mocomp.mocap.io import JITTER_TOL, MAX_MISSING, TraceFileError, TraceWarning, fill_dropouts
 from mocomp.mocap.resp_io import read_interact, read_paired_csv
 
 INTERACT = ("respiratory", "interact_lark", "1.Mean_motion_1_092")
@@ -61,18 +61,39 @@ def test_fill_dropouts_leaves_a_uniform_series_alone():
 @pytest.mark.parametrize("case, match", [
     ("long_gap", r"x\.csv, line 31: sample spacing 0\.4 s is 4 times the median 0\.1 s: 3 samples "
                  r"missing in a row, at most 2 in a row are bridged"),
-    ("jitter", r"x\.csv, line 31: sample spacing 0\.15 s differs from the median 0\.1 s by more than "
-               r"1% and is not a whole number of samples"),
+    ("off_clock", r"x\.csv, line 31: sample spacing 0\.15 s differs from the median 0\.1 s by more "
+                  r"than 25% and is not a whole number of samples"),
 ])
 def test_fill_dropouts_refuses_a_long_gap_or_an_off_clock_spacing(case, match):
     t = np.arange(60) * 0.1
     if case == "long_gap":
         t = np.delete(t, [30, 31, 32])
-    else:
+    else:  # half an interval off: no whole number of ticks
         t = np.concatenate([t[:30], t[30:] + 0.05])
     with pytest.raises(TraceFileError, match=match):
         fill_dropouts("x.csv", t, np.zeros((t.size, 1)), list(range(1, t.size + 1)))
-    assert MAX_MISSING == 2
+    assert MAX_MISSING == 2 and JITTER_TOL == 0.25
+
+
+def test_jittered_time_stamps_are_taken_on_the_clock_and_said():
+    """Stamps off a 28 Hz clock by up to +-5 % (spacings off by up to 10 %), one sample dropped:
+    the dropped one is filled between its neighbours, the recorded times are kept, the reason
+    gives the largest spacing error; +-0.4 % stays quiet."""
+    rng = np.random.default_rng(1)
+    clock = np.arange(300) / 28.0
+    for amp, said in ((0.05, True), (0.002, False)):
+        t_full = clock + rng.uniform(-amp, amp, 300) / 28.0
+        keep = np.setdiff1d(np.arange(300), [150])
+        t = t_full[keep]
+        reg = fill_dropouts("x.csv", t, np.sin(t)[:, None], list(range(1, 300)))
+        assert reg.filled == 1 and not reg.measured[150] and reg.measured.sum() == 299
+        np.testing.assert_array_equal(reg.t[reg.index], t)
+        assert np.isclose(reg.t[150], 0.5 * (t[149] + t[150]))
+        dt = np.diff(t)
+        med = np.median(dt)
+        ref = np.max(np.abs(dt - np.rint(dt / med) * med)) / med
+        assert np.isclose(reg.jitter, ref) and (ref > 0.01) == said
+        assert ("jitter" in reg.reason) == said
 
 
 def test_on_measured_moves_snapshots_off_filled_samples():
@@ -175,3 +196,24 @@ def test_predict_with_dropped_rows_equals_the_trace_filled_in_beforehand(tmp_pat
     a, b = pd.read_csv(tmp_path / "a.csv"), pd.read_csv(tmp_path / "b.csv")
     assert len(a) == keep.size and np.allclose(a.t, t[keep], atol=1e-6)
     np.testing.assert_array_equal(a.prediction.to_numpy(), b.prediction.to_numpy()[keep])
+
+
+def test_predict_takes_a_jittered_trace_on_its_clock(tmp_path):
+    """+-3 % stamp jitter on a 28 Hz trace: the predictions are those of the same values with
+    exact stamps (the predictors are sample-indexed), the jitter is said, the stamps kept.  The
+    start, 29.98 s, is 839.4 samples at 28 Hz: the same 839 at the rate the jittered median gives."""
+    init = ["--init-s", "29.98"]
+    rng = np.random.default_rng(2)
+    t = np.arange(1200) / 28.0
+    z = np.round(5.0 * np.sin(2 * np.pi * 1.1 * t), 6)
+    tj = t + rng.uniform(-0.03, 0.03, t.size) / 28.0
+    for name, tt in (("exact", t), ("jitter", tj)):
+        (tmp_path / f"{name}.csv").write_text("t,z\n" + "\n".join(f"{a:.7f},{b:.6f}" for a, b in zip(tt, z)) + "\n")
+    with pytest.warns(TraceWarning, match=r"jitter\.csv: time stamps off the .* clock by up to [0-9.]+% "):
+        assert main(["predict", str(tmp_path / "jitter.csv"), "--predictor", "ar", "--out",
+                     str(tmp_path / "a.csv"), *init]) == 0
+    assert main(["predict", str(tmp_path / "exact.csv"), "--predictor", "ar", "--out",
+                 str(tmp_path / "b.csv"), *init]) == 0
+    a, b = pd.read_csv(tmp_path / "a.csv"), pd.read_csv(tmp_path / "b.csv")
+    np.testing.assert_allclose(a.t, tj, atol=1e-6)
+    np.testing.assert_array_equal(a.prediction.to_numpy(), b.prediction.to_numpy())

@@ -424,3 +424,18 @@ def test_non_finite_predictions_exit_3_and_write_nothing(tmp_path, capsys, monke
     n_pred = len(lines) - int(math.floor(30 * 28.0 + 1e-9))
     assert f"8 of {n_pred} predictions are not finite" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_predict_writes_the_time_stamps_back_as_they_were(tmp_path):
+    """A trace 24 h into a recording (t = 86400 s + k / 28): each row's fields come back as the
+    file had them (6 significant digits would have written every stamp of a second as 86400)."""
+    t = 86400.0 + np.arange(400) / 28.0
+    lines = [f"{a:.6f},{5.0 * np.sin(a):.6f}" for a in t]
+    src = tmp_path / "late.csv"
+    src.write_text("t,z\n" + "\n".join(lines) + "\n")
+    out = tmp_path / "o.csv"
+    assert main(["predict", str(src), "--predictor", "ar", "--init-s", "5", "--out", str(out)]) == 0
+    back = out.read_text().splitlines()
+    assert back[0] == "t,z,prediction"
+    assert [",".join(x.split(",")[:2]) for x in back[1:]] == lines
+    assert pd.read_csv(out)["t"].is_unique
