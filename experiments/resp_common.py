@@ -108,8 +108,9 @@ def read_pairs(paths) -> list:
     """The IntERAct pairs of ``paths`` (``mocap.resp_io.read_interact``), all read before a study
     computes anything: a bad file is refused (``TraceFileError``: file and line) with no piece
     done.  A dropped sample or two that a reader filled in (``mocap.io.fill_dropouts``, said in a
-    ``TraceWarning``) is used by the studies like a recorded one -- imaged if an X-ray falls on
-    it and scored; ``mocomp correlate`` does neither (``InteractTrace.measured``)."""
+    ``TraceWarning``) is marked in ``InteractTrace.measured``: the correlation studies
+    (``real_snapshots``) and ``mocomp correlate`` neither image nor score it; the arm study
+    follows it as part of the target's path."""
     from mocomp.mocap.resp_io import read_interact
 
     return [read_interact(p) for p in paths]
@@ -292,13 +293,19 @@ def init_then_treat_mask(t: np.ndarray, every_s: float, init_xrays: int, init_in
 
 
 def real_snapshots(t: np.ndarray, internal: np.ndarray, external: np.ndarray, s: RespSensorConfig,
-                   tr: TreatmentConfig, key: jax.Array, dtype):
+                   tr: TreatmentConfig, key: jax.Array, dtype, measured: np.ndarray | None = None):
     """Snapshots and per-interval IR streams of one real, uniformly sampled pair, on the
     timeline of ``init_then_treat_mask`` (the treatment X-rays ``xray_interval_s`` apart rounded
     to whole samples, since the IR streams are cut into equal intervals).
 
     ``internal`` (N, 3); ``external`` (N, 3), or (N,) for a 1-D signal, embedded as (e, 0, 0).
-    X-ray snapshots are samples of the measured internal trajectory (plus ``xray_sigma_mm``)."""
+    X-ray snapshots are samples of the measured internal trajectory (plus ``xray_sigma_mm``).
+    Returns (init snapshots, treatment snapshots, IR (X, L, 3), its velocity, target (X, L, 3),
+    scored (X, L) bool).  ``measured`` (N,) bool, False at an internal sample a reader filled in
+    (a dropped frame, ``mocap.io.fill_dropouts``): an X-ray due there is taken at the next
+    recorded sample (an initialisation X-ray at the previous one if the next lies in treatment),
+    and ``scored`` is False at the filled samples and at the samples of an interval before its
+    X-ray so taken late (the model they use would know the future); None: all recorded."""
     dt = float(np.median(np.diff(t)))
     rate = 1.0 / dt
     L = int(round(s.xray_interval_s * rate))
@@ -319,23 +326,38 @@ def real_snapshots(t: np.ndarray, internal: np.ndarray, external: np.ndarray, s:
     vel = backward_velocity(ext, lag, rate)
     y = jnp.asarray(internal, dtype)
     idx = np.concatenate([init_idx, t0 + np.arange(X) * L])
+    measured = np.ones(n, bool) if measured is None else np.asarray(measured, bool)
+    scored = measured[t0:t0 + X * L].reshape(X, L).copy()
+    if not measured.all():
+        rec = np.flatnonzero(measured)
+        nxt = rec[np.minimum(np.searchsorted(rec, idx), rec.size - 1)]
+        prv = rec[np.maximum(np.searchsorted(rec, idx, side="right") - 1, 0)]
+        init_late = (np.arange(idx.size) < tr.init_xrays) & (nxt >= t0)
+        moved = np.where(measured[idx], idx, np.where(init_late, prv, nxt))
+        for j in range(X):   # an interval's samples before its (late) X-ray are not scored
+            scored[j, :min(moved[tr.init_xrays + j] - idx[tr.init_xrays + j], L)] = False
+        idx = moved
     fid = xray_localise(key, y[idx][:, None, :], s.xray_sigma_mm)
     snaps = Snapshot(jnp.asarray(t[idx], dtype), ext[idx], vel[idx], fid)
     init = jax.tree.map(lambda a: a[:tr.init_xrays], snaps)
     treat = jax.tree.map(lambda a: a[tr.init_xrays:], snaps)
     sl = slice(t0, t0 + X * L)
-    return init, treat, ext[sl].reshape(X, L, 3), vel[sl].reshape(X, L, 3), y[sl].reshape(X, L, 3)
+    return (init, treat, ext[sl].reshape(X, L, 3), vel[sl].reshape(X, L, 3), y[sl].reshape(X, L, 3),
+            scored)
 
 
-def run_trace(cfg, setup: Setup, ctx, name: str, t, internal, external, key, piece: str):
+def run_trace(cfg, setup: Setup, ctx, name: str, t, internal, external, key, piece: str,
+              measured=None):
     """One recorded pair, every method of ``setup``: one piece.  Returns (rows, trace arrays:
-    t, y and per method its prediction and beam flags)."""
+    t, y and per method its prediction and beam flags).  ``measured``: ``real_snapshots``'s (the
+    RMSEs are over the beam-on ``scored`` samples)."""
     dtype = setup.jnp_dtype
     methods = method_setup(setup, dtype)
     mparams = monitor_params(setup.treatment, dtype)
 
     def compute():
-        init, treat, e, v, y = real_snapshots(t, internal, external, setup.sensor, setup.treatment, key, dtype)
+        init, treat, e, v, y, scored = real_snapshots(t, internal, external, setup.sensor, setup.treatment,
+                                                      key, dtype, measured)
         y_np = np.asarray(y)
         out, trows = {"y": y_np.reshape(-1, 3)}, []
         for mname, est, params in methods:
@@ -343,11 +365,12 @@ def run_trace(cfg, setup: Setup, ctx, name: str, t, internal, external, key, pie
             beam, pred = np.asarray(o.beam), np.asarray(o.pred)
             out[f"pred/{mname}"] = pred.reshape(-1, 3)
             out[f"beam/{mname}"] = beam.reshape(-1)
+            hit = beam & scored   # beam on at a recorded sample
             trows.append({
                 "study": cfg.name, "method": mname, "trace": name, "n": int(beam.size),
-                "rmse_mm": float(np.asarray(beam_on_rmse(o.err, o.beam))),
-                "rmse_si_mm": float(np.sqrt(np.mean((pred[..., 1] - y_np[..., 1])[beam] ** 2)))
-                if beam.any() else float("nan"),
+                "rmse_mm": float(np.asarray(beam_on_rmse(o.err, jnp.asarray(hit)))),
+                "rmse_si_mm": float(np.sqrt(np.mean((pred[..., 1] - y_np[..., 1])[hit] ** 2)))
+                if hit.any() else float("nan"),
                 "beam_on_fraction": float(beam.mean()), "detections": int(np.asarray(o.detected).sum()),
                 "delta_mm": float(o.delta), "motion_std_mm": float(np.sqrt(np.sum(np.var(internal, 0)))),
                 "seed": cfg.seed, "dtype": cfg.dtype,

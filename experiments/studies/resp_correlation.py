@@ -272,22 +272,25 @@ def offset_snapshots(cfg, setup, pair, key, i: int, dtype) -> list:
     for j, off in enumerate(cfg.correlation_study.xray_offsets_s):
         i0 = int(np.searchsorted(pair.t - pair.t[0], off - 1e-9))
         k = jax.random.fold_in(key, i) if j == 0 else jax.random.fold_in(jax.random.fold_in(key, i), j)
+        measured = None if pair.measured is None else pair.measured[i0:]
         out.append(real_snapshots(pair.t[i0:], pair.internal[i0:], pair.external[i0:], setup.sensor,
-                                  setup.treatment, k, dtype))
+                                  setup.treatment, k, dtype, measured))
     return out
 
 
 def score_offsets(fn, params, mp, runs) -> tuple[np.ndarray, np.ndarray, tuple]:
-    """(beam-on RMSE per run, beam-on fraction per run, (err, beam) of the first run) of the
-    tracker ``fn`` over the ``offset_snapshots`` ``runs`` (RMSE NaN where the beam never is on)."""
+    """(beam-on RMSE per run, beam-on fraction per run, (err, beam & scored) of the first run) of
+    the tracker ``fn`` over the ``offset_snapshots`` ``runs`` (the RMSE over the beam-on samples
+    ``real_snapshots`` scores; NaN where the beam never is on)."""
     rmse, frac, first = [], [], None
-    for snaps in runs:
+    for *snaps, scored in runs:
         o = fn(params, mp, *snaps)
         err, beam = np.asarray(o.err, float), np.asarray(o.beam)
-        rmse.append(float(np.sqrt(np.mean(err[beam] ** 2))) if beam.any() else float("nan"))
+        hit = beam & scored
+        rmse.append(float(np.sqrt(np.mean(err[hit] ** 2))) if hit.any() else float("nan"))
         frac.append(float(beam.mean()))
         if first is None:
-            first = (err, beam)
+            first = (err, hit)
     return np.asarray(rmse), np.asarray(frac), first
 
 

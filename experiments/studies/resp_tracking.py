@@ -122,7 +122,7 @@ def run_real(cfg: RespTrackingConfig, ctx: RunContext) -> Results:
     rows, first = [], None
     for i, pair in enumerate(pairs):
         r, tr = run_trace(cfg, setup, ctx, pair.name, pair.t, pair.internal, pair.external,
-                          jax.random.fold_in(key, i), f"interact{i:03d}")
+                          jax.random.fold_in(key, i), f"interact{i:03d}", pair.measured)
         rows.extend(r)
         first = first or (pair.name, tr)
     for j, (name, t, target, inp) in enumerate(em_pairs):

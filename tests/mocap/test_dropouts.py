@@ -217,3 +217,46 @@ def test_predict_takes_a_jittered_trace_on_its_clock(tmp_path):
     a, b = pd.read_csv(tmp_path / "a.csv"), pd.read_csv(tmp_path / "b.csv")
     np.testing.assert_allclose(a.t, tj, atol=1e-6)
     np.testing.assert_array_equal(a.prediction.to_numpy(), b.prediction.to_numpy())
+
+
+def test_study_snapshots_skip_filled_samples_and_score_causally():
+    """``resp_common.real_snapshots`` (the correlation studies) with dropped frames: an X-ray due
+    at a filled sample is taken at the next recorded one, and the samples of its interval before
+    it, like the filled samples, are not scored; all recorded gives what no mask gives."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from mocomp.experiments.runner import load_config
+    from mocomp.experiments.resp_common import real_snapshots
+
+    cfg = load_config("configs/resp_correlation.toml")[1]
+    s = dataclasses.replace(cfg.sensor, xray_sigma_mm=0.0)
+    tr = cfg.treatment
+    rate, n = 5.0, 1000
+    t = np.arange(n) / rate
+    internal = np.stack([np.sin(t), 2 * np.sin(t + 0.3), np.cos(t)], 1)
+    external = np.sin(t - 0.2)
+    key = jax.random.PRNGKey(0)
+    args = (t, internal, external, s, tr, key, jnp.float64)
+    with jax.enable_x64(True):
+        plain = real_snapshots(*args)
+        same = real_snapshots(*args, np.ones(n, bool))
+        init_t = np.asarray(plain[0].t)
+        t0 = int(np.ceil(tr.init_xrays * tr.init_interval_s * rate - 1e-6))
+        L = int(round(s.xray_interval_s * rate))
+        i3 = int(round(init_t[3] * rate))
+        measured = np.ones(n, bool)
+        measured[[i3, t0 + 2 * L, t0 + 2 * L + 1, t0 + 5 * L + 7]] = False
+        got = real_snapshots(*args, measured)
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(same)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert plain[5].all()
+    init_got, treat_plain, treat_got = np.asarray(got[0].t), np.asarray(plain[1].t), np.asarray(got[1].t)
+    np.testing.assert_allclose(init_got, np.where(np.arange(init_t.size) == 3, init_t + 0.2, init_t))
+    np.testing.assert_allclose(treat_got[2], treat_plain[2] + 0.4)
+    np.testing.assert_allclose(np.delete(treat_got, 2), np.delete(treat_plain, 2))
+    np.testing.assert_allclose(np.asarray(got[1].internal)[2, 0], internal[t0 + 2 * L + 2])
+    scored = got[5]
+    assert np.flatnonzero(~scored.reshape(-1)).tolist() == [2 * L, 2 * L + 1, 5 * L + 7]
