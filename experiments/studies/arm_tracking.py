@@ -476,8 +476,9 @@ def real_traces(cfg: ArmTrackingConfig, ctx: RunContext) -> list[RespTrace]:
         pr = read_interact(p)
         rate = 1.0 / float(np.median(np.diff(pr.t)))
         step = 250.0 / rate
-        if abs(step - round(step)) > 1e-6:
+        if abs(step - round(step)) > 0.01 * step:   # 1 %: the time-stamp jitter fill_dropouts says
             raise ConfigError(f"{ctx.rel(p)}: rate {rate:.4g} Hz does not divide the 250 Hz control rate")
+        rate = 250.0 / round(step)   # the clock the samples are taken on
         n_init = c.init_xrays * int(round(c.init_interval_s * rate))
         n = min(pr.t.size, n_init + int(round(rc.treat_s * rate)))
         _check_real_length(cfg, ctx.rel(p), (n - n_init) / rate, n_init / rate, rate)
