@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mocomp.mocap import breathing as br
-from mocomp.mocap.io import TraceFileError
+from mocomp.mocap.io import TraceFileError, TraceWarning
 from mocomp.mocap.resp_io import (extmarker_sessions, interact_pairs, read_extmarker, read_interact)
 
 RATE = 60.0
@@ -275,11 +275,15 @@ def test_interact_bad_files(tmp_path):
     with pytest.raises(TraceFileError, match=r"b\.txt, line 4: field 3 = 'x' is not a number"):
         read_interact(tmp_path / "b.txt")
     rows3 = rows.copy()
-    rows3[6] = "1.25 0.1 0.2 0.3 0 0 0"
+    rows3[6] = "1.3 0.1 0.2 0.3 0 0 0"   # half a sample off the 0.2 s clock
     (tmp_path / "c.txt").write_text("\n".join(rows3) + "\n")
     (tmp_path / "c_resp.txt").write_text("\n".join(ext) + "\n")
-    with pytest.raises(TraceFileError, match=r"c\.txt, line 7: sample spacing"):
+    with pytest.raises(TraceFileError, match=r"c\.txt, line 7: sample spacing 0\.3 s .* not a whole"):
         read_interact(tmp_path / "c.txt")
+    rows3[6] = "1.22 0.1 0.2 0.3 0 0 0"  # 10 % off: jitter, taken on the clock and said
+    (tmp_path / "c.txt").write_text("\n".join(rows3) + "\n")
+    with pytest.warns(TraceWarning, match=r"c\.txt: time stamps off the 0\.2 s clock by up to 10\.0%"):
+        assert read_interact(tmp_path / "c.txt").t[6] == 1.22
 
 
 def test_float64_patient_draws_the_float32_numbers():
