@@ -234,17 +234,22 @@ def _read_table(path: Path, limits: tuple, what: str, n_optional: int = 0,
         raise TraceFileError(f"{path}: {len(rows)} data rows, at least 4 needed")
     data = np.asarray(rows, float)
     check_span(path, data[:, 0], lines)
-    med = float(np.median(np.diff(data[:, 0])))
-    if not MIN_RATE_HZ <= 1.0 / med <= MAX_RATE_HZ:
-        raise TraceFileError(f"{path}: time stamps {med:.6g} s apart (median) give a sample rate of "
-                             f"{1.0 / med:.6g} Hz; allowed {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz to "
-                             f"resolve breathing -- is the time column in seconds?")
+    check_rate(path, data[:, 0])
     return fill_dropouts(path, data[:, 0], data[:, 1:], lines, max_missing), lines
 
 
 #: Sample rates of a respiratory trace (Hz): at least one sample a second to resolve breathing
 #: (~0.2-0.5 Hz); above 10 kHz no tracker records (a time column in other units shows up so).
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 10000.0
+
+
+def check_rate(path, t: np.ndarray) -> None:
+    """Refuse a respiratory trace whose median sample rate lies outside [MIN_RATE_HZ, MAX_RATE_HZ]."""
+    med = float(np.median(np.diff(t)))
+    if not MIN_RATE_HZ <= 1.0 / med <= MAX_RATE_HZ:
+        raise TraceFileError(f"{path}: time stamps {med:.6g} s apart (median) give a sample rate of "
+                             f"{1.0 / med:.6g} Hz; allowed {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g} Hz to "
+                             f"resolve breathing -- is the time column in seconds?")
 
 
 #: How much sparser than the internal stream the external one may be and still be interpolated
@@ -373,7 +378,8 @@ def read_paired_csv(path: str | Path, min_rows: int = 4, max_missing: int = MAX_
     """A CSV with a header: ``t``, external columns named ``ext_*`` and internal ones ``int_*``
     (other columns are ignored).  Refuses, naming file and line, a missing ``t``/``ext_*``/
     ``int_*`` column, a row with the wrong field count, NaN/inf/non-numeric fields, positions
-    beyond ±1000 mm, non-increasing or non-uniform time (the models count the IR samples in
+    beyond ±1000 mm, a sample rate outside 1 Hz to 10 kHz (``check_rate``), non-increasing or
+    non-uniform time (the models count the IR samples in
     seconds, so a gap would stretch them; ``mocap.io.fill_dropouts`` fills in at most
     ``max_missing`` dropped samples in a row, marked in ``measured`` and said in a
     ``TraceWarning``); accepts what
@@ -390,6 +396,7 @@ def read_paired_csv(path: str | Path, min_rows: int = 4, max_missing: int = MAX_
     if dup:
         raise TraceFileError(f"{table.path}, line {table.header_line}: duplicated column(s) {dup}")
     cols = table_columns(table, ("t", *ext, *intl), min_rows=min_rows)
+    check_rate(table.path, cols["t"])
     reg = fill_dropouts(table.path, cols["t"], np.stack([cols[c] for c in (*ext, *intl)], 1),
                         table.lines, max_missing)
     if reg.reason:

@@ -260,3 +260,13 @@ def test_study_snapshots_skip_filled_samples_and_score_causally():
     np.testing.assert_allclose(np.asarray(got[1].internal)[2, 0], internal[t0 + 2 * L + 2])
     scored = got[5]
     assert np.flatnonzero(~scored.reshape(-1)).tolist() == [2 * L, 2 * L + 1, 5 * L + 7]
+
+
+def test_paired_csv_with_times_in_milliseconds_refused(tmp_path, capsys):
+    t = np.arange(60) * 200.0   # 5 Hz written in ms
+    p = tmp_path / "ms.csv"
+    p.write_text("t,ext_ap,int_si\n" + "\n".join(f"{a:g},{np.sin(a):.5f},0.1" for a in t) + "\n")
+    with pytest.raises(TraceFileError, match=r"ms\.csv: time stamps 200 s apart .* in seconds\?"):
+        read_paired_csv(p)
+    assert main(["correlate", str(p), "--out", str(tmp_path / "o.csv")]) == 2
+    assert "in seconds?" in capsys.readouterr().err and not (tmp_path / "o.csv").exists()
