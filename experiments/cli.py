@@ -67,7 +67,8 @@ def _cmd_correlate(args) -> int:
                                          fifo=fifo, out=args.out, delta_mm=args.delta,
                                          vel_window_s=args.vel_window, dtype=args.dtype,
                                          init_xrays=_or(args.init_xrays, RECOMMENDED_INIT_XRAYS),
-                                         init_interval_s=_or(args.init_interval, RECOMMENDED_INIT_INTERVAL_S))
+                                         init_interval_s=_or(args.init_interval, RECOMMENDED_INIT_INTERVAL_S),
+                                         max_missing=args.max_missing)
     except NonFiniteOutput as e:
         print(f"mocomp: error: {e}", file=sys.stderr)
         return 3
@@ -162,12 +163,21 @@ def _cmd_predict(args) -> int:
 
     try:
         predict_trace(args.trace, args.predictor, args.horizon, args.out, init_s=args.init_s,
-                      overrides=args.set, dtype=args.dtype)
+                      overrides=args.set, dtype=args.dtype, max_missing=args.max_missing)
     except NonFiniteOutput as e:
         print(f"mocomp: error: {e}", file=sys.stderr)
         return 3
     print(f"wrote {args.out}")
     return 0
+
+
+def _max_missing_argument(parser) -> None:
+    from mocomp.mocap.io import MAX_MISSING, MAX_MISSING_RANGE
+
+    parser.add_argument("--max-missing", type=int, default=MAX_MISSING, metavar="N",
+                        help=f"dropped samples in a row filled in by linear interpolation (default "
+                             f"{MAX_MISSING}, allowed {MAX_MISSING_RANGE[0]} to {MAX_MISSING_RANGE[1]}; "
+                             f"a longer gap is refused)")
 
 
 def _run_arguments(r) -> None:
@@ -257,6 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--delta", type=float, default=None, help="patient-motion threshold (mm); off if absent")
     k.add_argument("--vel-window", type=float, default=0.4, help="velocity window for dual models (s)")
     k.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    _max_missing_argument(k)
     k.add_argument("--out", required=True,
                    help="CSV of the per-sample series (t, signals, predictions, err_mm, beam, snapshot, "
                         "n_snapshots, measured); the summary goes beside it as JSON (o.csv -> o.json)")
@@ -286,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a predictor parameter, e.g. --set sigma_r=1.3")
     q.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    _max_missing_argument(q)
     q.set_defaults(func=_cmd_predict)
     return ap
 

@@ -57,13 +57,13 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from mocomp.mocap.io import TraceFileError, TraceWarning
+from mocomp.mocap.io import MAX_MISSING, TraceFileError, TraceWarning
 from mocomp.mocap.resp_io import read_interact, read_paired_csv
 from mocomp.models.correlation import track_stream
 from mocomp.models.resp_comparators import METHODS, make_estimator
 
 from .config import ConfigError, check_value
-from .predict_csv import check_finite
+from .predict_csv import check_finite, check_max_missing
 from .resp_common import init_then_treat_mask, snapshot_mask  # noqa: F401 (the timeline; re-exported)
 from .outputs import check_out_dir, check_targets, write_all
 from .runner import jnp_dtype, precision
@@ -150,7 +150,7 @@ def default_fifo(model: str, path: str | Path = RECOMMENDATION_JSON) -> int:
     return next((k for k in fifos if _valid_fifo(k)), FALLBACK_FIFO)
 
 
-def load_recording(internal: str | Path, external: str | Path | None = None):
+def load_recording(internal: str | Path, external: str | Path | None = None, max_missing: int = MAX_MISSING):
     """(t (N,), ext columns (N, E), ext (N, 3), int (N, M, 3), ext_names, int_names, source,
     alignment dict or None, measured (N,) bool: False where a dropped internal sample was filled
     in)."""
@@ -159,12 +159,12 @@ def load_recording(internal: str | Path, external: str | Path | None = None):
         if external is not None:
             raise ConfigError(f"external = {str(external)!r}: a CSV recording holds both traces "
                               f"(columns ext_* and int_*); give no external file")
-        rec = read_paired_csv(ip)
+        rec = read_paired_csv(ip, max_missing=max_missing)
         ext = _points(rec.external, rec.path, "ext_*").mean(axis=1)
         intl = _points(rec.internal, rec.path, "int_*")
         return (rec.t, rec.external, ext, intl, rec.ext_names, rec.int_names, "csv", None,
                 _all_if_none(rec.measured, rec.t))
-    tr = read_interact(ip, external)
+    tr = read_interact(ip, external, max_missing)
     ext = np.stack([tr.external, np.zeros_like(tr.external), np.zeros_like(tr.external)], 1)
     return (tr.t, tr.external[:, None], ext, tr.internal[:, None, :], ("ext_disp",),
             ("int_lr", "int_si", "int_ap"), "interact", tr.alignment.as_dict(),
@@ -189,11 +189,11 @@ def on_measured(mask: np.ndarray, measured: np.ndarray) -> np.ndarray:
     return out
 
 
-def _load_reporting(internal, external):
+def _load_reporting(internal, external, max_missing: int = MAX_MISSING):
     """``load_recording`` with the readers' ``TraceWarning``s printed on stderr and returned."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TraceWarning)
-        rec = load_recording(internal, external)
+        rec = load_recording(internal, external, max_missing)
     said = []
     for w in caught:
         if issubclass(w.category, TraceWarning):
@@ -245,7 +245,8 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
                         out: str | Path | None = None, delta_mm: float | None = None,
                         vel_window_s: float = 0.4, dtype: str = "float32",
                         init_xrays: int = RECOMMENDED_INIT_XRAYS,
-                        init_interval_s: float = RECOMMENDED_INIT_INTERVAL_S):
+                        init_interval_s: float = RECOMMENDED_INIT_INTERVAL_S,
+                        max_missing: int = MAX_MISSING):
     """Run ``model`` over a paired recording; returns (per-sample DataFrame, summary dict).
 
     ``init_xrays`` > 0: an initialisation stage before treatment (``init_then_treat_mask``:
@@ -260,13 +261,14 @@ def correlate_recording(internal: str | Path, external: str | Path | None = None
     ``mocap.io.TraceFileError`` (file and line), bad options ``ConfigError`` (option, range)."""
     check_options(model, xray_every_s, fifo, delta_mm, dtype)
     check_stage(init_xrays, init_interval_s)
+    check_max_missing(max_missing)
     if out is not None:  # before anything is read or computed
         check_out_dir(Path(out).parent)
         check_targets([Path(out), summary_path(out)])
     if not (isinstance(vel_window_s, (int, float)) and 0 < vel_window_s <= 10):
         raise ConfigError(f"vel_window_s = {vel_window_s!r} is out of range; allowed (0, 10] s")
     (t, ext_raw, ext, intl, ext_names, int_names, source, alignment, measured), said = \
-        _load_reporting(internal, external)
+        _load_reporting(internal, external, max_missing)
     dt = float(np.median(np.diff(t)))
     duration = float(t[-1] - t[0])
     est = make_estimator(model, int(fifo))

@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from mocomp.mocap.io import (MAX_MISSING, TraceFileError, TraceWarning, fill_dropouts, read_table,
-                             table_columns)
+from mocomp.mocap.io import (MAX_MISSING, MAX_MISSING_RANGE, TraceFileError, TraceWarning,
+                             fill_dropouts, read_table, table_columns)
 from mocomp.models.predictors import make_predictor, option_specs, rollout
 
 from .config import ConfigError, check_value
@@ -41,6 +41,15 @@ def check_finite(values: np.ndarray, what: str, where: str) -> None:
     if bad.any():
         raise NonFiniteOutput(f"{where}: {int(bad.sum())} of {bad.size} {what} are not finite; "
                               f"nothing written")
+
+
+def check_max_missing(max_missing) -> None:
+    """Dropped samples in a row a reader may fill in (``mocap.io.fill_dropouts``)."""
+    lo, hi = MAX_MISSING_RANGE
+    if isinstance(max_missing, bool) or not isinstance(max_missing, (int, np.integer)) \
+            or not lo <= max_missing <= hi:
+        raise ConfigError(f"max_missing = {max_missing!r} is out of range; allowed integers {lo} to "
+                          f"{hi} samples")
 
 
 def parse_overrides(name: str, items: list[str]) -> tuple[dict, dict]:
@@ -74,18 +83,19 @@ def parse_overrides(name: str, items: list[str]) -> tuple[dict, dict]:
 
 def predict_trace(trace: str | Path, predictor: str, horizon: int, out: str | Path,
                   init_s: float = 30.0, overrides: list[str] | None = None,
-                  dtype: str = "float32") -> pd.DataFrame:
+                  dtype: str = "float32", max_missing: int = MAX_MISSING) -> pd.DataFrame:
     """Write ``out``: the rows of ``trace`` plus ``prediction``.
 
     Row s holds the position predicted for t_s from the measurements up to ``horizon`` samples
     of the trace's clock earlier only (a filled-in dropped sample counts as one); it is empty for
     the rows used to initialise the predictor (the first ``init_s`` seconds).
     """
+    check_max_missing(max_missing)
     check_out_dir(Path(out).parent)  # before anything is read or computed
     check_targets([Path(out)])
     table = read_table(trace)
     cols = table_columns(table, ("t", "z"), min_rows=8)
-    reg = fill_dropouts(table.path, cols["t"], cols["z"], table.lines, MAX_MISSING)
+    reg = fill_dropouts(table.path, cols["t"], cols["z"], table.lines, max_missing)
     if reg.reason:
         warnings.warn(f"{table.path}: {reg.reason}", TraceWarning, stacklevel=2)
     t, z = reg.t, reg.values[:, 0]

@@ -216,8 +216,10 @@ def table_columns(table: Table, columns: tuple[str, ...], min_rows: int = 2, uni
     return {c: data[:, j] for j, c in enumerate(columns)}
 
 
-#: The longest run of consecutive missing samples (dropped frames) ``fill_dropouts`` bridges.
-MAX_MISSING = 2
+#: The longest run of consecutive missing samples (dropped frames) the readers bridge by
+#: default; ``MAX_MISSING_RANGE`` is what a user may ask for (``mocomp predict / correlate
+#: --max-missing``).
+MAX_MISSING, MAX_MISSING_RANGE = 2, (0, 10)
 #: Time-stamp jitter ``fill_dropouts`` accepts, as a fraction of the clock's interval: up to it a
 #: spacing is assigned to a whole number of clock ticks unambiguously (an error of 1/2 would not
 #: be); above ``QUIET_JITTER`` it is said.
@@ -262,8 +264,8 @@ def fill_dropouts(path, t: np.ndarray, values: np.ndarray, lines: Sequence[int],
                              f"of samples; the file must be uniformly sampled")
     if k.max(initial=1) - 1 > max_missing:
         j = int(np.argmax(k))
-        bridged = (f"at most {max_missing} in a row are bridged by interpolation" if max_missing
-                   else "this reader bridges none")
+        bridged = (f"at most {max_missing} in a row are bridged by interpolation (max_missing)"
+                   if max_missing else "this reader bridges none")
         raise TraceFileError(f"{path}, line {lines[j + 1]}: sample spacing {dt[j]:.6g} s is "
                              f"{int(k[j])} times the median {med:.6g} s: {int(k[j]) - 1} samples "
                              f"missing in a row, {bridged}; the file must be uniformly sampled")

@@ -313,7 +313,8 @@ def align_pair(t_int: np.ndarray, t_ext: np.ndarray, ext: np.ndarray, internal_p
                                         n_res, reason)
 
 
-def read_interact(internal_path: str | Path, external_path: str | Path | None = None) -> InteractTrace:
+def read_interact(internal_path: str | Path, external_path: str | Path | None = None,
+                  max_missing: int = MAX_MISSING) -> InteractTrace:
     """One IntERAct pair: ``<name>.txt`` (internal) and ``<name>_resp.txt`` (external).
 
     Each file is checked on its own (field count, finite numbers, increasing time on a uniform
@@ -326,8 +327,10 @@ def read_interact(internal_path: str | Path, external_path: str | Path | None = 
     ip = Path(internal_path)
     ep = Path(external_path) if external_path is not None else ip.with_name(ip.stem + "_resp.txt")
     internal, li = _read_table(ip, (None, POSITION, POSITION, POSITION, ANGLE, ANGLE, ANGLE),
-                               "an internal trace (t LR SI AP [rot1 rot2 rot3])", n_optional=3)
-    external, le = _read_table(ep, (None, POSITION), "an external trace (t displacement_mm)")
+                               "an internal trace (t LR SI AP [rot1 rot2 rot3])", n_optional=3,
+                               max_missing=max_missing)
+    external, le = _read_table(ep, (None, POSITION), "an external trace (t displacement_mm)",
+                               max_missing=max_missing)
     for p, reg in ((ip, internal), (ep, external)):
         if reg.reason:
             warnings.warn(f"{p}: {reg.reason}", TraceWarning, stacklevel=2)

@@ -270,3 +270,23 @@ def test_paired_csv_with_times_in_milliseconds_refused(tmp_path, capsys):
         read_paired_csv(p)
     assert main(["correlate", str(p), "--out", str(tmp_path / "o.csv")]) == 2
     assert "in seconds?" in capsys.readouterr().err and not (tmp_path / "o.csv").exists()
+
+
+def test_max_missing_option_bridges_longer_gaps_and_is_range_checked(tmp_path, capsys):
+    t = np.arange(1200) / 28.0
+    keep = np.r_[0:500, 505:1200]          # 5 samples missing in a row
+    src = tmp_path / "gap.csv"
+    src.write_text("t,z\n" + "\n".join(f"{a:.6f},{np.sin(a):.6f}" for a, in zip(t[keep])) + "\n")
+    out = tmp_path / "o.csv"
+    assert main(["predict", str(src), "--predictor", "ar", "--out", str(out)]) == 2
+    assert "5 samples missing in a row, at most 2 in a row are bridged" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.warns(TraceWarning, match="5 missing sample"):
+        assert main(["predict", str(src), "--predictor", "ar", "--out", str(out), "--max-missing", "5"]) == 0
+    assert len(pd.read_csv(out)) == keep.size
+    for bad in ("-1", "11"):
+        assert main(["predict", str(src), "--predictor", "ar", "--out", str(tmp_path / "x.csv"),
+                     "--max-missing", bad]) == 2
+        assert "max_missing" in capsys.readouterr().err and not (tmp_path / "x.csv").exists()
+    assert main(["correlate", str(src), "--out", str(tmp_path / "c.csv"), "--max-missing", "11"]) == 2
+    assert "allowed integers 0 to 10" in capsys.readouterr().err
