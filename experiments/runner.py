@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -443,19 +444,33 @@ def compare_with_reference(out_dir: str | Path, name: str,
     if a.shape != b.shape or list(a.columns) != list(b.columns):
         return (f"differs in shape from the committed reference {ref.as_posix()} "
                 f"({a.shape} vs {b.shape}){note}")
-    worst, where = 0.0, None
+    worst, where, worst_rel = 0.0, None, 0.0
     for col in a.columns:
         if pd.api.types.is_numeric_dtype(a[col]) and pd.api.types.is_numeric_dtype(b[col]):
-            d = np.abs(a[col].to_numpy(float) - b[col].to_numpy(float))
-            d = np.where(np.isnan(d), 0.0, d)
+            x, y = a[col].to_numpy(float), b[col].to_numpy(float)
+            d = np.where(np.isnan(x) & np.isnan(y), 0.0, np.abs(x - y))
+            d = np.where(np.isnan(d), np.inf, d)            # NaN on one side only
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rel = np.where(d == 0, 0.0, d / np.abs(y))
+            worst_rel = max(worst_rel, float(rel.max(initial=0.0)))
             if d.size and d.max() > worst:
                 worst, where = float(d.max()), (col, int(d.argmax()))
         elif not a[col].astype(str).equals(b[col].astype(str)):
             return f"column {col!r} differs from the committed reference {ref.as_posix()}"
     if where is None:
         return f"same values as the committed reference {ref.as_posix()} (formatting differs)"
+    col, row = where
+    rel_here = worst / abs(float(b[col].iloc[row])) if float(b[col].iloc[row]) else math.inf
+    verdict = (f"; every value within {ROUNDING_REL:g} relative: floating-point rounding (another "
+               f"CPU or library build orders the arithmetic differently)") if worst_rel <= ROUNDING_REL else ""
     return (f"largest difference from the committed reference {ref.as_posix()}: {worst:.3g} in "
-            f"{where[0]} (row {where[1] + 2} of the CSV){note}")
+            f"{col} (row {row + 2} of the CSV, {rel_here:.2g} relative){verdict}{note}")
+
+
+#: Relative difference from a committed reference that ``compare_with_reference`` calls rounding:
+#: float32 Monte Carlo means recomputed on another CPU agree to ~1e-5 (the EKF's at sigma_R =
+#: 1.2 mm in Fig. 9A: 2.4e-5); a change of the model moves them by far more.
+ROUNDING_REL = 1e-4
 
 
 def _diff_keys(a, b, prefix: str = "") -> set:

@@ -242,6 +242,23 @@ def test_run_compares_with_the_committed_reference(tiny, tmp_path, capsys):
     (ref / "tiny.json").write_text(json.dumps(meta))
     line = runner.compare_with_reference(out, "tiny", ref)
     assert "settings: seed)" in line and "template" not in line
+    assert "rounding" not in line
+
+
+def test_reference_comparison_names_rounding_only_below_its_bound(tiny, tmp_path):
+    """The same run with one committed value moved by 5e-5 relative reads as rounding (with
+    the relative size of the largest difference); moved by 1e-3, it does not."""
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    runner.run_study(tiny, ref)
+    runner.run_study(tiny, out)
+    table = pd.read_csv(ref / "tiny.csv")
+    for rel, rounding in ((5e-5, True), (1e-3, False)):
+        moved = table.copy()
+        moved.loc[0, "rmse_mean_mm"] *= 1 + rel
+        moved.to_csv(ref / "tiny.csv", index=False)
+        line = runner.compare_with_reference(out, "tiny", ref)
+        assert "rmse_mean_mm (row 2 of the CSV" in line and f"{rel / (1 + rel):.2g} relative" in line
+        assert ("floating-point rounding" in line) == rounding
 
 
 def test_plot_redraws_from_any_file_of_the_set(tiny, tmp_path):
