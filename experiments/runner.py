@@ -469,7 +469,8 @@ def compare_with_reference(out_dir: str | Path, name: str,
 
 #: Relative difference from a committed reference that ``compare_with_reference`` calls rounding:
 #: float32 Monte Carlo means recomputed on another CPU agree to ~1e-5 (the EKF's at sigma_R =
-#: 1.2 mm in Fig. 9A: 2.4e-5); a change of the model moves them by far more.
+#: 1.2 mm in Fig. 9A, on a 2-core x86 CPU against results/fig9a_noise.csv: 2.4e-5); a change of
+#: the model moves them by far more.
 ROUNDING_REL = 1e-4
 
 
