@@ -72,7 +72,22 @@ FIFO_RANGE = (2, 100)
 
 #: Where the real-pair correlation study writes its recommendation (``mocomp run
 #: configs/resp_correlation.toml --out results``: the JSON's ``recommended`` model and fifo).
-RECOMMENDATION_JSON = Path(__file__).resolve().parents[1] / "results" / "resp_correlation.json"
+STUDY_RECOMMENDATION = Path(__file__).resolve().parents[1] / "results" / "resp_correlation.json"
+#: The copy of its ``recommended`` entry that installs with the package (an install that is not
+#: editable has no results/ folder; ``write_packaged_recommendation`` refreshes it, and
+#: tests/experiments/studies/test_resp_correlation.py checks that the two agree).
+PACKAGED_RECOMMENDATION = Path(__file__).resolve().parent / "recommended_correlation.json"
+#: What the defaults are read from: the study's file where the source tree has it, else the copy.
+RECOMMENDATION_JSON = STUDY_RECOMMENDATION if STUDY_RECOMMENDATION.is_file() else PACKAGED_RECOMMENDATION
+
+
+def write_packaged_recommendation(src: str | Path = STUDY_RECOMMENDATION,
+                                  dst: str | Path = PACKAGED_RECOMMENDATION) -> None:
+    """Copy ``src``'s ``recommended`` entry to ``dst`` (after the study's committed result set
+    changed: ``python -c "from mocomp.experiments.correlate import write_packaged_recommendation as w; w()"``)."""
+    rec = json.loads(Path(src).read_text())["recommended"]
+    text = json.dumps({"source": "results/resp_correlation.json", "recommended": rec}, indent=1) + "\n"
+    Path(dst).write_text(text)
 
 #: The default when that file is absent, unreadable or names no valid (model, fifo): the linear
 #: Synchrony-style model over 10 snapshots (the study's recommendation before the lagged models).

@@ -243,6 +243,20 @@ def test_recommendation_falls_back_when_the_json_is_unusable(tmp_path, text):
     assert recommended(path) == ("dual_linear", 20)
 
 
+def test_the_packaged_recommendation_is_the_committed_study_s():
+    """The copy that installs with the package (a non-editable install has no results/) holds
+    the committed study's ``recommended`` entry, so ``mocomp correlate`` has the same defaults
+    there; refresh it with ``correlate.write_packaged_recommendation()``."""
+    from mocomp.experiments import correlate as c
+
+    study = json.loads(c.STUDY_RECOMMENDATION.read_text())["recommended"]
+    packaged = json.loads(c.PACKAGED_RECOMMENDATION.read_text())["recommended"]
+    assert packaged == study, "run correlate.write_packaged_recommendation() after re-running the study"
+    assert c.recommended(c.PACKAGED_RECOMMENDATION) == c.recommended(c.STUDY_RECOMMENDATION) != (
+        c.FALLBACK_MODEL, c.FALLBACK_FIFO)
+    assert c.recommended_protocol(c.PACKAGED_RECOMMENDATION) == c.recommended_protocol(c.STUDY_RECOMMENDATION)
+
+
 def test_tiny_run_resumes(stop_and_resume, tmp_path):
     from mocomp.experiments.runner import data_root
 
