@@ -64,7 +64,7 @@ from mocomp.models.resp_comparators import METHODS, make_estimator
 
 from .config import ConfigError, check_value
 from .predict_csv import check_finite, check_max_missing
-from .resp_common import init_then_treat_mask, snapshot_mask  # noqa: F401 (the timeline; re-exported)
+from .resp_common import init_then_treat_mask, next_recorded, snapshot_mask  # noqa: F401 (the timeline; re-exported)
 from .outputs import check_out_dir, check_targets, write_all
 from .runner import jnp_dtype, precision
 
@@ -177,17 +177,11 @@ def load_recording(internal: str | Path, external: str | Path | None = None, max
         rec = read_paired_csv(ip, max_missing=max_missing)
         ext = _points(rec.external, rec.path, "ext_*").mean(axis=1)
         intl = _points(rec.internal, rec.path, "int_*")
-        return (rec.t, rec.external, ext, intl, rec.ext_names, rec.int_names, "csv", None,
-                _all_if_none(rec.measured, rec.t))
+        return (rec.t, rec.external, ext, intl, rec.ext_names, rec.int_names, "csv", None, rec.measured)
     tr = read_interact(ip, external, max_missing)
     ext = np.stack([tr.external, np.zeros_like(tr.external), np.zeros_like(tr.external)], 1)
     return (tr.t, tr.external[:, None], ext, tr.internal[:, None, :], ("ext_disp",),
-            ("int_lr", "int_si", "int_ap"), "interact", tr.alignment.as_dict(),
-            _all_if_none(tr.measured, tr.t))
-
-
-def _all_if_none(measured, t) -> np.ndarray:
-    return np.ones(len(t), bool) if measured is None else np.asarray(measured, bool)
+            ("int_lr", "int_si", "int_ap"), "interact", tr.alignment.as_dict(), tr.measured)
 
 
 def on_measured(mask: np.ndarray, measured: np.ndarray) -> np.ndarray:
@@ -197,10 +191,9 @@ def on_measured(mask: np.ndarray, measured: np.ndarray) -> np.ndarray:
     mask, measured = np.asarray(mask, bool), np.asarray(measured, bool)
     if measured.all():
         return mask
-    rec = np.flatnonzero(measured)
-    at = np.searchsorted(rec, np.flatnonzero(mask))
+    to, ok = next_recorded(np.flatnonzero(mask), measured)
     out = np.zeros_like(mask)
-    out[rec[at[at < rec.size]]] = True
+    out[to[ok]] = True
     return out
 
 

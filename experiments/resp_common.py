@@ -292,6 +292,15 @@ def init_then_treat_mask(t: np.ndarray, every_s: float, init_xrays: int, init_in
     return mask, float(start)
 
 
+def next_recorded(idx: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the first recorded sample at or after each of ``idx``, whether there is one) for the
+    ``measured`` mask of a reader (False at a filled-in dropped sample); where there is none the
+    last recorded sample is given."""
+    rec = np.flatnonzero(measured)
+    at = np.searchsorted(rec, idx)
+    return rec[np.minimum(at, rec.size - 1)], at < rec.size
+
+
 def real_snapshots(t: np.ndarray, internal: np.ndarray, external: np.ndarray, s: RespSensorConfig,
                    tr: TreatmentConfig, key: jax.Array, dtype, measured: np.ndarray | None = None):
     """Snapshots and per-interval IR streams of one real, uniformly sampled pair, on the
@@ -330,7 +339,7 @@ def real_snapshots(t: np.ndarray, internal: np.ndarray, external: np.ndarray, s:
     scored = measured[t0:t0 + X * L].reshape(X, L).copy()
     if not measured.all():
         rec = np.flatnonzero(measured)
-        nxt = rec[np.minimum(np.searchsorted(rec, idx), rec.size - 1)]
+        nxt, _ = next_recorded(idx, measured)
         prv = rec[np.maximum(np.searchsorted(rec, idx, side="right") - 1, 0)]
         init_late = (np.arange(idx.size) < tr.init_xrays) & (nxt >= t0)
         moved = np.where(measured[idx], idx, np.where(init_late, prv, nxt))

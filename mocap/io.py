@@ -238,6 +238,12 @@ class Regular(NamedTuple):
     reason: str           # one line: what was filled and where, and jitter above QUIET_JITTER
     #                       ("" if neither)
 
+    def clock_lines(self, lines: Sequence[int]) -> list[int]:
+        """The file line of each sample on the clock, given those of the recorded rows: a filled
+        sample takes the line after its gap."""
+        after = np.minimum(np.searchsorted(self.index, np.arange(self.t.size)), len(lines) - 1)
+        return [lines[int(j)] for j in after]
+
 
 def fill_dropouts(path, t: np.ndarray, values: np.ndarray, lines: Sequence[int],
                   max_missing: int = MAX_MISSING, tol: float = JITTER_TOL) -> Regular:

@@ -334,10 +334,8 @@ def read_interact(internal_path: str | Path, external_path: str | Path | None = 
     for p, reg in ((ip, internal), (ep, external)):
         if reg.reason:
             warnings.warn(f"{p}: {reg.reason}", TraceWarning, stacklevel=2)
-    # lines of the clock's samples (a filled one takes the line after its gap)
-    li = [li[min(int(j), len(li) - 1)] for j in np.searchsorted(internal.index, np.arange(internal.t.size))]
-    le = [le[min(int(j), len(le) - 1)] for j in np.searchsorted(external.index, np.arange(external.t.size))]
-    keep, ext, al = align_pair(internal.t, external.t, external.values[:, 0], ip, ep, li, le)
+    keep, ext, al = align_pair(internal.t, external.t, external.values[:, 0], ip, ep,
+                               internal.clock_lines(li), external.clock_lines(le))
     if al.changed:
         warnings.warn(f"{ep} with {ip}: {al.reason}", TraceWarning, stacklevel=2)
     vals = internal.values[keep]
